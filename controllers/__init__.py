@@ -1,0 +1,1 @@
+"""Everything that turns observations into commands: rl/ (PPO), oc/ (planner, MPC, MPCC), baselines."""

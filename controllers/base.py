@@ -1,0 +1,31 @@
+"""The one Controller protocol: what every pilot (policy, MPC, scripted baseline) implements."""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Protocol, runtime_checkable
+
+from torch import Tensor
+
+from sim.quadrotor import QuadState
+
+
+class ControllerInput(NamedTuple):
+    """What a controller may look at in one control step, batched over N envs."""
+
+    observation: Tensor  # [N, D] the task's observation (what a policy sees)
+    state: QuadState  # full state estimate (what model-based controllers use)
+    next_gate: Tensor  # [N] index of the gate to pass next
+    t_s: Tensor  # [N] time since the episode began
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """Maps a batch of inputs to actions in [-1, 1]^4 (normalised collective thrust, body rates)."""
+
+    name: str
+
+    def reset(self, mask: Tensor | None = None) -> None:
+        """Forget internal state for the envs in ``mask`` (all when None)."""
+
+    def act(self, inputs: ControllerInput) -> Tensor:
+        """Actions [N, 4] in [-1, 1]."""

@@ -1,0 +1,171 @@
+"""Typed configuration of the racing environment (owned by sim/, composed into specs by platform/).
+
+Every field has a unit in its name or docstring; unknown keys are rejected; names of tracks,
+drones and models are checked against their registries when the config is built.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from sim.drone import DRONES
+from sim.track import TRACKS
+
+NonNegative = Annotated[float, Field(ge=0)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class Range(_Strict):
+    """A closed interval [low, high] to sample uniformly from."""
+
+    low: float
+    high: float
+
+    @model_validator(mode="before")
+    @classmethod
+    def _from_pair(cls, value: object) -> object:
+        if isinstance(value, list | tuple):
+            if len(value) != 2:
+                raise ValueError("a range is [low, high]")
+            return {"low": value[0], "high": value[1]}
+        return value
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Range:
+        if self.low > self.high:
+            raise ValueError(f"low {self.low} is above high {self.high}")
+        return self
+
+
+class PhysicsConfig(_Strict):
+    control_hz: Annotated[float, Field(gt=0, le=1000)] = 100.0
+    """Rate of the commands (collective thrust + body rates)."""
+    substeps: Annotated[int, Field(ge=1, le=64)] = 4
+    """Integration steps per control step; the rate controller runs at every one (400 Hz default)."""
+    integrator: Literal["euler", "rk4"] = "euler"
+    """Semi-implicit Euler with exact first-order motors, or classic RK4."""
+    delay_s: Annotated[float, Field(ge=0, le=0.5)] = 0.04
+    """Actuation delay of every command (per-env when randomised)."""
+
+    @property
+    def control_dt_s(self) -> float:
+        return 1.0 / self.control_hz
+
+
+class RewardConfig(_Strict):
+    """Gate progress ``|g - p_prev| - |g - p|`` minus ``bodyrate_coef * |omega|``, plus events."""
+
+    progress_coef: float = 1.0
+    bodyrate_coef: float = 0.01
+    crash_reward: float = -10.0
+    finish_reward: float = 10.0
+    gate_reward: float = 0.0
+    """Added at every gate passed (0 in the study)."""
+
+
+class RandomizationConfig(_Strict):
+    """Per-env uniform samples, redrawn at every reset of that env; null keeps the nominal value."""
+
+    thrust_scale: Range | None = None
+    """True thrust / commanded thrust (thrust-map error), e.g. [0.9, 1.1]."""
+    drag_scale: Range | None = None
+    """Multiplier of the drone's linear drag coefficients."""
+    mass_scale: Range | None = None
+    """Multiplier of the true mass; the low-level controller keeps the nominal mass."""
+    delay_s: Range | None = None
+    """Actuation delay in seconds, replacing physics.delay_s."""
+
+    @field_validator("thrust_scale", "drag_scale", "mass_scale")
+    @classmethod
+    def _positive(cls, value: Range | None) -> Range | None:
+        if value is not None and value.low <= 0:
+            raise ValueError("scales must be positive")
+        return value
+
+    @field_validator("delay_s")
+    @classmethod
+    def _delay(cls, value: Range | None) -> Range | None:
+        if value is not None and (value.low < 0 or value.high > 0.5):
+            raise ValueError("delays must lie in [0, 0.5] s")
+        return value
+
+
+class InitialStateConfig(_Strict):
+    """Where episodes start; the weights are relative (normalised), buffer starts only once filled."""
+
+    race_start_weight: NonNegative = 1.0
+    """Hover at the track's race start."""
+    segment_weight: NonNegative = 0.0
+    """Hover near the middle of a random path segment (start -> g1, g1 -> g2, ..., last -> g1)."""
+    buffer_weight: NonNegative = 0.0
+    """A state recorded at a successful gate passage (the initial-state buffer)."""
+    race_start_noise_m: NonNegative = 0.0
+    """Standard deviation of the race-start position, per axis (Monte-Carlo starts)."""
+    segment_noise_m: NonNegative = 0.5
+    """Half-width of the uniform position noise around segment midpoints."""
+    buffer_capacity: Annotated[int, Field(ge=1)] = 10_000
+    buffer_min_size: Annotated[int, Field(ge=1)] = 100
+    """Buffer starts are used once the buffer holds this many states."""
+
+    @model_validator(mode="after")
+    def _some_weight(self) -> InitialStateConfig:
+        if self.race_start_weight + self.segment_weight + self.buffer_weight <= 0:
+            raise ValueError("at least one initial-state weight must be positive")
+        if self.buffer_weight > 0 and self.race_start_weight + self.segment_weight <= 0:
+            raise ValueError("buffer starts need race-start or segment starts until the buffer fills")
+        return self
+
+
+class ObservationConfig(_Strict):
+    extras: tuple[Literal["body_rates", "last_action"], ...] = ()
+    """Appended after the study's 36 values: body rates (3) and/or the previous action (4)."""
+
+
+class RacingConfig(_Strict):
+    """A drone-racing environment: track, drone, dynamics model, task, randomisation."""
+
+    track: str = "split_s"
+    """Registered track name or path of a track YAML file."""
+    drone: str = "race_4s"
+    """Registered drone name or path of a drone YAML file."""
+    model: str = "nominal"
+    """Dynamics model (sim.models registry)."""
+    laps: Annotated[int, Field(ge=1, le=100)] = 2
+    """The race is finished (success) after this many laps' worth of gates."""
+    max_time_s: Annotated[float, Field(gt=0)] = 30.0
+    """Episodes are truncated at this time."""
+    physics: PhysicsConfig = PhysicsConfig()
+    reward: RewardConfig = RewardConfig()
+    randomize: RandomizationConfig = RandomizationConfig()
+    initial_state: InitialStateConfig = InitialStateConfig()
+    observation: ObservationConfig = ObservationConfig()
+
+    @field_validator("track")
+    @classmethod
+    def _known_track(cls, value: str) -> str:
+        TRACKS.load(value)
+        return value
+
+    @field_validator("drone")
+    @classmethod
+    def _known_drone(cls, value: str) -> str:
+        DRONES.load(value)
+        return value
+
+    @field_validator("model")
+    @classmethod
+    def _known_model(cls, value: str) -> str:
+        from sim.models import MODELS  # late: models import the physics
+
+        MODELS.get(value)
+        return value
+
+    @property
+    def max_delay_s(self) -> float:
+        delay = self.physics.delay_s
+        return max(delay, self.randomize.delay_s.high) if self.randomize.delay_s else delay

@@ -1,0 +1,1 @@
+"""Adapters of the batched RacingEnv to gymnasium and torchrl."""

@@ -1,0 +1,125 @@
+"""Initial states of episodes: race start, hover near path-segment midpoints, gate-pass buffer."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from sim.config import InitialStateConfig
+from sim.quadrotor import QuadParams, QuadState, hover_state
+from sim.track import TrackGeometry
+
+FLAT_STATE_DIM = 17  # p, v, q, omega, motor thrust
+
+
+class StartStates(NamedTuple):
+    state: QuadState
+    next_gate: Tensor  # [N] long
+    from_race_start: Tensor  # [N] bool: lap times count from t = 0
+
+
+def race_start(
+    track: TrackGeometry, params: QuadParams, *, noise_m: float, history: int, generator: torch.Generator
+) -> StartStates:
+    """Hover at the race start, with Gaussian position noise of ``noise_m`` per axis."""
+    n = params.num_envs
+    dtype, device = params.mass_kg.dtype, params.mass_kg.device
+    position = track.start_position_m.expand(n, 3).clone()
+    if noise_m > 0:
+        position = position + noise_m * torch.randn(n, 3, generator=generator, dtype=dtype, device=device)
+    yaw = torch.full((n,), track.start_yaw_rad, dtype=dtype, device=device)
+    state = hover_state(params, position, yaw, history=history)
+    return StartStates(state, torch.zeros(n, dtype=torch.long, device=device), torch.ones(n, dtype=torch.bool, device=device))
+
+
+def segment_hover(
+    track: TrackGeometry, params: QuadParams, *, noise_m: float, history: int, generator: torch.Generator
+) -> StartStates:
+    """Hover near the middle of a random segment, facing the gate at its end (the next gate)."""
+    n = params.num_envs
+    dtype, device = params.mass_kg.dtype, params.mass_kg.device
+    g = track.num_gates
+    # segment k ends at gate k % g; segment 0 begins at the race start, segment k > 0 at gate k - 1
+    segment = torch.randint(0, g + 1, (n,), generator=generator, device=device)
+    target = segment % g
+    begin = torch.where(
+        (segment == 0)[:, None], track.start_position_m.expand(n, 3), track.center_world_m[(segment - 1) % g]
+    )
+    end = track.center_world_m[target]
+    noise = noise_m * (2 * torch.rand(n, 3, generator=generator, dtype=dtype, device=device) - 1)
+    position = 0.5 * (begin + end) + noise
+    position = torch.maximum(torch.minimum(position, track.arena_max_m - 0.5), track.arena_min_m + 0.5)
+    heading = end - position
+    yaw = torch.atan2(heading[:, 1], heading[:, 0])
+    state = hover_state(params, position, yaw, history=history)
+    return StartStates(state, target, torch.zeros(n, dtype=torch.bool, device=device))
+
+
+class GatePassBuffer:
+    """A ring buffer of states recorded right after successful gate passages."""
+
+    def __init__(self, capacity: int, *, dtype: torch.dtype, device: torch.device | str) -> None:
+        self.capacity = capacity
+        self.states = torch.zeros(capacity, FLAT_STATE_DIM, dtype=dtype, device=device)
+        self.next_gate = torch.zeros(capacity, dtype=torch.long, device=device)
+        self.size = 0
+        self._cursor = 0
+
+    def add(self, state: QuadState, next_gate: Tensor, mask: Tensor) -> None:
+        rows = torch.cat(state[:5], -1)[mask]
+        gates = next_gate[mask]
+        for start in range(0, rows.shape[0], self.capacity):
+            chunk, chunk_gates = rows[start : start + self.capacity], gates[start : start + self.capacity]
+            index = (self._cursor + torch.arange(chunk.shape[0], device=rows.device)) % self.capacity
+            self.states[index] = chunk
+            self.next_gate[index] = chunk_gates
+            self._cursor = int((self._cursor + chunk.shape[0]) % self.capacity)
+            self.size = min(self.capacity, self.size + chunk.shape[0])
+
+    def sample(self, params: QuadParams, *, history: int, generator: torch.Generator) -> StartStates:
+        n = params.num_envs
+        index = torch.randint(0, self.size, (n,), generator=generator, device=self.states.device)
+        x = self.states[index]
+        thrust = x[:, 13:17]
+        collective = thrust.sum(-1) / (params.thrust_scale * params.model_mass_kg)
+        command = torch.cat((collective[:, None], x[:, 10:13]), -1)
+        state = QuadState(
+            x[:, 0:3], x[:, 3:6], x[:, 6:10], x[:, 10:13], thrust, command[:, None, :].expand(n, history, 4).clone()
+        )
+        return StartStates(state, self.next_gate[index], torch.zeros(n, dtype=torch.bool, device=x.device))
+
+
+def sample_starts(
+    config: InitialStateConfig,
+    track: TrackGeometry,
+    params: QuadParams,
+    buffer: GatePassBuffer | None,
+    *,
+    history: int,
+    generator: torch.Generator,
+) -> StartStates:
+    """A start for every env, drawn from the configured mix of start kinds."""
+    use_buffer = buffer is not None and buffer.size >= config.buffer_min_size and config.buffer_weight > 0
+    weights = [config.race_start_weight, config.segment_weight, config.buffer_weight if use_buffer else 0.0]
+    kinds = [w > 0 for w in weights]
+    starts = race_start(track, params, noise_m=config.race_start_noise_m, history=history, generator=generator)
+    if sum(kinds) == 1 and kinds[0]:
+        return starts
+    n = params.num_envs
+    total = sum(weights)
+    u = torch.rand(n, generator=generator, dtype=torch.float64, device=params.mass_kg.device) * total
+    choice = (u >= weights[0]).long() + (u >= weights[0] + weights[1]).long()
+    if kinds[1]:
+        seg = segment_hover(track, params, noise_m=config.segment_noise_m, history=history, generator=generator)
+        starts = _select(starts, seg, choice == 1)
+    if kinds[2] and buffer is not None:
+        buf = buffer.sample(params, history=history, generator=generator)
+        starts = _select(starts, buf, choice == 2)
+    return starts
+
+
+def _select(a: StartStates, b: StartStates, mask: Tensor) -> StartStates:
+    return StartStates(a.state.where(mask, b.state), torch.where(mask, b.next_gate, a.next_gate), torch.where(mask, b.from_race_start, a.from_race_start))
+

@@ -1,0 +1,122 @@
+"""The racing task as pure batched functions: gate crossings, collisions, observation, actions.
+
+Gate passage is a segment-plane test: the straight segment flown in one control step (0.3 m at
+30 m/s) is intersected with every gate plane, so no speed skips a gate. The drone is a sphere of
+``collision_radius_m``: a crossing whose point lies at least that far inside the opening is a
+pass (if the gate is the next one and the crossing goes the passing direction); a crossing that
+touches the frame (from the opening's edge minus the radius to the frame's outer edge plus the
+radius) is a crash, whatever the gate and direction.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from sim.quadrotor import QuadParams, QuadState, rotation_matrix
+from sim.track import TrackGeometry
+
+STUDY_OBSERVATION_DIM = 36
+
+
+class CrashReason(IntEnum):
+    """Why an episode terminated without finishing (0 = no crash)."""
+
+    NONE = 0
+    GATE_FRAME = 1
+    GROUND = 2
+    ARENA_BOUNDS = 3
+    DIVERGED = 4
+
+    @property
+    def label(self) -> str:
+        return self.name.lower()
+
+
+class Crossings(NamedTuple):
+    """Gate-plane crossings of one control step, [N, G] each."""
+
+    crossed: Tensor  # the segment crossed the gate's plane (either direction)
+    forward: Tensor  # ... in the passing direction
+    fraction: Tensor  # where along the segment, in [0, 1]
+    margin_m: Tensor  # distance of the crossing point inside the opening's edge (negative outside)
+    on_frame: Tensor  # the crossing touches the frame
+
+
+def gate_crossings(track: TrackGeometry, p0_world: Tensor, p1_world: Tensor, radius_m: float) -> Crossings:
+    """Intersect the segments p0 -> p1 ([N, 3]) with every gate plane."""
+    rel0 = p0_world[:, None, :] - track.center_world_m[None]  # [N, G, 3]
+    rel1 = p1_world[:, None, :] - track.center_world_m[None]
+    gate0 = torch.einsum("gji,ngj->ngi", track.world_from_gate, rel0)  # gate_from_world
+    gate1 = torch.einsum("gji,ngj->ngi", track.world_from_gate, rel1)
+    x0, x1 = gate0[..., 0], gate1[..., 0]
+    forward = (x0 < 0) & (x1 >= 0)
+    backward = (x0 >= 0) & (x1 < 0)
+    crossed = forward | backward
+    denom = torch.where(crossed, x0 - x1, torch.ones_like(x0))
+    fraction = (x0 / denom).clamp(0.0, 1.0)
+    point = gate0 + fraction[..., None] * (gate1 - gate0)
+    extent = torch.maximum(point[..., 1].abs(), point[..., 2].abs())
+    margin = track.opening_half_m - extent
+    on_frame = crossed & (margin < radius_m) & (extent < track.frame_outer_half_m + radius_m)
+    return Crossings(crossed, forward, fraction, margin, on_frame)
+
+
+def outside_arena(track: TrackGeometry, p_world: Tensor) -> Tensor:
+    """[N] bool: beyond a wall or the ceiling of the arena box (the floor is checked apart)."""
+    return ((p_world < track.arena_min_m) | (p_world > track.arena_max_m))[:, :2].any(-1) | (
+        p_world[:, 2] > track.arena_max_m[2]
+    )
+
+
+def observe(
+    track: TrackGeometry,
+    state: QuadState,
+    next_gate: Tensor,
+    *,
+    extras: tuple[str, ...] = (),
+    last_action: Tensor | None = None,
+) -> Tensor:
+    """The study's observation [N, 36 (+ extras)].
+
+    World velocity (3), world_from_body rotation matrix row-major (9), the four corners of the
+    next gate relative to the drone (12), the corners of the gate after next relative to the
+    corresponding corners of the next gate (12); then the requested extras.
+    """
+    n = next_gate.shape[0]
+    after = (next_gate + 1) % track.num_gates
+    corners_next = track.corners_world_m[next_gate]  # [N, 4, 3]
+    corners_after = track.corners_world_m[after]
+    parts = [
+        state.v_world_mps,
+        rotation_matrix(state.q_world_from_body_xyzw).reshape(n, 9),
+        (corners_next - state.p_world_m[:, None, :]).reshape(n, 12),
+        (corners_after - corners_next).reshape(n, 12),
+    ]
+    for extra in extras:
+        if extra == "body_rates":
+            parts.append(state.omega_body_radps)
+        elif extra == "last_action":
+            parts.append(last_action if last_action is not None else torch.zeros(n, 4, dtype=state.p_world_m.dtype))
+        else:
+            raise ValueError(f"unknown observation extra {extra!r}")
+    return torch.cat(parts, -1)
+
+
+def observation_dim(extras: tuple[str, ...] = ()) -> int:
+    return STUDY_OBSERVATION_DIM + sum({"body_rates": 3, "last_action": 4}[extra] for extra in extras)
+
+
+def action_to_command(params: QuadParams, action: Tensor) -> Tensor:
+    """Map actions in [-1, 1]^4 to [collective in [0, max] m/s^2, body rates within the limits]."""
+    collective = (action[:, :1] + 1) * 0.5 * params.collective_max_mps2[:, None]
+    return torch.cat((collective, action[:, 1:] * params.rate_limit_radps), -1)
+
+
+def command_to_action(params: QuadParams, command: Tensor) -> Tensor:
+    """Inverse of :func:`action_to_command` (clipped to [-1, 1]); for scripted controllers."""
+    collective = command[:, :1] / params.collective_max_mps2[:, None] * 2 - 1
+    return torch.cat((collective, command[:, 1:] / params.rate_limit_radps), -1).clamp(-1.0, 1.0)

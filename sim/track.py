@@ -1,0 +1,129 @@
+"""Race tracks (``sim/tracks/*.yaml``): gates, race start and arena, and their batched geometry."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from sim.registry import FileRegistry
+
+Vec3 = tuple[float, float, float]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class GateShape(_Strict):
+    opening_m: Annotated[float, Field(gt=0)]
+    """Side of the square opening."""
+    frame_width_m: Annotated[float, Field(gt=0)]
+    """Width of the frame around the opening; crossing the gate plane on the frame is a crash."""
+
+
+class GateSpec(_Strict):
+    name: str
+    center_m: Vec3
+    heading_deg: float
+    """Yaw of the passing direction, world ENU, 0 = +x, 90 = +y."""
+
+
+class StartSpec(_Strict):
+    position_m: Vec3
+    heading_deg: float = 0.0
+
+
+class ArenaSpec(_Strict):
+    min_m: Vec3
+    max_m: Vec3
+
+    @model_validator(mode="after")
+    def _check_box(self) -> ArenaSpec:
+        if any(lo >= hi for lo, hi in zip(self.min_m, self.max_m, strict=True)):
+            raise ValueError("arena min_m must be below max_m on every axis")
+        return self
+
+
+class TrackSpec(_Strict):
+    name: str
+    description: str = ""
+    gate: GateShape
+    gates: list[GateSpec] = Field(min_length=2)
+    start: StartSpec
+    arena: ArenaSpec
+
+    @model_validator(mode="after")
+    def _check_inside(self) -> TrackSpec:
+        def inside(point: Vec3) -> bool:
+            return all(lo < value < hi for lo, value, hi in zip(self.arena.min_m, point, self.arena.max_m, strict=True))
+
+        for index, gate in enumerate(self.gates):
+            if not inside(gate.center_m):
+                raise ValueError(f"gates[{index}] ({gate.name}) lies outside the arena")
+        if not inside(self.start.position_m):
+            raise ValueError("start.position_m lies outside the arena")
+        names = [gate.name for gate in self.gates]
+        if len(set(names)) != len(names):
+            raise ValueError("gate names must be unique")
+        return self
+
+
+TRACKS: FileRegistry[TrackSpec] = FileRegistry("track", Path(__file__).parent / "tracks", TrackSpec)
+
+
+def load_track(name_or_path: str | Path) -> TrackSpec:
+    """A track by registered name (``split_s``) or by the path of a YAML file."""
+    return TRACKS.load(name_or_path)
+
+
+@dataclass(frozen=True)
+class TrackGeometry:
+    """A track as tensors, for the batched racing task (G gates)."""
+
+    spec: TrackSpec
+    center_world_m: torch.Tensor  # [G, 3]
+    world_from_gate: torch.Tensor  # [G, 3, 3]: columns = passing direction, left, up
+    corners_world_m: torch.Tensor  # [G, 4, 3]: top-left, top-right, bottom-right, bottom-left
+    start_position_m: torch.Tensor  # [3]
+    start_yaw_rad: float
+    arena_min_m: torch.Tensor  # [3]
+    arena_max_m: torch.Tensor  # [3]
+    opening_half_m: float
+    frame_outer_half_m: float
+
+    @property
+    def num_gates(self) -> int:
+        return self.center_world_m.shape[0]
+
+    @staticmethod
+    def from_spec(spec: TrackSpec, *, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> TrackGeometry:
+        def t(values: object) -> torch.Tensor:
+            return torch.tensor(values, device=device, dtype=dtype)
+
+        yaw = [math.radians(gate.heading_deg) for gate in spec.gates]
+        rotations = [
+            [[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]] for a in yaw
+        ]
+        center = t([gate.center_m for gate in spec.gates])
+        world_from_gate = t(rotations)
+        half = spec.gate.opening_m / 2
+        # corners in the gate frame (x = passing direction, y = left, z = up)
+        corners_gate = t([[0.0, half, half], [0.0, -half, half], [0.0, -half, -half], [0.0, half, -half]])
+        corners = center[:, None, :] + torch.einsum("gij,cj->gci", world_from_gate, corners_gate)
+        return TrackGeometry(
+            spec=spec,
+            center_world_m=center,
+            world_from_gate=world_from_gate,
+            corners_world_m=corners,
+            start_position_m=t(spec.start.position_m),
+            start_yaw_rad=math.radians(spec.start.heading_deg),
+            arena_min_m=t(spec.arena.min_m),
+            arena_max_m=t(spec.arena.max_m),
+            opening_half_m=half,
+            frame_outer_half_m=half + spec.gate.frame_width_m,
+        )
