@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml tools/requirements.py
 	@touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m sim.demo
+	$(PY) -m platform.race --track split_s --races 8 --laps 1
 
 test: $(STAMP)
 	$(PY) -m pytest

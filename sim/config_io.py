@@ -21,6 +21,11 @@ class _LineLoader(yaml.SafeLoader):
     """A safe loader that remembers the line of every mapping key and sequence item."""
 
 
+class _DuplicateKeyError(Exception):
+    def __init__(self, key: object, line: int) -> None:
+        self.key, self.line = key, line
+
+
 def _construct_mapping(loader: _LineLoader, node: yaml.MappingNode) -> dict:
     loader.flatten_mapping(node)
     mapping = {}
@@ -28,7 +33,7 @@ def _construct_mapping(loader: _LineLoader, node: yaml.MappingNode) -> dict:
     for key_node, value_node in node.value:
         key = loader.construct_object(key_node, deep=True)
         if key in mapping:
-            raise BadInputError(f"duplicate key {key!r}", where=f"line {key_node.start_mark.line + 1}")
+            raise _DuplicateKeyError(key, key_node.start_mark.line + 1)
         mapping[key] = loader.construct_object(value_node, deep=True)
         lines[key] = value_node.start_mark.line + 1
     return _LinedDict(mapping, lines, node.start_mark.line + 1)
@@ -77,8 +82,8 @@ def parse_yaml(text: str, *, source: str = "<string>") -> Any:
         raise BadInputError(f"YAML syntax error: {exc.problem or exc}", where=f"{source}{line}") from exc
     except yaml.YAMLError as exc:
         raise BadInputError(f"YAML error: {exc}", where=source) from exc
-    except BadInputError as exc:  # a duplicate key, raised by the constructor with its line
-        raise BadInputError(str(exc).split(": ", 1)[-1], where=f"{source}:{exc.where or ''}".replace(":line ", ":")) from exc
+    except _DuplicateKeyError as exc:
+        raise BadInputError(f"duplicate key {exc.key!r}", where=f"{source}:{exc.line}") from None
 
 
 def line_of(data: Any, loc: tuple[Any, ...]) -> int | None:

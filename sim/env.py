@@ -6,7 +6,6 @@ envs in ``mask``. The gymnasium and torchrl adapters (sim.envs) add their own re
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import torch
@@ -18,7 +17,8 @@ from sim.drone import DroneSpec, load_drone
 from sim.errors import InvalidActionError
 from sim.initial_states import GatePassBuffer, sample_starts
 from sim.models import MODELS
-from sim.quadrotor import QuadParams, QuadState, history_length, make_params
+from sim.compiled import compile_step
+from sim.quadrotor import QuadParams, QuadState, history_length, hover_state, make_params
 from sim.randomization import randomize
 from sim.task import CrashReason
 from sim.track import TrackGeometry, load_track
@@ -67,8 +67,9 @@ class RacingEnv:
         seed: int | None = None,
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
-        compile: bool = False,  # noqa: A002 - mirrors torch.compile
+        compile: bool | str = False,  # noqa: A002 - mirrors torch.compile
     ) -> None:
+        """``compile``: False (eager), True or "jit" (torch.compile), "aot" (AOTInductor, cached)."""
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.config = config if config is not None else RacingConfig()
@@ -81,13 +82,20 @@ class RacingEnv:
         self.control_dt_s = physics.control_dt_s
         self.history = history_length(self.config.max_delay_s, self.control_dt_s)
         self.nominal_params = make_params(self.drone, num_envs, delay_s=physics.delay_s, device=self.device, dtype=dtype)
-        physics_step = functools.partial(
+        mode = {False: "eager", True: "jit"}.get(compile, compile)  # type: ignore[call-overload]
+        example = None
+        if mode == "aot":
+            probe = hover_state(self.nominal_params, torch.zeros(num_envs, 3, dtype=dtype, device=self.device),
+                                torch.zeros(num_envs, dtype=dtype, device=self.device), history=self.history)
+            example = (self.nominal_params, probe, probe.command_history[:, 0])
+        self._physics_step = compile_step(
             MODELS.get(self.config.model),
             control_dt_s=self.control_dt_s,
             substeps=physics.substeps,
             integrator=physics.integrator,
+            mode=mode,
+            example=example,
         )
-        self._physics_step = torch.compile(physics_step, dynamic=False) if compile else physics_step
         init = self.config.initial_state
         self.buffer = (
             GatePassBuffer(init.buffer_capacity, dtype=dtype, device=self.device) if init.buffer_weight > 0 else None

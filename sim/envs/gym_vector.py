@@ -13,15 +13,19 @@ from gymnasium.vector.utils import batch_space
 from sim.config import RacingConfig
 from sim.env import RacingEnv, StepInfo
 
-_MODES = {mode.value: mode for mode in AutoresetMode} | {mode.name: mode for mode in AutoresetMode}
+def _key(name: str) -> str:
+    return name.lower().replace("_", "").replace("-", "")
+
+
+_MODES = {_key(mode.value): mode for mode in AutoresetMode}
 
 
 def _autoreset_mode(value: str | AutoresetMode) -> AutoresetMode:
     if isinstance(value, AutoresetMode):
         return value
     try:
-        return _MODES[value]
-    except KeyError:
+        return _MODES[_key(value)]
+    except (KeyError, AttributeError):
         raise ValueError(f"unknown autoreset_mode {value!r}; known: {', '.join(m.value for m in AutoresetMode)}") from None
 
 
@@ -59,7 +63,8 @@ def _restarted_info(info: StepInfo, restart: torch.Tensor, env: RacingEnv) -> St
 
 
 class DroneRacingVectorEnv(VectorEnv):
-    """``num_envs`` races stepped together; ``autoreset_mode`` is next_step, same_step or disabled.
+    """``num_envs`` races stepped together; ``autoreset_mode`` is next_step, same_step or disabled
+    (or gymnasium's AutoresetMode / its names, case-insensitive).
 
     In ``disabled`` mode reset envs with ``reset(options={"reset_mask": mask})``.
     """

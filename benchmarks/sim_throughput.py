@@ -1,0 +1,122 @@
+"""Throughput of the batched quadrotor step: ``python -m benchmarks.sim_throughput --json``.
+
+One JSON object per line: ``model``, ``num_envs``, ``env_steps_per_s`` (a step = one 10 ms control
+step with its 4 substeps), plus ``mode`` (eager | jit | aot), ``scope`` (physics = the pure
+step; env = RacingEnv.step with task, reward and observation), ``step_us`` (one batched step),
+``warmup_s`` (compile time), ``peak_rss_mb`` (the measuring process) and ``state_mb`` (params +
+state tensors). Each configuration runs in a fresh subprocess, so memory and compile caches do not
+leak between them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+DEFAULT_ENVS = (1, 64, 1024, 4096, 16384)
+
+
+def _measure(model: str, num_envs: int, mode: str, scope: str, seconds: float, threads: int) -> dict:
+    import torch
+
+    from sim.config import RacingConfig
+    from sim.env import RacingEnv
+
+    torch.set_num_threads(threads)
+    started = time.perf_counter()
+    env = RacingEnv(RacingConfig(model=model), num_envs=num_envs, compile={"eager": False}.get(mode, mode))
+    env.reset(seed=0)
+    hover = env.state.command_history[:, 0].clone()
+    if scope == "physics":
+        step = env._physics_step  # noqa: SLF001 - the benchmark measures the bare step
+        params = env.params
+        state = step(params, env.state, hover)
+
+        def run() -> None:
+            nonlocal state
+            state = step(params, state, hover)
+    else:
+        from sim.task import command_to_action
+
+        action = command_to_action(env.params, hover)
+        env.step(action)
+
+        def run() -> None:
+            env.step(action)
+
+    for _ in range(3):
+        run()
+    warmup_s = time.perf_counter() - started
+    reps, elapsed = 1, 0.0
+    while True:  # grow the batch of calls until one measurement lasts long enough
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            run()
+        elapsed = time.perf_counter() - t0
+        if elapsed >= seconds:
+            break
+        reps = max(reps * 2, int(reps * seconds / max(elapsed, 1e-6) * 1.1))
+    step_s = elapsed / reps
+    state_bytes = sum(t.numel() * t.element_size() for t in (*env.params, *env.state))
+    return {
+        "model": model,
+        "num_envs": num_envs,
+        "env_steps_per_s": round(num_envs / step_s),
+        "step_us": round(step_s * 1e6, 2),
+        "mode": mode,
+        "scope": scope,
+        "threads": threads,
+        "warmup_s": round(warmup_s, 1),
+        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "state_mb": round(state_bytes / 2**20, 2),
+    }
+
+
+def _configs(envs: list[int], modes: list[str], scopes: list[str]) -> list[tuple[int, str, str]]:
+    out = []
+    for scope in scopes:
+        for n in envs:
+            for mode in modes:
+                if mode == "aot" and (n > 64 or scope != "physics"):
+                    continue  # the one-env path; batches use jit
+                out.append((n, mode, scope))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.sim_throughput", description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="print JSON lines only (the default prints them too)")
+    parser.add_argument("--model", default="nominal")
+    parser.add_argument("--num-envs", type=int, nargs="+", default=list(DEFAULT_ENVS))
+    parser.add_argument("--modes", nargs="+", default=["jit", "aot", "eager"], choices=["eager", "jit", "aot"])
+    parser.add_argument("--scopes", nargs="+", default=["physics", "env"], choices=["physics", "env"])
+    parser.add_argument("--seconds", type=float, default=2.0, help="length of each measurement")
+    parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--one", nargs=3, metavar=("N", "MODE", "SCOPE"), help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.one:
+        n, mode, scope = int(args.one[0]), args.one[1], args.one[2]
+        threads = 1 if n <= 64 else args.threads  # thread start-up costs more than it gives on tiny batches
+        print(json.dumps(_measure(args.model, n, mode, scope, args.seconds, threads)), flush=True)
+        return 0
+    failed = 0
+    for n, mode, scope in _configs(args.num_envs, args.modes, args.scopes):
+        command = [sys.executable, "-m", "benchmarks.sim_throughput", "--one", str(n), mode, scope,
+                   "--model", args.model, "--seconds", str(args.seconds), "--threads", str(args.threads)]
+        done = subprocess.run(command, capture_output=True, text=True, check=False)
+        if done.returncode != 0:
+            failed += 1
+            print(json.dumps({"model": args.model, "num_envs": n, "mode": mode, "scope": scope,
+                              "error": done.stderr.strip().splitlines()[-1:]}), flush=True)
+        else:
+            print(done.stdout.strip(), flush=True)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

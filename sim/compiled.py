@@ -1,0 +1,96 @@
+"""Compiled forms of the physics step: torch.compile for batches, ahead-of-time for one env.
+
+* ``compile_step(..., mode="jit")`` - ``torch.compile`` (inductor), one fused C++ loop over the
+  envs; 20-50 s of warm-up on first use per shape. The fast path for thousands of envs.
+* ``compile_step(..., mode="aot")`` - AOTInductor: the step is exported for a fixed number of envs
+  into a shared library and called without Dynamo's per-call overhead (about 3x less at N = 1:
+  the path for one real-time drone). Packages are cached on disk under
+  ``$RACING_CACHE_DIR`` (default ``~/.cache/racing-sim``), keyed by the model's source, shapes and
+  settings, so only the first use pays the compile.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import inspect
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Literal
+
+import torch
+
+from sim import quadrotor
+from sim.quadrotor import QuadParams, QuadState
+
+StepFn = Callable[[QuadParams, QuadState, torch.Tensor], QuadState]
+_N_PARAMS = len(QuadParams._fields)
+_N_STATE = len(QuadState._fields)
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("RACING_CACHE_DIR", Path.home() / ".cache" / "racing-sim"))
+
+
+def compile_step(
+    model_step: Callable[..., QuadState],
+    *,
+    control_dt_s: float,
+    substeps: int,
+    integrator: str,
+    mode: Literal["eager", "jit", "aot"] = "jit",
+    example: tuple[QuadParams, QuadState, torch.Tensor] | None = None,
+) -> StepFn:
+    """The model's step with its settings bound, eager or compiled (``aot`` needs ``example``)."""
+    bound = functools.partial(model_step, control_dt_s=control_dt_s, substeps=substeps, integrator=integrator)
+    if mode == "eager":
+        return bound
+    if mode == "jit":
+        return torch.compile(bound, dynamic=False)
+    if mode == "aot":
+        if example is None:
+            raise ValueError("mode 'aot' needs example inputs (their shapes are baked in)")
+        return _aot_step(model_step, bound, example, key=f"{control_dt_s}-{substeps}-{integrator}")
+    raise ValueError(f"unknown compile mode {mode!r}; known: eager, jit, aot")
+
+
+class _FlatStep(torch.nn.Module):
+    def __init__(self, bound: Callable[..., QuadState]) -> None:
+        super().__init__()
+        self.bound = bound
+
+    def forward(self, *flat: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        params = QuadParams(*flat[:_N_PARAMS])
+        state = QuadState(*flat[_N_PARAMS : _N_PARAMS + _N_STATE])
+        return tuple(self.bound(params, state, flat[-1]))
+
+
+def _aot_step(
+    model_step: Callable[..., QuadState],
+    bound: Callable[..., QuadState],
+    example: tuple[QuadParams, QuadState, torch.Tensor],
+    *,
+    key: str,
+) -> StepFn:
+    flat = tuple(t.contiguous() for t in (*example[0], *example[1], example[2]))  # strides get baked in
+    digest = hashlib.sha256()
+    digest.update(inspect.getsource(inspect.getmodule(model_step) or quadrotor).encode())
+    digest.update(torch.__version__.encode())
+    digest.update(f"{key}-contiguous".encode())
+    for t in flat:
+        digest.update(f"{tuple(t.shape)}{t.dtype}{t.device}".encode())
+    path = cache_dir() / f"step-{digest.hexdigest()[:20]}.pt2"
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        program = torch.export.export(_FlatStep(bound), flat)
+        tmp = path.with_suffix(f".tmp{os.getpid()}.pt2")
+        torch._inductor.aoti_compile_and_package(program, package_path=str(tmp))  # noqa: SLF001
+        tmp.replace(path)
+    run = torch._inductor.aoti_load_package(str(path)).loader.run  # noqa: SLF001 - skips pytree handling
+
+    def step(params: QuadParams, state: QuadState, command: torch.Tensor) -> QuadState:
+        # the library assumes the example's (contiguous) strides: slices of a batch must be copied
+        return QuadState(*run([t.contiguous() for t in (*params, *state, command)]))
+
+    return step
