@@ -12,7 +12,8 @@ import gymnasium as _gym
 
 from sim.config import RacingConfig
 from sim.drone import DRONES, DroneSpec, load_drone
-from sim.env import RacingEnv, StepInfo, StepResult
+from sim.env import RacingEnv, StepResult
+from sim.race import RaceState, StepInfo, race_step
 from sim.errors import BadInputError, InvalidActionError, RacingError, UnknownNameError
 from sim.models import MODELS
 from sim.quadrotor import QuadParams, QuadState, make_params, step
@@ -40,6 +41,7 @@ __all__ = [
     "QuadParams",
     "QuadState",
     "RacingConfig",
+    "RaceState",
     "RacingEnv",
     "RacingError",
     "StepInfo",
@@ -50,5 +52,6 @@ __all__ = [
     "load_drone",
     "load_track",
     "make_params",
+    "race_step",
     "step",
 ]

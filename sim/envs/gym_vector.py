@@ -11,7 +11,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from sim.config import RacingConfig
-from sim.env import RacingEnv, StepInfo
+from sim.env import RacingEnv
+from sim.race import StepInfo
 
 def _key(name: str) -> str:
     return name.lower().replace("_", "").replace("-", "")
@@ -48,7 +49,7 @@ def _restarted_info(info: StepInfo, restart: torch.Tensor, env: RacingEnv) -> St
         t_s=env.t_s,
         next_gate=env.next_gate,
         gates_passed=env.gates_passed,
-        laps_completed=env.laps_completed,
+        laps_completed=env.race.laps_completed,
         gate_passed=info.gate_passed & keep,
         passed_gate=torch.where(keep, info.passed_gate, -1),
         pass_time_s=torch.where(keep, info.pass_time_s, nan),

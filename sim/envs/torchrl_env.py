@@ -38,8 +38,8 @@ class DroneRacingTorchRLEnv(EnvBase):
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.config = make_config(config, overrides)
-        self.race = RacingEnv(self.config, num_envs=num_envs, seed=seed, device=device, compile=compile)
-        n, dim = num_envs, self.race.observation_dim
+        self.racing_env = RacingEnv(self.config, num_envs=num_envs, seed=seed, device=device, compile=compile)
+        n, dim = num_envs, self.racing_env.observation_dim
         self.observation_spec = Composite(
             observation=Unbounded(shape=(n, dim), dtype=torch.float32, device=device),
             gate_passed=Categorical(2, shape=(n, 1), dtype=torch.bool, device=device),
@@ -60,7 +60,7 @@ class DroneRacingTorchRLEnv(EnvBase):
         )
 
     def _events(self, info: Any | None) -> dict[str, torch.Tensor]:
-        n = self.race.num_envs
+        n = self.racing_env.num_envs
         if info is None:
             return {
                 "gate_passed": torch.zeros(n, 1, dtype=torch.bool, device=self.device),
@@ -79,8 +79,8 @@ class DroneRacingTorchRLEnv(EnvBase):
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(-1)
-        obs = self.race.reset(mask)
-        n = self.race.num_envs
+        obs = self.racing_env.reset(mask)
+        n = self.racing_env.num_envs
         false = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
         return TensorDict(
             {"observation": obs.float(), "done": false, "terminated": false.clone(), "truncated": false.clone(), **self._events(None)},
@@ -89,7 +89,7 @@ class DroneRacingTorchRLEnv(EnvBase):
         )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        result = self.race.step(tensordict.get("action"))
+        result = self.racing_env.step(tensordict.get("action"))
         terminated = result.terminated[:, None]
         truncated = result.truncated[:, None]
         return TensorDict(
@@ -107,6 +107,6 @@ class DroneRacingTorchRLEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> int | None:
         if seed is not None:
-            self.race.generator.manual_seed(seed)
-            self.race._needs_reset = True  # noqa: SLF001 - a new seed restarts every race
+            self.racing_env.generator.manual_seed(seed)
+            self.racing_env.state = None  # a new seed restarts every race at the next reset
         return seed

@@ -88,9 +88,9 @@ def test_torchrl_partial_reset():
     td["action"] = torch.tensor([[-1.0, 0, 0, 0]]).repeat(4, 1)
     for _ in range(10):
         td = env.step(td)["next"].set("action", td["action"])
-    z_before = env.race.state.p_world_m[:, 2].clone()
+    z_before = env.racing_env.state.p_world_m[:, 2].clone()
     reset_td = env.reset(td.set("_reset", torch.tensor([[True], [False], [False], [False]])))
-    z = env.race.state.p_world_m[:, 2]
+    z = env.racing_env.state.p_world_m[:, 2]
     assert z[0] == pytest.approx(1.2) and torch.equal(z[1:], z_before[1:])
     assert reset_td["observation"].shape == (4, 36)
 

@@ -28,7 +28,7 @@ def _place(env, position, velocity, *, yaw=0.0, next_gate=0):
         q_world_from_body_xyzw=quat_from_yaw(torch.full((n,), yaw, dtype=env.dtype)),
     )
     env.state = state
-    env.next_gate = torch.full((n,), next_gate, dtype=torch.long)
+    env.race = env.race._replace(next_gate=torch.full((n,), next_gate, dtype=torch.long))
 
 
 def _hover_action(env):
