@@ -138,6 +138,7 @@ class RacingEnv:
         n, zero = self.num_envs, torch.zeros(self.num_envs, dtype=self.dtype, device=self.device)
         fresh = RaceState(
             t_s=zero,
+            steps=torch.zeros(n, dtype=torch.long, device=self.device),
             next_gate=starts.next_gate,
             gates_passed=torch.zeros(n, dtype=torch.long, device=self.device),
             laps_completed=torch.zeros(n, dtype=torch.long, device=self.device),

@@ -28,7 +28,8 @@ MAX_BODY_RATE_RADPS = 200.0
 class RaceState(NamedTuple):
     """Per-env race bookkeeping, [N] each (last_action [N, 4])."""
 
-    t_s: Tensor  # time since the env's reset
+    t_s: Tensor  # time since the env's reset (steps * control_dt_s, so it does not drift)
+    steps: Tensor  # long: control steps since the env's reset
     next_gate: Tensor  # long: index of the gate to pass next
     gates_passed: Tensor  # long: gates passed since reset
     laps_completed: Tensor  # long
@@ -104,7 +105,8 @@ def race_step(
     target = race.next_gate
     quad = physics_step(params, quad, task.action_to_command(params, action))
     p1 = quad.p_world_m
-    t0, t1 = race.t_s, race.t_s + dt
+    steps = race.steps + 1
+    t0, t1 = race.t_s, steps.to(race.t_s.dtype) * dt
 
     # progress towards the gate that was the target when the step began
     centre = track.center_world_m[target]
@@ -137,6 +139,7 @@ def race_step(
     success = gates_passed >= rules.laps * track.num_gates
     race_next = RaceState(
         t_s=t1,
+        steps=steps,
         next_gate=torch.where(passed, (target + 1) % track.num_gates, target),
         gates_passed=gates_passed,
         laps_completed=race.laps_completed + lap_done.long(),

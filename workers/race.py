@@ -8,8 +8,10 @@ from dataclasses import dataclass, field
 import torch
 
 from controllers.base import Controller, ControllerInput
+from datasets.writer import RolloutLogger
 from sim.env import RacingEnv
-from sim.task import CrashReason
+from sim.quadrotor import clip_command
+from sim.task import CrashReason, action_to_command
 
 
 @dataclass
@@ -31,14 +33,18 @@ class RaceSummary:
         return "finished" if self.success else ("timeout" if self.truncated else f"crash: {self.crash_reason}")
 
 
-def fly_races(env: RacingEnv, controller: Controller, *, seed: int | None = None) -> list[RaceSummary]:
+def fly_races(
+    env: RacingEnv, controller: Controller, *, seed: int | None = None, logger: RolloutLogger | None = None
+) -> list[RaceSummary]:
     """Reset every env of ``env``, fly until each race ends, and summarise them.
 
     Each env flies exactly one race (no autoreset); the loop ends when all have terminated or
-    been truncated.
+    been truncated. With a ``logger`` (one rollout file per env) every step is streamed to MCAP.
     """
     obs = env.reset(seed=seed)
     controller.reset()
+    if logger is not None:
+        logger.log_reset(env.state, env.params)
     n = env.num_envs
     summaries = [RaceSummary(index=i) for i in range(n)]
     done = torch.zeros(n, dtype=torch.bool)
@@ -49,6 +55,9 @@ def fly_races(env: RacingEnv, controller: Controller, *, seed: int | None = None
         action = controller.act(ControllerInput(obs, env.state, env.next_gate, env.t_s))
         result = env.step(action)
         obs, info, live = result.observation, result.info, ~done
+        if logger is not None:
+            command = clip_command(env.params, action_to_command(env.params, action.clamp(-1.0, 1.0)))
+            logger.log_step(env.state, env.params, command, result.reward, info)
         speed = env.state.v_world_mps.norm(dim=-1)
         max_speed = torch.where(live, torch.maximum(max_speed, speed), max_speed)
         margin = torch.where(info.gate_passed & live, info.pass_margin_m, torch.full_like(min_margin, math.inf))
@@ -65,7 +74,12 @@ def fly_races(env: RacingEnv, controller: Controller, *, seed: int | None = None
             s.gates_passed = int(info.gates_passed[i])
             s.max_speed_mps = float(max_speed[i])
             s.min_gate_margin_m = float(min_margin[i])
+        if logger is not None and bool(ended.any()):
+            index = torch.nonzero(ended).flatten()
+            logger.end(index.numpy(), outcome=["timeout" if result.truncated[i] else "" for i in index.tolist()])
         done |= ended
         if bool(done.all()):
             break
+    if logger is not None:
+        logger.close()
     return summaries

@@ -1,0 +1,153 @@
+"""The DuckDB catalog (views only, rebuildable) and the read-only, sandboxed connection users get.
+
+``catalog.duckdb`` holds one view per table over the hive-partitioned Parquet index, and the named
+views users ask for most: ``lap_times``, ``throttle_saturation``, ``voltage_drops``,
+``pilot_comparison``. It is rebuilt as a new file and renamed into place (DuckDB locks a file while
+a writer holds it). Views use absolute paths, so the DuckDB CLI opens the file as it is.
+
+User SQL runs read-only: only read statements (SELECT, WITH, DESCRIBE, SHOW, SUMMARIZE, EXPLAIN),
+no file access outside the storage root, no extension loading, configuration locked, a timeout.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import threading
+from pathlib import Path
+
+import duckdb
+import pyarrow as pa
+
+from datasets.tables import SCHEMAS
+from sim.errors import BadInputError
+
+CATALOG_FILE = "catalog.duckdb"
+_DUCK_TYPES = {pa.string(): "VARCHAR", pa.int64(): "BIGINT", pa.float64(): "DOUBLE", pa.bool_(): "BOOLEAN",
+               pa.timestamp("us"): "TIMESTAMP"}
+
+NAMED_VIEWS = {
+    "lap_times": """
+        SELECT experiment_id, track, pilot, pilot_kind, controller, model, run_id, rollout_id, lap_id, lap_index,
+               lap_time_s, max_speed_kmh, max_accel_g, throttle_saturation_frac, min_gate_margin_m
+        FROM laps WHERE complete""",
+    "throttle_saturation": """
+        SELECT experiment_id, track, pilot, pilot_kind, controller, model, run_id, rollout_id, lap_id, lap_index,
+               complete, lap_time_s, throttle_saturation_frac
+        FROM laps""",
+    "voltage_drops": """
+        SELECT experiment_id, track, pilot, pilot_kind, controller, model, run_id, rollout_id, lap_id, lap_index,
+               complete, lap_time_s, min_voltage_v, voltage_drop_v
+        FROM laps WHERE min_voltage_v IS NOT NULL""",
+    "pilot_comparison": """
+        WITH timed AS (SELECT * FROM laps WHERE complete),
+        windows AS (
+            SELECT track, pilot,
+                   SUM(lap_time_s) OVER w AS three_s, COUNT(*) OVER w AS n, MAX(lap_index) OVER w - lap_index AS span
+            FROM timed
+            WINDOW w AS (PARTITION BY experiment_id, run_id, rollout_id ORDER BY lap_index
+                         ROWS BETWEEN CURRENT ROW AND 2 FOLLOWING)),
+        three AS (SELECT track, pilot, MIN(three_s) AS best_three_consecutive_s FROM windows
+                  WHERE n = 3 AND span = 2 GROUP BY track, pilot)
+        SELECT t.track, t.pilot, any_value(t.pilot_kind) AS pilot_kind, MIN(t.lap_time_s) AS best_lap_s,
+               any_value(three.best_three_consecutive_s) AS best_three_consecutive_s,
+               MAX(t.max_speed_kmh) AS max_speed_kmh, COUNT(*) AS laps
+        FROM timed t LEFT JOIN three USING (track, pilot)
+        GROUP BY t.track, t.pilot""",
+}
+
+
+class QueryRefusedError(BadInputError):
+    """A statement that is not a read (COPY, ATTACH, SET, INSTALL, CREATE, ...)."""
+
+
+def _quote(text: str) -> str:
+    return "'" + text.replace("'", "''") + "'"
+
+
+def _table_view(name: str, index_dir: Path) -> str:
+    table_dir = index_dir / name
+    if any(table_dir.glob("experiment_id=*/*.parquet")):
+        glob = _quote(str(table_dir.resolve()) + "/*/*.parquet")
+        return f"SELECT * FROM read_parquet({glob}, hive_partitioning = true, union_by_name = true)"
+    columns = ", ".join(f"CAST(NULL AS {_DUCK_TYPES[f.type]}) AS {f.name}" for f in SCHEMAS[name])
+    return f"SELECT CAST(NULL AS VARCHAR) AS experiment_id, {columns} WHERE false"
+
+
+def build_catalog(root: str | Path) -> Path:
+    """Write ``<root>/catalog.duckdb`` anew (views only) and rename it into place."""
+    root = Path(root).resolve()
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / CATALOG_FILE
+    tmp = root / f".{CATALOG_FILE}.tmp{os.getpid()}"
+    tmp.unlink(missing_ok=True)
+    con = duckdb.connect(str(tmp))
+    try:
+        for name in SCHEMAS:
+            con.execute(f"CREATE VIEW {name} AS {_table_view(name, root / 'index')}")
+        for name, sql in NAMED_VIEWS.items():
+            con.execute(f"CREATE VIEW {name} AS {sql}")
+    finally:
+        con.close()
+    os.replace(tmp, path)
+    return path
+
+
+def connect(root: str | Path, *, threads: int = 2, memory_limit: str = "2GB") -> duckdb.DuckDBPyConnection:
+    """A read-only connection to the catalog with the sandbox on (for notebooks, scripts and the CLI)."""
+    root = Path(root).resolve()
+    path = root / CATALOG_FILE
+    if not path.exists():
+        raise BadInputError(f"no catalog at {path}; index the logs first: python -m platform.index --storage {root}")
+    con = duckdb.connect(str(path), read_only=True, config={
+        "autoload_known_extensions": False, "autoinstall_known_extensions": False,
+        "threads": threads, "memory_limit": memory_limit})
+    # order matters: allowed_directories before external access goes off, then lock everything
+    con.execute(f"SET allowed_directories = [{_quote(str(root) + '/')}]")
+    con.execute("SET enable_external_access = false")
+    con.execute("SET lock_configuration = true")
+    return con
+
+
+_EXPLAIN = re.compile(r"^\s*EXPLAIN\s+(ANALY[SZ]E\s+)?", re.IGNORECASE)
+
+
+def check_read_only(con: duckdb.DuckDBPyConnection, sql: str) -> None:
+    """Refuse anything but read statements (``COPY ... TO`` still writes on a read-only connection)."""
+    try:
+        statements = con.extract_statements(sql)
+    except duckdb.Error as exc:
+        raise BadInputError(str(exc)) from None
+    if not statements:
+        raise QueryRefusedError("no SQL statement given")
+    for number, statement in enumerate(statements, start=1):
+        kind = statement.type
+        if kind == duckdb.StatementType.EXPLAIN:
+            check_read_only(con, _EXPLAIN.sub("", statement.query, count=1))
+        elif kind != duckdb.StatementType.SELECT:
+            raise QueryRefusedError(
+                f"statement {number} is {kind.name}: only read statements (SELECT, WITH, DESCRIBE, SHOW, SUMMARIZE,"
+                " EXPLAIN) may run")
+
+
+def run_query(con: duckdb.DuckDBPyConnection, sql: str, *, timeout_s: float = 60.0) -> pa.Table:
+    """Run user SQL in the sandbox and return the last statement's result as Arrow.
+
+    DuckDB errors become :class:`BadInputError` with DuckDB's message; past ``timeout_s`` the
+    query is interrupted.
+    """
+    check_read_only(con, sql)
+    timer = threading.Timer(timeout_s, con.interrupt)
+    timer.start()
+    try:
+        result = None
+        for statement in con.extract_statements(sql):
+            relation = con.sql(statement.query)
+            result = relation.to_arrow_table() if relation is not None else None
+        return result
+    except duckdb.InterruptException:
+        raise BadInputError(f"query interrupted after the {timeout_s:g} s timeout") from None
+    except duckdb.Error as exc:
+        raise BadInputError(str(exc)) from None
+    finally:
+        timer.cancel()

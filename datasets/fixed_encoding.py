@@ -1,0 +1,174 @@
+"""Vectorised protobuf encoding of fixed-layout messages: a batch of N messages in a few numpy ops.
+
+A message whose fields are all fixed-width (double, sfixed64, sfixed32, packed repeated doubles
+of fixed count, constant strings, nested messages of such fields) and which always writes every
+field has the same bytes layout for every value. Varint fields (``google.protobuf.Timestamp`` in
+Foxglove's schemas) are written as 5-byte varints (the over-long form protobuf parsers accept), so
+they are fixed-width too. Field numbers must be < 16 and lengths < 128 (one-byte tags and
+lengths). :class:`Layout` turns a description into byte offsets, and ``encode`` fills an
+``[N, length]`` uint8 array, one message per row.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+WIRE_VARINT, WIRE_I64, WIRE_LEN, WIRE_I32 = 0, 1, 2, 5
+
+
+@dataclass(frozen=True)
+class Segment:
+    kind: str  # const | f8 | i8 | i4 | v5
+    value: bytes | str  # constant bytes, or the column name
+    size: int
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(byte | 0x80)
+        else:
+            out.append(byte)
+            return bytes(out)
+
+
+def _tag(number: int, wire: int) -> bytes:
+    return _varint((number << 3) | wire)
+
+
+def _const(data: bytes) -> Segment:
+    return Segment("const", data, len(data))
+
+
+def double(number: int, column: str) -> list[Segment]:
+    return [_const(_tag(number, WIRE_I64)), Segment("f8", column, 8)]
+
+
+def sfixed64(number: int, column: str) -> list[Segment]:
+    return [_const(_tag(number, WIRE_I64)), Segment("i8", column, 8)]
+
+
+def sfixed32(number: int, column: str) -> list[Segment]:
+    return [_const(_tag(number, WIRE_I32)), Segment("i4", column, 4)]
+
+
+def varint5(number: int, column: str) -> list[Segment]:
+    """A non-negative integer below 2**35 as a 5-byte varint."""
+    return [_const(_tag(number, WIRE_VARINT)), Segment("v5", column, 5)]
+
+
+def string(number: int, text: str) -> list[Segment]:
+    data = text.encode()
+    return [_const(_tag(number, WIRE_LEN) + _length(len(data)) + data)]
+
+
+def packed_doubles(number: int, columns: list[str]) -> list[Segment]:
+    return [_const(_tag(number, WIRE_LEN) + _length(8 * len(columns)))] + [
+        Segment("f8", column, 8) for column in columns
+    ]
+
+
+def message(number: int, *fields: list[Segment]) -> list[Segment]:
+    body = [segment for field in fields for segment in field]
+    size = sum(segment.size for segment in body)
+    return [_const(_tag(number, WIRE_LEN) + _length(size)), *body]
+
+
+def _length(n: int) -> bytes:
+    return _varint(n)
+
+
+class Layout:
+    """The byte layout of one fixed-layout message type."""
+
+    def __init__(self, *fields: list[Segment]) -> None:
+        self.segments = [segment for field in fields for segment in field]
+        self.length = sum(segment.size for segment in self.segments)
+        self.columns = [s.value for s in self.segments if s.kind != "const"]
+        offsets = np.cumsum([0] + [s.size for s in self.segments])
+        self._template = np.zeros(self.length, dtype=np.uint8)
+        self._slots: list[tuple[str, str, int]] = []
+        for segment, offset in zip(self.segments, offsets[:-1], strict=True):
+            if segment.kind == "const":
+                self._template[offset : offset + segment.size] = np.frombuffer(segment.value, dtype=np.uint8)
+            else:
+                self._slots.append((segment.kind, segment.value, int(offset)))
+
+    def encode(self, columns: dict[str, np.ndarray], n: int) -> np.ndarray:
+        """``n`` messages as an ``[n, length]`` uint8 array (row i = message i)."""
+        out = np.empty((n, self.length), dtype=np.uint8)
+        out[:] = self._template
+        for kind, name, offset in self._slots:
+            values = np.broadcast_to(np.asarray(columns[name]), (n,))
+            if kind == "f8":
+                out[:, offset : offset + 8] = values.astype("<f8").view(np.uint8).reshape(n, 8)
+            elif kind == "i8":
+                out[:, offset : offset + 8] = values.astype("<i8").view(np.uint8).reshape(n, 8)
+            elif kind == "i4":
+                out[:, offset : offset + 4] = values.astype("<i4").view(np.uint8).reshape(n, 4)
+            else:  # v5
+                v = values.astype(np.uint64)
+                for i in range(5):
+                    byte = (v >> np.uint64(7 * i)) & np.uint64(0x7F)
+                    out[:, offset + i] = (byte | np.uint64(0x80 if i < 4 else 0)).astype(np.uint8)
+        return out
+
+    def decode(self, data: np.ndarray) -> dict[str, np.ndarray]:
+        """Columns from an ``[n, length]`` uint8 array written by :meth:`encode`."""
+        out = {}
+        for kind, name, offset in self._slots:
+            if kind == "f8":
+                out[name] = data[:, offset : offset + 8].copy().view("<f8")[:, 0]
+            elif kind == "i8":
+                out[name] = data[:, offset : offset + 8].copy().view("<i8")[:, 0]
+            elif kind == "i4":
+                out[name] = data[:, offset : offset + 4].copy().view("<i4")[:, 0]
+            else:
+                v = np.zeros(data.shape[0], dtype=np.uint64)
+                for i in range(5):
+                    v |= (data[:, offset + i].astype(np.uint64) & np.uint64(0x7F)) << np.uint64(7 * i)
+                out[name] = v.astype(np.int64)
+        return out
+
+
+def _timestamp(number: int, prefix: str) -> list[Segment]:
+    # google.protobuf.Timestamp {int64 seconds = 1; int32 nanos = 2;}
+    return message(number, varint5(1, f"{prefix}sec"), varint5(2, f"{prefix}nsec"))
+
+
+def _vector3(number: int, prefix: str) -> list[Segment]:
+    return message(number, double(1, f"{prefix}x"), double(2, f"{prefix}y"), double(3, f"{prefix}z"))
+
+
+def _quaternion(number: int, prefix: str) -> list[Segment]:
+    return message(number, double(1, f"{prefix}x"), double(2, f"{prefix}y"), double(3, f"{prefix}z"), double(4, f"{prefix}w"))
+
+
+# foxglove.FrameTransform {timestamp=1, parent_frame_id=2, child_frame_id=3, translation=4, rotation=5}
+FRAME_TRANSFORM = Layout(_timestamp(1, "t_"), string(2, "world"), string(3, "base_link"), _vector3(4, "p"), _quaternion(5, "q"))
+# foxglove.PoseInFrame {timestamp=1, frame_id=2, pose=3 {position=1, orientation=2}}
+POSE_IN_FRAME = Layout(_timestamp(1, "t_"), string(2, "world"), message(3, _vector3(1, "p"), _quaternion(2, "q")))
+# racing.Telemetry (datasets.schemas), field numbers in declaration order
+TELEMETRY = Layout(
+    sfixed64(1, "t_ns"),
+    sfixed64(2, "step"),
+    _vector3(3, "p"),
+    _vector3(4, "v"),
+    _quaternion(5, "q"),
+    _vector3(6, "w"),
+    double(7, "collective_cmd"),
+    _vector3(8, "wcmd"),
+    packed_doubles(9, ["f0", "f1", "f2", "f3"]),
+    packed_doubles(10, ["u0", "u1", "u2", "u3"]),
+    double(11, "voltage_v"),
+    double(12, "current_a"),
+    double(13, "reward"),
+    sfixed32(14, "target_gate"),
+    sfixed32(15, "lap_index"),
+    double(16, "speed_mps"),
+)

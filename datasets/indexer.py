@@ -1,0 +1,249 @@
+"""MCAP logs -> the Parquet index (DESIGN.md storage layout), rebuildable at any time.
+
+    <root>/index/<table>/experiment_id=<id>/run-<run_id>.parquet
+
+The unit of indexing is a run (a folder of rollout files, written by one task): every table gets
+one fragment per run, written to a temporary name and renamed into place, so re-indexing a run
+replaces its rows and each rollout is in the index exactly once, however often a task was retried.
+Files that cannot be read go to ``index_errors`` with the reason; the indexer never stops on one.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from datasets.reader import RolloutData, read_rollout
+from datasets.tables import SCHEMAS, TABLES, TELEMETRY_RENAMES
+
+log = logging.getLogger(__name__)
+GRAVITY_MPS2 = 9.81
+SATURATED_THROTTLE = 0.99
+ACCEL_FILTER_SAMPLES = 5  # moving average of the velocity differences (50 ms at 100 Hz)
+RUN_METADATA_KEYS = ("experiment_id", "run_id", "rollout_id", "controller", "pilot", "pilot_kind", "model", "track")
+
+
+@dataclass
+class IndexReport:
+    runs: int = 0
+    rollouts: int = 0
+    telemetry_rows: int = 0
+    errors: int = 0
+
+
+def _rollout_key(data: RolloutData) -> dict[str, str]:
+    meta = data.metadata
+    return {"rollout_id": meta.get("rollout_id") or data.path.stem, "run_id": meta.get("run_id", data.path.parent.name),
+            "controller": meta.get("controller", ""), "pilot": meta.get("pilot", ""),
+            "pilot_kind": meta.get("pilot_kind", ""), "model": meta.get("model", ""), "track": meta.get("track", "")}
+
+
+def _filtered_accel_g(t_ns: np.ndarray, v: np.ndarray) -> np.ndarray:
+    if len(t_ns) < 2:
+        return np.zeros(len(t_ns))
+    dt = np.diff(t_ns) / 1e9
+    accel = np.diff(v, axis=0) / np.maximum(dt, 1e-9)[:, None]
+    kernel = np.ones(ACCEL_FILTER_SAMPLES) / ACCEL_FILTER_SAMPLES
+    if len(accel) >= ACCEL_FILTER_SAMPLES:
+        accel = np.stack([np.convolve(accel[:, k], kernel, mode="same") for k in range(3)], axis=1)
+    norm = np.linalg.norm(accel, axis=1) / GRAVITY_MPS2
+    return np.concatenate([[0.0], norm])
+
+
+def _nan_to_none(x: float) -> float | None:
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def rollout_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict] | pa.Table]:
+    """The rows one rollout contributes to each table (telemetry as an Arrow table)."""
+    key = _rollout_key(data)
+    meta = data.metadata
+    tel = data.telemetry
+    n = len(tel.get("t_ns", ()))
+    events = data.events
+    outcome_event = next((e for e in reversed(events) if e["kind"] in ("finished", "crash", "timeout")), None)
+    outcome = outcome_event["kind"] if outcome_event else ("incomplete" if not data.complete else "unknown")
+    gate_events = [e for e in events if e["kind"] == "gate_passed"]
+    lap_events = {e["lap_index"]: e for e in events if e["kind"] == "lap_completed"}
+    rollout = {
+        **key, "kind": meta.get("kind", ""), "drone": meta.get("drone", ""),
+        "seed": int(meta["seed"]) if meta.get("seed", "").lstrip("-").isdigit() else None,
+        "git_sha": meta.get("git_sha", ""), "path": str(data.path), "complete_file": data.complete, "outcome": outcome,
+        "crash_reason": outcome_event["crash_reason"] if outcome_event and outcome == "crash" else None,
+        "success": outcome == "finished", "duration_s": float(tel["t_ns"][-1] / 1e9) if n else 0.0,
+        "gates_passed": len(gate_events), "laps_completed": len(lap_events), "n_telemetry_rows": n,
+        "metadata_json": json.dumps({k: v for k, v in meta.items() if k not in RUN_METADATA_KEYS}, sort_keys=True),
+    }
+    laps, passes = [], []
+    lap_ids = {}
+    if n:
+        lap_index = tel["lap_index"]
+        speed = tel["speed_mps"]
+        accel_g = _filtered_accel_g(tel["t_ns"], np.stack([tel["vx"], tel["vy"], tel["vz"]], axis=1))
+        saturated = np.stack([tel[f"u{m}"] for m in range(4)], axis=1).max(axis=1) >= SATURATED_THROTTLE
+        voltage = tel["voltage_v"]
+        for k in np.unique(lap_index):
+            rows = lap_index == k
+            lap_id = f"{experiment_id}/{key['run_id']}/{key['rollout_id']}/{int(k)}"
+            lap_ids[int(k)] = lap_id
+            event = lap_events.get(int(k))
+            lap_gates = [e for e in gate_events if e["lap_index"] == k]
+            v = voltage[rows]
+            finite_v = v[np.isfinite(v)]
+            laps.append({
+                **key, "lap_id": lap_id, "lap_index": int(k),
+                "complete": bool(event is not None and event["lap_timed"]),
+                "lap_time_s": float(event["lap_time_s"]) if event is not None and event["lap_timed"] else None,
+                "t_start_ns": int(tel["t_ns"][rows][0]), "t_end_ns": int(event["t_ns"]) if event else int(tel["t_ns"][rows][-1]),
+                "gates_passed": len(lap_gates), "max_speed_kmh": float(speed[rows].max() * 3.6),
+                "max_accel_g": float(accel_g[rows].max()), "throttle_saturation_frac": float(saturated[rows].mean()),
+                "min_voltage_v": _nan_to_none(finite_v.min()) if finite_v.size else None,
+                "voltage_drop_v": _nan_to_none(finite_v.max() - finite_v.min()) if finite_v.size else None,
+                "min_gate_margin_m": min((e["margin_m"] for e in lap_gates), default=None),
+                "n_telemetry_rows": int(rows.sum()),
+            })
+    for e in gate_events:
+        passes.append({**key, "lap_id": lap_ids.get(e["lap_index"]), "lap_index": e["lap_index"], "gate_index": e["gate_index"],
+                       "t_ns": e["t_ns"], "speed_mps": e["speed_mps"], "margin_m": e["margin_m"]})
+    telemetry = None
+    if n:
+        columns = {TELEMETRY_RENAMES.get(name, name): values for name, values in tel.items() if name not in ("step",)}
+        columns["step"] = tel["step"]
+        arrays = {}
+        for field in SCHEMAS["telemetry"]:
+            if field.name in key:
+                arrays[field.name] = pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, dtype=np.int32)), pa.array([key[field.name]]))
+            else:
+                arrays[field.name] = pa.array(columns[field.name]).cast(field.type)
+        telemetry = pa.table(arrays)
+    return {"rollouts": [rollout], "laps": laps, "gate_passes": passes, "telemetry": telemetry}
+
+
+def _write_fragment(path: Path, table: pa.Table | None) -> None:
+    """Replace the fragment at ``path`` atomically (remove it when there are no rows)."""
+    if table is None or table.num_rows == 0:
+        path.unlink(missing_ok=True)
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    pq.write_table(table, tmp, compression="zstd")
+    os.replace(tmp, path)
+
+
+def _to_table(name: str, rows: list[dict]) -> pa.Table:
+    schema = SCHEMAS[name]
+    return pa.Table.from_pylist(rows, schema=schema) if rows else schema.empty_table()
+
+
+def fragment_path(index_dir: Path, table: str, experiment_id: str, run_id: str) -> Path:
+    return index_dir / table / f"experiment_id={experiment_id}" / f"run-{run_id}.parquet"
+
+
+def index_run(root: Path, experiment_id: str, run_id: str, *, index_dir: Path | None = None) -> IndexReport:
+    """(Re)build every table's fragment of one run from its MCAP files."""
+    root = Path(root)
+    index_dir = index_dir or root / "index"
+    run_dir = root / "logs" / experiment_id / run_id
+    rows: dict[str, list] = {name: [] for name in ("rollouts", "laps", "gate_passes", "index_errors")}
+    telemetry: list[pa.Table] = []
+    report = IndexReport(runs=1)
+    for path in sorted(run_dir.glob("*.mcap")):
+        try:
+            data = read_rollout(path)
+            if not data.metadata:
+                raise ValueError(f"no '{'run'}' metadata record ({data.error or 'file has none'})")
+            tables = rollout_tables(data, experiment_id)
+        except Exception as exc:  # noqa: BLE001 - record it and go on with the next file
+            log.warning("cannot index %s: %s", path, exc)
+            rows["index_errors"].append({"run_id": run_id, "path": str(path), "error": f"{type(exc).__name__}: {exc}"})
+            report.errors += 1
+            continue
+        for name in ("rollouts", "laps", "gate_passes"):
+            rows[name].extend(tables[name])
+        if tables["telemetry"] is not None:
+            telemetry.append(tables["telemetry"])
+            report.telemetry_rows += tables["telemetry"].num_rows
+        report.rollouts += 1
+    for name, table_rows in rows.items():
+        _write_fragment(fragment_path(index_dir, name, experiment_id, run_id), _to_table(name, table_rows))
+    tel = pa.concat_tables(telemetry).cast(SCHEMAS["telemetry"]) if telemetry else None
+    _write_fragment(fragment_path(index_dir, "telemetry", experiment_id, run_id), tel)
+    rollouts = rows["rollouts"]
+    run_row = {"run_id": run_id, "kind": ",".join(sorted({r["kind"] for r in rollouts})), "n_rollouts": len(rollouts),
+               "controllers": ",".join(sorted({r["controller"] for r in rollouts})),
+               "tracks": ",".join(sorted({r["track"] for r in rollouts})), "models": ",".join(sorted({r["model"] for r in rollouts}))}
+    _write_fragment(fragment_path(index_dir, "runs", experiment_id, run_id), _to_table("runs", [run_row]))
+    return report
+
+
+def _write_experiment(root: Path, index_dir: Path, experiment_id: str) -> None:
+    runs_dir = index_dir / "runs" / f"experiment_id={experiment_id}"
+    runs = pq.read_table(sorted(runs_dir.glob("*.parquet"))) if runs_dir.exists() and any(runs_dir.glob("*.parquet")) else None
+    logs = sorted((root / "logs" / experiment_id).glob("*/*.mcap"))
+    times = [p.stat().st_mtime for p in logs]
+    row = {
+        "n_runs": 0 if runs is None else runs.num_rows,
+        "n_rollouts": 0 if runs is None else int(pa.compute.sum(runs["n_rollouts"]).as_py() or 0),
+        "kinds": "" if runs is None else ",".join(sorted({k for ks in runs["kind"].to_pylist() for k in ks.split(",") if k})),
+        "first_log_time": np.datetime64(int(min(times) * 1e6), "us").astype(object) if times else None,
+        "last_log_time": np.datetime64(int(max(times) * 1e6), "us").astype(object) if times else None,
+    }
+    _write_fragment(index_dir / "experiments" / f"experiment_id={experiment_id}" / "experiment.parquet", _to_table("experiments", [row]))
+
+
+def _stale(root: Path, index_dir: Path, experiment_id: str, run_id: str) -> bool:
+    fragment = fragment_path(index_dir, "runs", experiment_id, run_id)
+    if not fragment.exists():
+        return True
+    built = fragment.stat().st_mtime
+    run_dir = root / "logs" / experiment_id / run_id
+    return run_dir.stat().st_mtime > built or any(p.stat().st_mtime > built for p in run_dir.glob("*.mcap"))
+
+
+def index(root: str | Path, *, experiments: Iterable[str] | None = None, rebuild: bool = False) -> IndexReport:
+    """Index every run under ``<root>/logs`` (only the changed ones unless ``rebuild``), then the catalog.
+
+    ``rebuild`` recreates the whole index from the logs into a new folder and swaps it in.
+    """
+    from datasets.catalog import build_catalog  # late: the catalog imports the table list
+
+    root = Path(root)
+    logs = root / "logs"
+    index_dir = root / "index"
+    target = root / f"index.new{os.getpid()}" if rebuild else index_dir
+    wanted = set(experiments) if experiments is not None else None
+    total = IndexReport()
+    for exp_dir in sorted(p for p in logs.glob("*") if p.is_dir()) if logs.exists() else []:
+        if wanted is not None and exp_dir.name not in wanted:
+            continue
+        touched = False
+        for run_dir in sorted(p for p in exp_dir.glob("*") if p.is_dir()):
+            if not rebuild and not _stale(root, index_dir, exp_dir.name, run_dir.name):
+                continue
+            report = index_run(root, exp_dir.name, run_dir.name, index_dir=target)
+            touched = True
+            for name in ("runs", "rollouts", "telemetry_rows", "errors"):
+                setattr(total, name, getattr(total, name) + getattr(report, name))
+        if touched or rebuild:
+            _write_experiment(root, target, exp_dir.name)
+    if rebuild:
+        old = root / f"index.old{os.getpid()}"
+        if index_dir.exists():
+            os.replace(index_dir, old)
+        if target.exists():
+            os.replace(target, index_dir)
+        shutil.rmtree(old, ignore_errors=True)
+    build_catalog(root)
+    return total
+
+
+__all__ = ["TABLES", "IndexReport", "index", "index_run", "rollout_tables"]

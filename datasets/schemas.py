@@ -1,0 +1,106 @@
+"""The platform's own protobuf schemas (package ``racing``), built at run time — no protoc step.
+
+``racing.Telemetry`` (one message per drone per control step), ``racing.TelemetryBlock`` (the same
+signals for a second of steps, columnar, for the indexer), ``racing.RaceEvent`` (gate passed,
+crash, lap completed, finished) and ``racing.ArrayBlock`` (training batches: named arrays for all
+envs of one batch step). :data:`FILE_DESCRIPTOR_SET` is what MCAP Schema records carry, so any
+protobuf reader (Foxglove, Rerun, ``mcap_protobuf``) decodes the files without our code.
+
+Telemetry uses only fixed-width fields (double, sfixed64, sfixed32, packed repeated double) and
+always writes every field, so its wire layout is fixed and :mod:`datasets.fixed_encoding` can
+encode a whole batch of messages with numpy.
+"""
+
+from __future__ import annotations
+
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+PACKAGE = "racing"
+FDP = descriptor_pb2.FieldDescriptorProto
+
+# (name, type, label, type_name): type_name for messages and enums
+_MESSAGES: dict[str, list[tuple[str, int, int, str]]] = {
+    "Vector3": [("x", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""), ("y", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
+                ("z", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, "")],
+    "Quaternion": [("x", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""), ("y", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
+                   ("z", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""), ("w", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, "")],
+    "Telemetry": [
+        ("t_ns", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
+        ("step", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
+        ("position_m", FDP.TYPE_MESSAGE, FDP.LABEL_OPTIONAL, ".racing.Vector3"),
+        ("velocity_mps", FDP.TYPE_MESSAGE, FDP.LABEL_OPTIONAL, ".racing.Vector3"),
+        ("orientation_xyzw", FDP.TYPE_MESSAGE, FDP.LABEL_OPTIONAL, ".racing.Quaternion"),
+        ("body_rates_radps", FDP.TYPE_MESSAGE, FDP.LABEL_OPTIONAL, ".racing.Vector3"),
+        ("collective_thrust_cmd_mps2", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
+        ("body_rates_cmd_radps", FDP.TYPE_MESSAGE, FDP.LABEL_OPTIONAL, ".racing.Vector3"),
+        ("motor_thrust_n", FDP.TYPE_DOUBLE, FDP.LABEL_REPEATED, ""),
+        ("motor_throttle", FDP.TYPE_DOUBLE, FDP.LABEL_REPEATED, ""),
+        ("battery_voltage_v", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
+        ("battery_current_a", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
+        ("reward", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
+        ("target_gate", FDP.TYPE_SFIXED32, FDP.LABEL_OPTIONAL, ""),
+        ("lap_index", FDP.TYPE_SFIXED32, FDP.LABEL_OPTIONAL, ""),
+        ("speed_mps", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
+    ],
+    "Array": [
+        ("name", FDP.TYPE_STRING, FDP.LABEL_OPTIONAL, ""),
+        ("dtype", FDP.TYPE_STRING, FDP.LABEL_OPTIONAL, ""),
+        ("shape", FDP.TYPE_INT64, FDP.LABEL_REPEATED, ""),
+        ("data", FDP.TYPE_BYTES, FDP.LABEL_OPTIONAL, ""),
+    ],
+    "TelemetryBlock": [
+        ("t_ns_first", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
+        ("t_ns_last", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
+        ("rows", FDP.TYPE_INT64, FDP.LABEL_OPTIONAL, ""),
+        ("columns", FDP.TYPE_MESSAGE, FDP.LABEL_REPEATED, ".racing.Array"),
+    ],
+    "ArrayBlock": [
+        ("step", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
+        ("t_ns", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
+        ("num_envs", FDP.TYPE_INT64, FDP.LABEL_OPTIONAL, ""),
+        ("arrays", FDP.TYPE_MESSAGE, FDP.LABEL_REPEATED, ".racing.Array"),
+    ],
+    "RaceEvent": [
+        ("t_ns", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
+        ("step", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
+        ("kind", FDP.TYPE_STRING, FDP.LABEL_OPTIONAL, ""),  # gate_passed | crash | lap_completed | finished | timeout
+        ("gate_index", FDP.TYPE_INT32, FDP.LABEL_OPTIONAL, ""),
+        ("speed_mps", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
+        ("margin_m", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
+        ("crash_reason", FDP.TYPE_STRING, FDP.LABEL_OPTIONAL, ""),
+        ("lap_index", FDP.TYPE_INT32, FDP.LABEL_OPTIONAL, ""),
+        ("lap_time_s", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
+        ("lap_timed", FDP.TYPE_BOOL, FDP.LABEL_OPTIONAL, ""),
+    ],
+}
+
+
+def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
+    fd = descriptor_pb2.FileDescriptorProto(name="racing/racing.proto", package=PACKAGE, syntax="proto3")
+    for message_name, fields in _MESSAGES.items():
+        message = fd.message_type.add(name=message_name)
+        for number, (name, ftype, label, type_name) in enumerate(fields, start=1):
+            field = message.field.add(name=name, number=number, type=ftype, label=label, json_name=name)
+            if type_name:
+                field.type_name = type_name
+            if label == FDP.LABEL_REPEATED and ftype in (FDP.TYPE_DOUBLE, FDP.TYPE_INT64):
+                field.options.packed = True
+    return fd
+
+
+FILE_DESCRIPTOR = _file_descriptor()
+FILE_DESCRIPTOR_SET: bytes = descriptor_pb2.FileDescriptorSet(file=[FILE_DESCRIPTOR]).SerializeToString()
+_POOL = descriptor_pool.DescriptorPool()
+_POOL.Add(FILE_DESCRIPTOR)
+
+
+def message_class(name: str) -> type:
+    """The generated protobuf class of ``racing.<name>``."""
+    return message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.{name}"))
+
+
+Telemetry = message_class("Telemetry")
+TelemetryBlock = message_class("TelemetryBlock")
+ArrayBlock = message_class("ArrayBlock")
+RaceEvent = message_class("RaceEvent")
+Array = message_class("Array")

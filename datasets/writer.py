@@ -1,0 +1,307 @@
+"""Stream rollouts into MCAP files: one file per rollout, all rollouts of a batched env at once.
+
+Channels of every rollout file (DESIGN.md, MCAP contract):
+
+    /tf                      foxglove.FrameTransform (world -> base_link), every control step
+    /drone/pose              foxglove.PoseInFrame, every control step
+    /track/gates             foxglove.SceneUpdate, once (each gate frame as four bars)
+    /drone/telemetry         racing.Telemetry, every control step
+    /drone/telemetry_block   racing.TelemetryBlock: the same signals, columnar, one per second
+    /race/events             racing.RaceEvent: gate passed, crash, lap completed, finished, timeout
+
+plus a metadata record ``run`` and attachments (the spec, the track file). Message times are
+simulated time since the rollout began (``t_ns``; real time for flights). Every ``flush_every_s``
+of simulated time the writer closes the chunk of per-step messages, writes that second's events
+and telemetry block and closes their chunk too: a killed process loses at most the last second,
+and readers that want only blocks and events (the indexer) decompress only their small chunks. Writers cannot be pickled: create them in the
+process that runs the rollouts.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import foxglove
+import foxglove.messages as fm
+import numpy as np
+import torch
+from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+from datasets import schemas
+from datasets.fixed_encoding import FRAME_TRANSFORM, POSE_IN_FRAME, TELEMETRY
+from sim.quadrotor import QuadParams, QuadState
+from sim.race import StepInfo
+from sim.task import CrashReason
+from sim.track import TrackSpec
+
+TOPICS = {
+    "tf": "/tf",
+    "pose": "/drone/pose",
+    "gates": "/track/gates",
+    "telemetry": "/drone/telemetry",
+    "block": "/drone/telemetry_block",
+    "events": "/race/events",
+}
+RUN_METADATA = "run"
+BLOCK_COLUMNS = tuple(TELEMETRY.columns)
+INTEGER_COLUMNS = frozenset({"t_ns", "step", "target_gate", "lap_index"})
+
+
+@dataclass
+class RolloutInfo:
+    """Who flew what: the metadata record ``run`` of one rollout file (all values become strings)."""
+
+    experiment_id: str
+    run_id: str
+    rollout_id: str
+    kind: str = "evaluate"  # train | evaluate | flight | import
+    controller: str = ""
+    pilot: str = ""
+    pilot_kind: str = "policy"  # policy | mpc | human | scripted
+    model: str = "nominal"  # nominal | realistic | real
+    track: str = ""
+    drone: str = ""
+    seed: int | None = None
+    git_sha: str = ""
+    extra: dict[str, str] = field(default_factory=dict)
+
+    def record(self) -> dict[str, str]:
+        values = {k: v for k, v in self.__dict__.items() if k != "extra"}
+        return {k: "" if v is None else str(v) for k, v in values.items()} | {k: str(v) for k, v in self.extra.items()}
+
+
+def write_options(*, compression: str = "zstd", chunk_size: int = 1 << 20) -> MCAPWriteOptions:
+    codec = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}[compression]
+    # compression_threads=0: no zstd thread pool (workers share the cores with the simulation)
+    return MCAPWriteOptions(compression=codec, chunk_size=chunk_size, compression_threads=0)
+
+
+def gate_scene(track: TrackSpec) -> fm.SceneUpdate:
+    """Every gate as four bars (its frame) around the opening, in the world frame."""
+    half, bar = track.gate.opening_m / 2, track.gate.frame_width_m
+    entities = []
+    for gate in track.gates:
+        yaw = math.radians(gate.heading_deg)
+        c, s = math.cos(yaw), math.sin(yaw)
+        rotation = fm.Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+        cubes = []
+        # bars in the gate frame (x = passing direction, y = left, z = up): offset (y, z), size (y, z)
+        for dy, dz, sy, sz in ((0, half + bar / 2, 2 * (half + bar), bar), (0, -half - bar / 2, 2 * (half + bar), bar),
+                               (half + bar / 2, 0, bar, 2 * half), (-half - bar / 2, 0, bar, 2 * half)):
+            x, y, z = gate.center_m[0] - s * dy, gate.center_m[1] + c * dy, gate.center_m[2] + dz
+            cubes.append(fm.CubePrimitive(
+                pose=fm.Pose(position=fm.Vector3(x=x, y=y, z=z), orientation=rotation),
+                size=fm.Vector3(x=0.05, y=sy, z=sz), color=fm.Color(r=1.0, g=0.45, b=0.0, a=1.0)))
+        entities.append(fm.SceneEntity(frame_id="world", id=gate.name, cubes=cubes))
+    return fm.SceneUpdate(entities=entities)
+
+
+class _RolloutFile:
+    def __init__(self, path: Path, info: RolloutInfo, track: TrackSpec, attachments: dict[str, tuple[str, bytes]],
+                 options: MCAPWriteOptions) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.context = foxglove.Context()
+        self.writer = foxglove.open_mcap(str(path), allow_overwrite=True, context=self.context, writer_options=options)
+        self.writer.write_metadata(RUN_METADATA, info.record())
+        for name, (media_type, data) in attachments.items():
+            self.writer.attach(log_time=0, create_time=0, name=name, media_type=media_type, data=data)
+        ctx = self.context
+        self.tf = foxglove.Channel(TOPICS["tf"], schema=fm.FrameTransform.get_schema(), message_encoding="protobuf", context=ctx)
+        self.pose = foxglove.Channel(TOPICS["pose"], schema=fm.PoseInFrame.get_schema(), message_encoding="protobuf", context=ctx)
+        pb = foxglove.Schema(name="racing.Telemetry", encoding="protobuf", data=schemas.FILE_DESCRIPTOR_SET)
+        self.telemetry = foxglove.Channel(TOPICS["telemetry"], schema=pb, message_encoding="protobuf", context=ctx)
+        self.block = foxglove.Channel(
+            TOPICS["block"], message_encoding="protobuf", context=ctx,
+            schema=foxglove.Schema(name="racing.TelemetryBlock", encoding="protobuf", data=schemas.FILE_DESCRIPTOR_SET))
+        self.events = foxglove.Channel(
+            TOPICS["events"], message_encoding="protobuf", context=ctx,
+            schema=foxglove.Schema(name="racing.RaceEvent", encoding="protobuf", data=schemas.FILE_DESCRIPTOR_SET))
+        gates = foxglove.channels.SceneUpdateChannel(TOPICS["gates"], context=ctx)
+        gates.log(gate_scene(track), log_time=0)
+        self.pending_events: list[tuple[bytes, int]] = []
+        self.open = True
+
+    def close(self) -> None:
+        if self.open:
+            self.writer.close()
+            self.open = False
+
+
+class RolloutLogger:
+    """Streams N rollouts (one per env of a batched env) into N MCAP files.
+
+    Call :meth:`log_reset` once with the initial state, :meth:`log_step` after every env step,
+    and :meth:`end` for each rollout that has finished (or :meth:`close` for all).
+    """
+
+    def __init__(
+        self,
+        paths: list[Path],
+        infos: list[RolloutInfo],
+        track: TrackSpec,
+        *,
+        control_dt_s: float,
+        attachments: dict[str, tuple[str, bytes]] | None = None,
+        flush_every_s: float = 1.0,
+        compression: str = "zstd",
+    ) -> None:
+        if len(paths) != len(infos):
+            raise ValueError("one RolloutInfo per path")
+        options = write_options(compression=compression)
+        self.files = [_RolloutFile(Path(p), info, track, attachments or {}, options) for p, info in zip(paths, infos, strict=True)]
+        self.n = len(self.files)
+        self.dt_ns = int(round(control_dt_s * 1e9))
+        self.block_steps = max(1, int(round(flush_every_s / control_dt_s)))
+        self.step = 0
+        self._rows: list[np.ndarray] = []  # per logged step: [n, TELEMETRY.length] encoded messages
+        self._cols: list[dict[str, np.ndarray]] = []
+        self._active_rows: list[np.ndarray] = []
+        self.active = np.ones(self.n, dtype=bool)
+        self.laps = np.zeros(self.n, dtype=np.int64)
+
+    # -- per step ------------------------------------------------------------------------------
+
+    def log_reset(self, state: QuadState, params: QuadParams) -> None:
+        zero = torch.zeros(self.n, dtype=state.p_world_m.dtype)
+        self._log(state, params, state.command_history[:, 0], zero, np.full(self.n, -1), self.active.copy())
+
+    def log_step(self, state: QuadState, params: QuadParams, command: torch.Tensor, reward: torch.Tensor, info: StepInfo) -> None:
+        """Log the state after a step for every active rollout, and its race events."""
+        self.step += 1
+        active = self.active.copy()
+        self._events(info, active)
+        self._log(state, params, command, reward, info.next_gate.cpu().numpy(), active)
+
+    def _log(self, state: QuadState, params: QuadParams, command: torch.Tensor, reward: torch.Tensor,
+             target_gate: np.ndarray, active: np.ndarray) -> None:
+        t_ns = self.step * self.dt_ns
+        p, v, q, w = (x.detach().cpu().double().numpy() for x in state[:4])
+        f = state.motor_thrust_n.detach().cpu().double().numpy()
+        f_max = (params.thrust_max_n * params.thrust_scale).detach().cpu().double().numpy()[:, None]
+        u = f / f_max
+        cmd = command.detach().cpu().double().numpy()
+        cols = {
+            "t_ns": np.full(self.n, t_ns), "step": np.full(self.n, self.step),
+            "px": p[:, 0], "py": p[:, 1], "pz": p[:, 2], "vx": v[:, 0], "vy": v[:, 1], "vz": v[:, 2],
+            "qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2], "qw": q[:, 3], "wx": w[:, 0], "wy": w[:, 1], "wz": w[:, 2],
+            "collective_cmd": cmd[:, 0], "wcmdx": cmd[:, 1], "wcmdy": cmd[:, 2], "wcmdz": cmd[:, 3],
+            "f0": f[:, 0], "f1": f[:, 1], "f2": f[:, 2], "f3": f[:, 3],
+            "u0": u[:, 0], "u1": u[:, 1], "u2": u[:, 2], "u3": u[:, 3],
+            "voltage_v": np.full(self.n, np.nan), "current_a": np.full(self.n, np.nan),  # nominal model: no battery
+            "reward": reward.detach().cpu().double().numpy(), "target_gate": target_gate, "lap_index": self.laps.copy(),
+            "speed_mps": np.linalg.norm(v, axis=1),
+        }
+        pose_cols = {"t_sec": np.full(self.n, t_ns // 1_000_000_000), "t_nsec": np.full(self.n, t_ns % 1_000_000_000),
+                     "px": cols["px"], "py": cols["py"], "pz": cols["pz"],
+                     "qx": cols["qx"], "qy": cols["qy"], "qz": cols["qz"], "qw": cols["qw"]}
+        tf = FRAME_TRANSFORM.encode(pose_cols, self.n)
+        pose = POSE_IN_FRAME.encode(pose_cols, self.n)
+        telemetry = TELEMETRY.encode(cols, self.n)
+        for i in np.flatnonzero(active):
+            rollout = self.files[i]
+            rollout.tf.log(tf[i].tobytes(), log_time=t_ns)
+            rollout.pose.log(pose[i].tobytes(), log_time=t_ns)
+            rollout.telemetry.log(telemetry[i].tobytes(), log_time=t_ns)
+        self._cols.append(cols)
+        self._active_rows.append(active)
+        if len(self._cols) >= self.block_steps:
+            self._write_blocks(flush=True)
+
+    def _events(self, info: StepInfo, active: np.ndarray) -> None:
+        passed = info.gate_passed.cpu().numpy() & active
+        crash = info.crash_reason.cpu().numpy()
+        lap = info.lap_completed.cpu().numpy() & active
+        success = info.success.cpu().numpy() & active
+        if not (passed.any() or (crash != 0).any() or success.any()):
+            return
+        t_ns = self.step * self.dt_ns
+        pass_t = info.pass_time_s.cpu().double().numpy()
+        for i in np.flatnonzero(passed):
+            event_t = int(round(pass_t[i] * 1e9))
+            self._event(i, schemas.RaceEvent(t_ns=event_t, step=self.step, kind="gate_passed",
+                        gate_index=int(info.passed_gate[i]), speed_mps=float(info.pass_speed_mps[i]),
+                        margin_m=float(info.pass_margin_m[i]), lap_index=int(self.laps[i])), event_t)
+            if lap[i]:
+                self._event(i, schemas.RaceEvent(t_ns=event_t, step=self.step, kind="lap_completed",
+                            lap_index=int(self.laps[i]), lap_time_s=float(info.lap_time_s[i]),
+                            lap_timed=bool(info.lap_timed[i])), event_t)
+                self.laps[i] += 1
+        for i in np.flatnonzero((crash != 0) & active):
+            self._event(i, schemas.RaceEvent(t_ns=t_ns, step=self.step, kind="crash",
+                        crash_reason=CrashReason(int(crash[i])).label, lap_index=int(self.laps[i])), t_ns)
+        for i in np.flatnonzero(success):
+            self._event(i, schemas.RaceEvent(t_ns=t_ns, step=self.step, kind="finished", lap_index=int(self.laps[i])), t_ns)
+
+    def _event(self, i: int, event: object, t_ns: int) -> None:
+        self.files[i].pending_events.append((event.SerializeToString(), t_ns))
+
+    def _write_blocks(self, *, flush: bool, only: np.ndarray | None = None) -> None:
+        """Per rollout: close the per-step chunk, write pending events and the telemetry block."""
+        active = np.stack(self._active_rows) if self._cols else np.zeros((0, self.n), dtype=bool)  # [T, n]
+        stacked = {name: np.stack([c[name] for c in self._cols]) for name in BLOCK_COLUMNS} if self._cols else {}
+        targets = np.flatnonzero(active.any(0) | self._has_events()) if only is None else only
+        for i in targets:
+            rollout = self.files[i]
+            rollout.writer.flush()  # close the chunk of per-step messages
+            for data, t_ns in rollout.pending_events:
+                rollout.events.log(data, log_time=t_ns)
+            rollout.pending_events.clear()
+            rows = active[:, i]
+            if rows.any():
+                t_ns = stacked["t_ns"][rows, i]
+                block = schemas.TelemetryBlock(t_ns_first=int(t_ns[0]), t_ns_last=int(t_ns[-1]), rows=int(rows.sum()))
+                for name in BLOCK_COLUMNS:
+                    dtype = "<i8" if name in INTEGER_COLUMNS else "<f8"
+                    values = stacked[name][rows, i].astype(dtype)
+                    block.columns.add(name=name, dtype=dtype, shape=[values.shape[0]], data=values.tobytes())
+                rollout.block.log(block.SerializeToString(), log_time=block.t_ns_last)
+            if flush:
+                rollout.writer.flush()  # events and block in a chunk of their own
+        if only is None:
+            self._cols.clear()
+            self._active_rows.clear()
+        else:
+            for rows in self._active_rows:
+                rows[only] = False
+
+    def _has_events(self) -> np.ndarray:
+        return np.array([bool(f.pending_events) for f in self.files])
+
+    # -- ending --------------------------------------------------------------------------------
+
+    def end(self, indices: list[int] | np.ndarray, *, outcome: list[str] | None = None) -> None:
+        """Finish the rollouts in ``indices``: write their last block and a timeout event if asked, close."""
+        indices = np.asarray(indices, dtype=np.int64)
+        indices = indices[self.active[indices]]
+        if indices.size == 0:
+            return
+        if outcome is not None:
+            t_ns = self.step * self.dt_ns
+            for i, kind in zip(indices, outcome, strict=True):
+                if kind == "timeout":
+                    self._event(int(i), schemas.RaceEvent(t_ns=t_ns, step=self.step, kind="timeout", lap_index=int(self.laps[i])), t_ns)
+        self._write_blocks(flush=False, only=indices)
+        for i in indices:
+            self.files[i].close()
+        self.active[indices] = False
+
+    def close(self) -> None:
+        self.end(np.flatnonzero(self.active))
+
+    def __enter__(self) -> RolloutLogger:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def rollout_path(root: Path, experiment_id: str, run_id: str, rollout_id: str) -> Path:
+    """``<root>/logs/<experiment_id>/<run_id>/<rollout_id>.mcap`` (DESIGN.md storage layout)."""
+    for name, value in (("experiment_id", experiment_id), ("run_id", run_id), ("rollout_id", rollout_id)):
+        if not value or os.sep in value or value.startswith("."):
+            raise ValueError(f"{name} {value!r} cannot be a path component")
+    return Path(root) / "logs" / experiment_id / run_id / f"{rollout_id}.mcap"

@@ -1,0 +1,43 @@
+"""``python -m platform.index``: bring the Parquet index and the DuckDB catalog up to date with the logs.
+
+    python -m platform.index                # index the runs that changed
+    python -m platform.index --rebuild      # recreate the whole index from the MCAP files
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+
+from rich.console import Console
+
+from datasets.indexer import index
+from platform.storage import storage_root
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m platform.index", description=__doc__.splitlines()[0])
+    parser.add_argument("--storage", help="storage root (default $RACING_STORAGE or ./runs)")
+    parser.add_argument("--rebuild", action="store_true", help="recreate the whole index from the logs")
+    parser.add_argument("--experiment", action="append", help="only this experiment (repeatable)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
+    root = storage_root(args.storage)
+    console = Console()
+    if not (root / "logs").is_dir():
+        Console(stderr=True).print(f"[red]error:[/red] no logs under {root}/logs", highlight=False)
+        return 2
+    started = time.perf_counter()
+    report = index(root, experiments=args.experiment, rebuild=args.rebuild)
+    console.print(
+        f"indexed {report.runs} run(s), {report.rollouts} rollout(s), {report.telemetry_rows} telemetry rows"
+        f" in {time.perf_counter() - started:.1f} s; {report.errors} file(s) in index_errors; catalog {root / 'catalog.duckdb'}",
+        highlight=False,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

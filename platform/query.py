@@ -1,0 +1,97 @@
+"""``python -m platform.query``: SQL over every flight ever logged (read-only, sandboxed).
+
+    python -m platform.query "SELECT * FROM lap_times ORDER BY lap_time_s LIMIT 5"
+    python -m platform.query --file q.sql --format csv --out laps.csv
+
+Tables: experiments, runs, rollouts, laps, gate_passes, telemetry, index_errors. Views:
+lap_times, throttle_saturation, voltage_drops, pilot_comparison. Only read statements run; a SQL
+error prints DuckDB's message and exits with 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
+from rich.console import Console
+from rich.table import Table
+
+from datasets.catalog import connect, run_query
+from platform.storage import storage_root
+from sim.errors import BadInputError
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m platform.query", description=__doc__.splitlines()[0])
+    parser.add_argument("sql", nargs="?", help="the SQL (or use --file)")
+    parser.add_argument("--file", type=Path, help="read the SQL from this file")
+    parser.add_argument("--storage", help="storage root (default $RACING_STORAGE or ./runs)")
+    parser.add_argument("--format", choices=["table", "csv", "json", "parquet"], default="table")
+    parser.add_argument("--out", type=Path, help="write the result here instead of standard output")
+    parser.add_argument("--timeout-s", type=float, default=60.0)
+    parser.add_argument("--max-rows", type=int, default=100, help="rows shown by --format table (default 100)")
+    return parser
+
+
+def _render_table(result: pa.Table, max_rows: int) -> Table:
+    table = Table(show_lines=False)
+    for name in result.column_names:
+        table.add_column(name, overflow="fold")
+    for row in result.slice(0, max_rows).to_pylist():
+        table.add_row(*("NULL" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v) for v in row.values()))
+    return table
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    console, errors = Console(), Console(stderr=True)
+    try:
+        if (args.sql is None) == (args.file is None):
+            raise BadInputError("give the SQL as an argument or with --file, not both")
+        if args.file is not None:
+            try:
+                sql = args.file.read_text()
+            except OSError as exc:
+                raise BadInputError(f"cannot read {args.file}: {exc.strerror}") from None
+        else:
+            sql = args.sql
+        if args.format == "parquet" and args.out is None:
+            raise BadInputError("--format parquet needs --out FILE")
+        con = connect(storage_root(args.storage))
+        result = run_query(con, sql, timeout_s=args.timeout_s)
+    except BadInputError as exc:
+        errors.print(f"[red]error:[/red] {exc}", highlight=False, markup=True)
+        return 2
+    if result is None:
+        return 0
+    if args.format == "parquet":
+        pq.write_table(result, args.out)
+    elif args.format == "csv":
+        if args.out:
+            pacsv.write_csv(result, args.out)
+        else:
+            sink = pa.BufferOutputStream()
+            pacsv.write_csv(result, sink)
+            sys.stdout.write(sink.getvalue().to_pybytes().decode())
+    elif args.format == "json":
+        import json
+
+        text = "\n".join(json.dumps(row, default=str) for row in result.to_pylist()) + ("\n" if result.num_rows else "")
+        if args.out:
+            args.out.write_text(text)
+        else:
+            sys.stdout.write(text)
+    else:
+        target = Console(file=args.out.open("w"), width=200) if args.out else console
+        target.print(_render_table(result, args.max_rows))
+        if result.num_rows > args.max_rows:
+            target.print(f"... {result.num_rows - args.max_rows} more rows (use --format csv --out FILE for all)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
