@@ -93,20 +93,36 @@ def build_catalog(root: str | Path) -> Path:
     return path
 
 
+_SANDBOXES: dict[Path, tuple[int, duckdb.DuckDBPyConnection]] = {}
+_SANDBOX_LOCK = threading.Lock()
+
+
 def connect(root: str | Path, *, threads: int = 2, memory_limit: str = "2GB") -> duckdb.DuckDBPyConnection:
-    """A read-only connection to the catalog with the sandbox on (for notebooks, scripts and the CLI)."""
+    """A read-only connection to the catalog with the sandbox on (for notebooks, scripts and the CLI).
+
+    DuckDB shares one database instance per file within a process and the sandbox settings are
+    locked on that instance, so every call returns a new cursor of one sandboxed connection per
+    catalog file (renewed when the catalog has been rebuilt).
+    """
     root = Path(root).resolve()
     path = root / CATALOG_FILE
     if not path.exists():
         raise BadInputError(f"no catalog at {path}; index the logs first: python -m platform.index --storage {root}")
-    con = duckdb.connect(str(path), read_only=True, config={
-        "autoload_known_extensions": False, "autoinstall_known_extensions": False,
-        "threads": threads, "memory_limit": memory_limit})
-    # order matters: allowed_directories before external access goes off, then lock everything
-    con.execute(f"SET allowed_directories = [{_quote(str(root) + '/')}]")
-    con.execute("SET enable_external_access = false")
-    con.execute("SET lock_configuration = true")
-    return con
+    with _SANDBOX_LOCK:
+        inode = path.stat().st_ino
+        cached = _SANDBOXES.get(path)
+        if cached is None or cached[0] != inode:
+            if cached is not None:
+                cached[1].close()
+            con = duckdb.connect(str(path), read_only=True, config={
+                "autoload_known_extensions": False, "autoinstall_known_extensions": False,
+                "threads": threads, "memory_limit": memory_limit})
+            # order matters: allowed_directories before external access goes off, then lock everything
+            con.execute(f"SET allowed_directories = [{_quote(str(root) + '/')}]")
+            con.execute("SET enable_external_access = false")
+            con.execute("SET lock_configuration = true")
+            _SANDBOXES[path] = (inode, con)
+        return _SANDBOXES[path][1].cursor()
 
 
 _EXPLAIN = re.compile(r"^\s*EXPLAIN\s+(ANALY[SZ]E\s+)?", re.IGNORECASE)

@@ -92,6 +92,8 @@ def rollout_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict
         saturated = np.stack([tel[f"u{m}"] for m in range(4)], axis=1).max(axis=1) >= SATURATED_THROTTLE
         voltage = tel["voltage_v"]
         for k in np.unique(lap_index):
+            if outcome == "finished" and k >= len(lap_events):
+                continue  # the step that finished the race: no lap after the last one
             rows = lap_index == k
             lap_id = f"{experiment_id}/{key['run_id']}/{key['rollout_id']}/{int(k)}"
             lap_ids[int(k)] = lap_id
@@ -123,7 +125,7 @@ def rollout_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict
             if field.name in key:
                 arrays[field.name] = pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, dtype=np.int32)), pa.array([key[field.name]]))
             else:
-                arrays[field.name] = pa.array(columns[field.name]).cast(field.type)
+                arrays[field.name] = pa.array(columns[field.name], from_pandas=True).cast(field.type)  # NaN -> NULL
         telemetry = pa.table(arrays)
     return {"rollouts": [rollout], "laps": laps, "gate_passes": passes, "telemetry": telemetry}
 

@@ -1,23 +1,32 @@
 """``python -m platform.race``: fly a few simulated races with the scripted baseline pilot.
 
-A quick look at the simulator from the command line, and the demo until the submission CLI
-exists. Prints one row per race and a summary.
+A quick look at the simulator and the data pipeline from the command line, and the demo until the
+submission CLI exists. Every race is streamed to MCAP under the storage root (``--no-log`` to
+skip), the index and catalog are brought up to date, and one row per race and a summary are
+printed.
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import subprocess
 import sys
 import time
+from datetime import UTC, datetime
+from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
 
 from controllers.baseline import BaselinePilot
+from datasets.indexer import index
+from datasets.writer import RolloutInfo, RolloutLogger, rollout_path
+from platform.storage import storage_root
 from sim.config import RacingConfig
 from sim.env import RacingEnv
 from sim.errors import BadInputError
+from sim.track import TRACKS
 from workers.race import fly_races
 
 
@@ -31,7 +40,38 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--delay-s", type=float, default=0.04, help="actuation delay, s (default 0.04)")
     parser.add_argument("--max-time-s", type=float, default=120.0, help="time limit per race, s (default 120)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--storage", help="storage root (default $RACING_STORAGE or ./runs)")
+    parser.add_argument("--experiment", help="experiment id (default race-<UTC time>)")
+    parser.add_argument("--no-log", action="store_true", help="do not write MCAP logs")
     return parser
+
+
+def _git_sha() -> str:
+    done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False,
+                          cwd=Path(__file__).resolve().parents[1])
+    return done.stdout.strip() if done.returncode == 0 else ""
+
+
+def _logger(args: argparse.Namespace, config: RacingConfig, env: RacingEnv) -> tuple[RolloutLogger, Path, str]:
+    root = storage_root(args.storage)
+    experiment = args.experiment or datetime.now(UTC).strftime("race-%Y%m%d-%H%M%S")
+    track = env.track.spec
+    run_id = f"baseline-{track.name}"
+    sha = _git_sha()
+    infos = [
+        RolloutInfo(experiment, run_id, f"race{i:03d}", kind="evaluate", controller="baseline", pilot="baseline",
+                    pilot_kind="scripted", model=config.model, track=track.name, drone=env.drone.name,
+                    seed=args.seed, git_sha=sha)
+        for i in range(env.num_envs)
+    ]
+    track_file = Path(config.track) if config.track.endswith((".yaml", ".yml")) else TRACKS.directory / f"{config.track}.yaml"
+    logger = RolloutLogger(
+        [rollout_path(root, experiment, run_id, info.rollout_id) for info in infos], infos, track,
+        control_dt_s=env.control_dt_s,
+        attachments={"spec.json": ("application/json", config.model_dump_json(indent=2).encode()),
+                     "track.yaml": ("text/yaml", track_file.read_bytes())},
+    )
+    return logger, root, experiment
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -55,8 +95,9 @@ def main(argv: list[str] | None = None) -> int:
         console.print(f"[red]error:[/red] {exc}", highlight=False)
         return 2
     pilot = BaselinePilot(env.track, env.drone)
+    logger, root, experiment = (None, None, None) if args.no_log else _logger(args, config, env)
     started = time.perf_counter()
-    summaries = fly_races(env, pilot, seed=args.seed)
+    summaries = fly_races(env, pilot, seed=args.seed, logger=logger)
     wall_s = time.perf_counter() - started
 
     table = Table(title=f"{args.races} races on {config.track} with {config.drone}, baseline pilot, {config.laps} lap(s)")
@@ -81,6 +122,14 @@ def main(argv: list[str] | None = None) -> int:
         + f"; {simulated_s:.0f} s of flight simulated in {wall_s:.1f} s of wall clock",
         highlight=False,
     )
+    if root is not None:
+        report = index(root, experiments=[experiment])
+        console.print(
+            f"logged {len(summaries)} rollouts to {root / 'logs' / experiment} ({report.telemetry_rows} telemetry rows"
+            f" indexed); query them:\n  python -m platform.query --storage {root} "
+            f"\"SELECT rollout_id, lap_time_s, max_speed_kmh FROM lap_times WHERE experiment_id = '{experiment}'\"",
+            highlight=False,
+        )
     return 0
 
 

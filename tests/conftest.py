@@ -15,3 +15,16 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 def _deterministic_torch():
     torch.manual_seed(0)
     yield
+
+
+@pytest.fixture(scope="session")
+def logged_storage(tmp_path_factory):
+    """A storage root with one experiment: 3 baseline rollouts of 3 laps and 2 crashing rollouts."""
+    from tests.logged import fly_logged
+
+    root = tmp_path_factory.mktemp("storage")
+    summaries = {
+        "laps": fly_logged(root, "exp-a", "baseline", n=3, laps=3),
+        "crash": fly_logged(root, "exp-a", "drop", n=2, pilot="drop", max_time_s=5.0),
+    }
+    return root, summaries

@@ -16,11 +16,17 @@ def _run(*args):
 
 
 @pytest.mark.slow
-def test_race_cli_flies_and_prints_a_summary():
-    done = _run("--races", "2", "--laps", "1")
+def test_race_cli_flies_logs_and_indexes(tmp_path):
+    done = _run("--races", "2", "--laps", "1", "--storage", str(tmp_path), "--experiment", "demo")
     assert done.returncode == 0, done.stderr
     assert "finished 2/2" in done.stdout
     assert "lap time" in done.stdout
+    assert sorted(p.name for p in (tmp_path / "logs/demo/baseline-split_s").iterdir()) == ["race000.mcap", "race001.mcap"]
+    query = subprocess.run([sys.executable, "-m", "platform.query", "--storage", str(tmp_path), "--format", "json",
+                            "SELECT count(*) AS n FROM lap_times WHERE experiment_id = 'demo'"],
+                           capture_output=True, text=True, cwd=REPO_ROOT, check=True)
+    assert query.stdout.strip() == '{"n": 2}'
+
 
 
 @pytest.mark.parametrize(
