@@ -24,6 +24,7 @@ import pyarrow.parquet as pq
 
 from datasets.reader import RolloutData, read_rollout
 from datasets.tables import SCHEMAS, TABLES, TELEMETRY_RENAMES
+from datasets.training_log import TRAIN_TOPICS
 
 log = logging.getLogger(__name__)
 GRAVITY_MPS2 = 9.81
@@ -130,6 +131,31 @@ def rollout_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict
     return {"rollouts": [rollout], "laps": laps, "gate_passes": passes, "telemetry": telemetry}
 
 
+def training_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict] | pa.Table]:
+    """A training file: a ``rollouts`` row per episode summary, ``laps`` rows for its lap times."""
+    key = _rollout_key(data)
+    meta = data.metadata
+    rollouts, laps = [], []
+    for episode in data.episodes:
+        rollout_id = f"{key['rollout_id']}-ep{episode['episode_index']}"
+        ep_key = {**key, "rollout_id": rollout_id}
+        outcome = episode["outcome"]
+        rollouts.append({
+            **ep_key, "kind": meta.get("kind", "train"), "drone": meta.get("drone", ""),
+            "seed": int(meta["seed"]) if meta.get("seed", "").lstrip("-").isdigit() else None,
+            "git_sha": meta.get("git_sha", ""), "path": str(data.path), "complete_file": data.complete,
+            "outcome": outcome, "crash_reason": episode["crash_reason"] or None, "success": outcome == "finished",
+            "duration_s": None, "gates_passed": episode["gates_passed"], "laps_completed": len(episode["lap_times_s"]),
+            "n_telemetry_rows": 0,
+            "metadata_json": json.dumps({"episode_return": episode["episode_return"], "length_steps": episode["length_steps"],
+                                         "batch_step": episode["batch_step"], "env_index": episode["env_index"]}),
+        })
+        for k, lap_time in enumerate(episode["lap_times_s"]):
+            laps.append({**ep_key, "lap_id": f"{experiment_id}/{key['run_id']}/{rollout_id}/{k}", "lap_index": k,
+                         "complete": True, "lap_time_s": lap_time, "max_speed_kmh": episode["max_speed_mps"] * 3.6})
+    return {"rollouts": rollouts, "laps": laps, "gate_passes": [], "telemetry": None}
+
+
 def _write_fragment(path: Path, table: pa.Table | None) -> None:
     """Replace the fragment at ``path`` atomically (remove it when there are no rows)."""
     if table is None or table.num_rows == 0:
@@ -163,7 +189,8 @@ def index_run(root: Path, experiment_id: str, run_id: str, *, index_dir: Path | 
             data = read_rollout(path)
             if not data.metadata:
                 raise ValueError(f"no '{'run'}' metadata record ({data.error or 'file has none'})")
-            tables = rollout_tables(data, experiment_id)
+            is_training = data.metadata.get("kind") == "train" or TRAIN_TOPICS["episodes"] in data.topics
+            tables = training_tables(data, experiment_id) if is_training else rollout_tables(data, experiment_id)
         except Exception as exc:  # noqa: BLE001 - record it and go on with the next file
             log.warning("cannot index %s: %s", path, exc)
             rows["index_errors"].append({"run_id": run_id, "path": str(path), "error": f"{type(exc).__name__}: {exc}"})
@@ -174,7 +201,7 @@ def index_run(root: Path, experiment_id: str, run_id: str, *, index_dir: Path | 
         if tables["telemetry"] is not None:
             telemetry.append(tables["telemetry"])
             report.telemetry_rows += tables["telemetry"].num_rows
-        report.rollouts += 1
+        report.rollouts += len(tables["rollouts"])
     for name, table_rows in rows.items():
         _write_fragment(fragment_path(index_dir, name, experiment_id, run_id), _to_table(name, table_rows))
     tel = pa.concat_tables(telemetry).cast(SCHEMAS["telemetry"]) if telemetry else None

@@ -18,6 +18,7 @@ from mcap.records import Attachment, Channel, Chunk, Message, Metadata
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from datasets import schemas
+from datasets.training_log import TRAIN_TOPICS
 from datasets.writer import RUN_METADATA, TOPICS
 
 
@@ -38,6 +39,7 @@ class RolloutData:
     attachments: dict[str, bytes] = field(default_factory=dict)
     telemetry: dict[str, np.ndarray] = field(default_factory=dict)
     events: list[dict] = field(default_factory=list)
+    episodes: list[dict] = field(default_factory=list)  # training files: one summary per episode
     topics: set[str] = field(default_factory=set)
     error: str | None = None
 
@@ -106,15 +108,26 @@ def decode_block(data: bytes) -> dict[str, np.ndarray]:
     return {column.name: np.frombuffer(column.data, dtype=column.dtype) for column in block.columns}
 
 
+def _as_dict(message: object) -> dict:
+    out = {}
+    for f in message.DESCRIPTOR.fields:
+        value = getattr(message, f.name)
+        out[f.name] = list(value) if f.is_repeated else value
+    return out
+
+
 def decode_event(data: bytes) -> dict:
-    event = schemas.RaceEvent.FromString(data)
-    return {f.name: getattr(event, f.name) for f in event.DESCRIPTOR.fields}
+    return _as_dict(schemas.RaceEvent.FromString(data))
+
+
+def decode_episode(data: bytes) -> dict:
+    return _as_dict(schemas.EpisodeSummary.FromString(data))
 
 
 def read_rollout(path: str | Path, *, telemetry: bool = True) -> RolloutData:
     """Metadata, attachments, telemetry columns (from the blocks) and events of one rollout file."""
     path = Path(path)
-    topics = [TOPICS["events"]] + ([TOPICS["block"]] if telemetry else [])
+    topics = [TOPICS["events"], TRAIN_TOPICS["episodes"]] + ([TOPICS["block"]] if telemetry else [])
     try:
         messages, metadata, attachments, channels = iter_raw(path, topics)
         messages = list(messages)
@@ -130,5 +143,6 @@ def read_rollout(path: str | Path, *, telemetry: bool = True) -> RolloutData:
         columns = {name: np.concatenate([b[name] for b in blocks]) for name in names}
         order = np.argsort(columns["t_ns"], kind="stable")
         data.telemetry = {name: values[order] for name, values in columns.items()}
+    data.episodes = [decode_episode(m.data) for m in messages if m.topic == TRAIN_TOPICS["episodes"]]
     data.events = sorted((decode_event(m.data) for m in messages if m.topic == TOPICS["events"]), key=lambda e: (e["t_ns"], e["step"]))
     return data

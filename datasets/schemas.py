@@ -3,7 +3,7 @@
 ``racing.Telemetry`` (one message per drone per control step), ``racing.TelemetryBlock`` (the same
 signals for a second of steps, columnar, for the indexer), ``racing.RaceEvent`` (gate passed,
 crash, lap completed, finished) and ``racing.ArrayBlock`` (training batches: named arrays for all
-envs of one batch step). :data:`FILE_DESCRIPTOR_SET` is what MCAP Schema records carry, so any
+envs of one batch step) and ``racing.EpisodeSummary`` (one per finished training episode). :data:`FILE_DESCRIPTOR_SET` is what MCAP Schema records carry, so any
 protobuf reader (Foxglove, Rerun, ``mcap_protobuf``) decodes the files without our code.
 
 Telemetry uses only fixed-width fields (double, sfixed64, sfixed32, packed repeated double) and
@@ -60,6 +60,19 @@ _MESSAGES: dict[str, list[tuple[str, int, int, str]]] = {
         ("num_envs", FDP.TYPE_INT64, FDP.LABEL_OPTIONAL, ""),
         ("arrays", FDP.TYPE_MESSAGE, FDP.LABEL_REPEATED, ".racing.Array"),
     ],
+    "EpisodeSummary": [
+        ("t_ns", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),  # when the episode ended (training time)
+        ("batch_step", FDP.TYPE_INT64, FDP.LABEL_OPTIONAL, ""),
+        ("env_index", FDP.TYPE_INT64, FDP.LABEL_OPTIONAL, ""),
+        ("episode_index", FDP.TYPE_INT64, FDP.LABEL_OPTIONAL, ""),
+        ("episode_return", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
+        ("length_steps", FDP.TYPE_INT64, FDP.LABEL_OPTIONAL, ""),
+        ("outcome", FDP.TYPE_STRING, FDP.LABEL_OPTIONAL, ""),  # finished | crash | timeout
+        ("crash_reason", FDP.TYPE_STRING, FDP.LABEL_OPTIONAL, ""),
+        ("gates_passed", FDP.TYPE_INT64, FDP.LABEL_OPTIONAL, ""),
+        ("lap_times_s", FDP.TYPE_DOUBLE, FDP.LABEL_REPEATED, ""),
+        ("max_speed_mps", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
+    ],
     "RaceEvent": [
         ("t_ns", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
         ("step", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
@@ -103,4 +116,5 @@ Telemetry = message_class("Telemetry")
 TelemetryBlock = message_class("TelemetryBlock")
 ArrayBlock = message_class("ArrayBlock")
 RaceEvent = message_class("RaceEvent")
+EpisodeSummary = message_class("EpisodeSummary")
 Array = message_class("Array")
