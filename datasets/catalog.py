@@ -23,7 +23,8 @@ from datasets.tables import SCHEMAS
 from sim.errors import BadInputError
 
 CATALOG_FILE = "catalog.duckdb"
-_DUCK_TYPES = {pa.string(): "VARCHAR", pa.int64(): "BIGINT", pa.float64(): "DOUBLE", pa.bool_(): "BOOLEAN",
+_DUCK_TYPES = {pa.string(): "VARCHAR", pa.int64(): "BIGINT", pa.float64(): "DOUBLE", pa.float32(): "FLOAT",
+               pa.bool_(): "BOOLEAN",
                pa.timestamp("us"): "TIMESTAMP"}
 
 NAMED_VIEWS = {

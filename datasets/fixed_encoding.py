@@ -92,47 +92,60 @@ class Layout:
         self.columns = [s.value for s in self.segments if s.kind != "const"]
         offsets = np.cumsum([0] + [s.size for s in self.segments])
         self._template = np.zeros(self.length, dtype=np.uint8)
-        self._slots: list[tuple[str, str, int]] = []
+        slots: dict[str, list[tuple[str, int]]] = {"f8": [], "i8": [], "i4": [], "v5": []}
         for segment, offset in zip(self.segments, offsets[:-1], strict=True):
             if segment.kind == "const":
                 self._template[offset : offset + segment.size] = np.frombuffer(segment.value, dtype=np.uint8)
             else:
-                self._slots.append((segment.kind, segment.value, int(offset)))
+                slots[segment.kind].append((segment.value, int(offset)))
+        # per kind: the column names and the byte positions of their values, for one fancy-indexed copy
+        self._kinds = []
+        for kind, entries in slots.items():
+            if not entries:
+                continue
+            width = {"f8": 8, "i8": 8, "i4": 4, "v5": 5}[kind]
+            names = [name for name, _ in entries]
+            positions = np.concatenate([np.arange(offset, offset + width) for _, offset in entries])
+            self._kinds.append((kind, names, positions))
 
     def encode(self, columns: dict[str, np.ndarray], n: int) -> np.ndarray:
         """``n`` messages as an ``[n, length]`` uint8 array (row i = message i)."""
+        return self._encode(lambda kind, names, dtype: np.stack(
+            [np.broadcast_to(np.asarray(columns[name]), (n,)) for name in names], axis=1).astype(dtype), n)
+
+    def matrix_encoder(self, column_order: list[str]):  # noqa: ANN201 - returns a closure
+        """``encode(matrix)`` for float64 matrices whose columns follow ``column_order`` (one gather per kind)."""
+        where = {name: k for k, name in enumerate(column_order)}
+        picks = {kind: np.array([where[name] for name in names]) for kind, names, _ in self._kinds}
+        return lambda matrix: self._encode(lambda kind, names, dtype: matrix[:, picks[kind]].astype(dtype), matrix.shape[0])
+
+    def _encode(self, values_of, n: int) -> np.ndarray:  # noqa: ANN001
         out = np.empty((n, self.length), dtype=np.uint8)
         out[:] = self._template
-        for kind, name, offset in self._slots:
-            values = np.broadcast_to(np.asarray(columns[name]), (n,))
-            if kind == "f8":
-                out[:, offset : offset + 8] = values.astype("<f8").view(np.uint8).reshape(n, 8)
-            elif kind == "i8":
-                out[:, offset : offset + 8] = values.astype("<i8").view(np.uint8).reshape(n, 8)
-            elif kind == "i4":
-                out[:, offset : offset + 4] = values.astype("<i4").view(np.uint8).reshape(n, 4)
-            else:  # v5
-                v = values.astype(np.uint64)
-                for i in range(5):
-                    byte = (v >> np.uint64(7 * i)) & np.uint64(0x7F)
-                    out[:, offset + i] = (byte | np.uint64(0x80 if i < 4 else 0)).astype(np.uint8)
+        for kind, names, positions in self._kinds:
+            values = np.ascontiguousarray(values_of(kind, names, {"f8": "<f8", "i8": "<i8", "i4": "<i4", "v5": np.uint64}[kind]))
+            if kind == "v5":
+                shifts = np.arange(5, dtype=np.uint64) * np.uint64(7)
+                groups = (values[:, :, None] >> shifts) & np.uint64(0x7F)  # [n, k, 5]
+                groups[:, :, :4] |= np.uint64(0x80)
+                out[:, positions] = groups.astype(np.uint8).reshape(n, -1)
+            else:
+                out[:, positions] = values.view(np.uint8).reshape(n, -1)
         return out
 
     def decode(self, data: np.ndarray) -> dict[str, np.ndarray]:
         """Columns from an ``[n, length]`` uint8 array written by :meth:`encode`."""
         out = {}
-        for kind, name, offset in self._slots:
-            if kind == "f8":
-                out[name] = data[:, offset : offset + 8].copy().view("<f8")[:, 0]
-            elif kind == "i8":
-                out[name] = data[:, offset : offset + 8].copy().view("<i8")[:, 0]
-            elif kind == "i4":
-                out[name] = data[:, offset : offset + 4].copy().view("<i4")[:, 0]
+        n = data.shape[0]
+        for kind, names, positions in self._kinds:
+            raw = np.ascontiguousarray(data[:, positions])
+            if kind == "v5":
+                groups = raw.reshape(n, len(names), 5).astype(np.uint64) & np.uint64(0x7F)
+                values = (groups << (np.arange(5, dtype=np.uint64) * np.uint64(7))).sum(axis=2).astype(np.int64)
             else:
-                v = np.zeros(data.shape[0], dtype=np.uint64)
-                for i in range(5):
-                    v |= (data[:, offset + i].astype(np.uint64) & np.uint64(0x7F)) << np.uint64(7 * i)
-                out[name] = v.astype(np.int64)
+                values = raw.view({"f8": "<f8", "i8": "<i8", "i4": "<i4"}[kind]).reshape(n, len(names))
+            for k, name in enumerate(names):
+                out[name] = values[:, k].copy()
         return out
 
 

@@ -117,18 +117,30 @@ def rollout_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict
     for e in gate_events:
         passes.append({**key, "lap_id": lap_ids.get(e["lap_index"]), "lap_index": e["lap_index"], "gate_index": e["gate_index"],
                        "t_ns": e["t_ns"], "speed_mps": e["speed_mps"], "margin_m": e["margin_m"]})
-    telemetry = None
-    if n:
-        columns = {TELEMETRY_RENAMES.get(name, name): values for name, values in tel.items() if name not in ("step",)}
-        columns["step"] = tel["step"]
-        arrays = {}
-        for field in SCHEMAS["telemetry"]:
-            if field.name in key:
-                arrays[field.name] = pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, dtype=np.int32)), pa.array([key[field.name]]))
-            else:
-                arrays[field.name] = pa.array(columns[field.name], from_pandas=True).cast(field.type)  # NaN -> NULL
-        telemetry = pa.table(arrays)
+    telemetry = (key, [TELEMETRY_RENAMES.get(name, name) for name in data.telemetry_names], data.telemetry_matrix) if n else None
     return {"rollouts": [rollout], "laps": laps, "gate_passes": passes, "telemetry": telemetry}
+
+
+def telemetry_table(parts: list[tuple[dict[str, str], list[str], np.ndarray]]) -> pa.Table:
+    """One Arrow table from the telemetry matrices of many rollouts (a chunk per rollout, no big copies)."""
+    names = parts[0][1]
+    if any(p[1] != names for p in parts):
+        raise ValueError("telemetry blocks of one run have different columns")
+    where = {name: k for k, name in enumerate(names)}
+    columns = []
+    for field in SCHEMAS["telemetry"]:
+        chunks = []
+        for key, _, matrix in parts:  # matrix: [columns, rows]
+            n = matrix.shape[1]
+            if pa.types.is_string(field.type):  # rollout-level columns: a one-entry dictionary
+                indices = pa.array(np.zeros(n, dtype=np.int32))
+                chunks.append(pa.DictionaryArray.from_arrays(indices, pa.array([key[field.name]])).cast(pa.string()))
+            elif pa.types.is_integer(field.type):
+                chunks.append(pa.array(matrix[where[field.name]].astype(np.int64)))
+            else:
+                chunks.append(pa.array(matrix[where[field.name]].astype(np.float32), from_pandas=True))  # NaN -> NULL
+        columns.append(pa.chunked_array(chunks, type=field.type))
+    return pa.Table.from_arrays(columns, schema=SCHEMAS["telemetry"])
 
 
 def training_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict] | pa.Table]:
@@ -163,7 +175,8 @@ def _write_fragment(path: Path, table: pa.Table | None) -> None:
         return
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    pq.write_table(table, tmp, compression="zstd")
+    strings = [f.name for f in table.schema if pa.types.is_string(f.type)]
+    pq.write_table(table, tmp, compression="zstd", use_dictionary=strings)  # dictionaries only pay for strings
     os.replace(tmp, path)
 
 
@@ -182,7 +195,7 @@ def index_run(root: Path, experiment_id: str, run_id: str, *, index_dir: Path | 
     index_dir = index_dir or root / "index"
     run_dir = root / "logs" / experiment_id / run_id
     rows: dict[str, list] = {name: [] for name in ("rollouts", "laps", "gate_passes", "index_errors")}
-    telemetry: list[pa.Table] = []
+    telemetry: list[tuple[dict[str, str], list[str], np.ndarray]] = []
     report = IndexReport(runs=1)
     for path in sorted(run_dir.glob("*.mcap")):
         try:
@@ -200,11 +213,11 @@ def index_run(root: Path, experiment_id: str, run_id: str, *, index_dir: Path | 
             rows[name].extend(tables[name])
         if tables["telemetry"] is not None:
             telemetry.append(tables["telemetry"])
-            report.telemetry_rows += tables["telemetry"].num_rows
+            report.telemetry_rows += tables["telemetry"][2].shape[1]
         report.rollouts += len(tables["rollouts"])
     for name, table_rows in rows.items():
         _write_fragment(fragment_path(index_dir, name, experiment_id, run_id), _to_table(name, table_rows))
-    tel = pa.concat_tables(telemetry).cast(SCHEMAS["telemetry"]) if telemetry else None
+    tel = telemetry_table(telemetry) if telemetry else None
     _write_fragment(fragment_path(index_dir, "telemetry", experiment_id, run_id), tel)
     rollouts = rows["rollouts"]
     run_row = {"run_id": run_id, "kind": ",".join(sorted({r["kind"] for r in rollouts})), "n_rollouts": len(rollouts),

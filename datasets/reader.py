@@ -8,18 +8,24 @@ marked ``complete = False``.
 
 from __future__ import annotations
 
+import io
+import struct
+import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
+import lz4.frame
 import numpy as np
-from mcap.reader import make_reader
+import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.records import Attachment, Channel, Chunk, Message, Metadata
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from datasets import schemas
 from datasets.training_log import TRAIN_TOPICS
-from datasets.writer import RUN_METADATA, TOPICS
+from datasets.writer import INTEGER_COLUMNS, RUN_METADATA, TOPICS
 
 
 @dataclass
@@ -38,10 +44,105 @@ class RolloutData:
     metadata: dict[str, str] = field(default_factory=dict)
     attachments: dict[str, bytes] = field(default_factory=dict)
     telemetry: dict[str, np.ndarray] = field(default_factory=dict)
+    telemetry_matrix: np.ndarray | None = None  # [columns, rows] float64, the columns of telemetry_names
+    telemetry_names: list[str] = field(default_factory=list)
     events: list[dict] = field(default_factory=list)
     episodes: list[dict] = field(default_factory=list)  # training files: one summary per episode
     topics: set[str] = field(default_factory=set)
     error: str | None = None
+
+
+_MESSAGE_OPCODE = 0x05
+_ZSTD = zstandard.ZstdDecompressor()
+_DECOMPRESS = {
+    "": lambda data, size: data,
+    "zstd": lambda data, size: _ZSTD.decompress(data, max_output_size=size),
+    "lz4": lambda data, size: lz4.frame.decompress(data),
+}
+
+
+def _chunk_messages(handle: BinaryIO, offset: int, length: int, uncompressed: int,
+                    channels: dict[int, str]) -> Iterator[RawMessage]:
+    """The messages of one chunk, parsed with struct (the mcap package's record reader is pure Python)."""
+    handle.seek(offset)
+    record = handle.read(length)
+    # opcode u8, length u64, start u64, end u64, uncompressed size u64, crc u32, compression string, records u64 + bytes
+    (expected_crc, compression_len) = struct.unpack_from("<II", record, 1 + 8 + 8 + 8 + 8)
+    at = 1 + 8 + 8 + 8 + 8 + 4 + 4
+    compression = record[at : at + compression_len].decode()
+    at += compression_len
+    (records_len,) = struct.unpack_from("<Q", record, at)
+    data = _DECOMPRESS[compression](record[at + 8 : at + 8 + records_len], uncompressed)
+    if expected_crc and zlib.crc32(data) != expected_crc:
+        raise ValueError(f"chunk at byte {offset} fails its CRC")
+    pos, end = 0, len(data)
+    while pos < end:
+        opcode, length = data[pos], struct.unpack_from("<Q", data, pos + 1)[0]
+        if opcode == _MESSAGE_OPCODE:
+            channel_id, _, log_time = struct.unpack_from("<HIQ", data, pos + 9)
+            topic = channels.get(channel_id)
+            if topic is not None:
+                yield RawMessage(topic, log_time, data[pos + 9 + 22 : pos + 9 + length])
+        pos += 9 + length
+
+
+@dataclass
+class _Summary:
+    channels: dict[int, str]
+    chunks: list[tuple[int, int, int, frozenset[int]]]  # offset, length, uncompressed size, channel ids
+    metadata: list[tuple[int, int]]  # offset, length of each metadata record
+    attachments: list[tuple[int, int]]
+
+
+def _string(buf: bytes, at: int) -> tuple[str, int]:
+    (n,) = struct.unpack_from("<I", buf, at)
+    return buf[at + 4 : at + 4 + n].decode(), at + 4 + n
+
+
+def _read_summary(handle: BinaryIO) -> _Summary | None:
+    """The summary section parsed with struct (chunk indexes, channels, metadata and attachment indexes)."""
+    handle.seek(0, 2)
+    size = handle.tell()
+    if size < 8 + 29 + 8:
+        return None
+    handle.seek(size - 8 - 29)
+    footer = handle.read(29 + 8)
+    if footer[0] != 0x02 or footer[29:] != b"\x89MCAP0\r\n":
+        return None
+    summary_start, _ = struct.unpack_from("<QQ", footer, 9)
+    if summary_start == 0:
+        return None
+    handle.seek(summary_start)
+    buf = handle.read(size - 8 - 29 - summary_start)
+    out = _Summary({}, [], [], [])
+    pos = 0
+    while pos + 9 <= len(buf):
+        opcode, length = buf[pos], struct.unpack_from("<Q", buf, pos + 1)[0]
+        body = pos + 9
+        if opcode == 0x04:  # Channel: id u16, schema id u16, topic
+            (channel_id,) = struct.unpack_from("<H", buf, body)
+            out.channels[channel_id], _ = _string(buf, body + 4)
+        elif opcode == 0x08:  # ChunkIndex
+            _, _, offset, chunk_length, map_len = struct.unpack_from("<QQQQI", buf, body)
+            ids = frozenset(struct.unpack_from("<H", buf, body + 36 + 10 * k)[0] for k in range(map_len // 10))
+            at = body + 36 + map_len + 8  # skip message_index_length
+            _, at = _string(buf, at)  # compression
+            _, uncompressed = struct.unpack_from("<QQ", buf, at)
+            out.chunks.append((offset, chunk_length, uncompressed, ids))
+        elif opcode == 0x0D:  # MetadataIndex: offset, length, name
+            out.metadata.append(struct.unpack_from("<QQ", buf, body))
+        elif opcode == 0x0A:  # AttachmentIndex: offset, length, ...
+            out.attachments.append(struct.unpack_from("<QQ", buf, body))
+        pos = body + length
+    return out
+
+
+def _records_at(handle: BinaryIO, places: list[tuple[int, int]], kind: type) -> Iterator[object]:
+    """Metadata or attachment records at the offsets their summary indexes give."""
+    for offset, length in places:
+        handle.seek(offset)
+        record = handle.read(length)
+        yield kind.read(ReadDataStream(io.BytesIO(record[9:])))
 
 
 def iter_raw(path: Path, topics: Iterable[str] | None = None) -> tuple[Iterator[RawMessage], dict, dict, dict]:
@@ -50,19 +151,20 @@ def iter_raw(path: Path, topics: Iterable[str] | None = None) -> tuple[Iterator[
     Raises on a file without a valid summary; use :func:`salvage` for those.
     """
     handle = path.open("rb")
-    reader = make_reader(handle)
-    summary = reader.get_summary()
-    if summary is None or not summary.chunk_indexes:
+    summary = _read_summary(handle)
+    if summary is None or not summary.chunks:
         handle.close()
         raise ValueError("no summary (not closed cleanly)")
-    metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-    attachments = {a.name: a.data for a in reader.iter_attachments()}
-    channels = {c.id: c.topic for c in summary.channels.values()}
+    metadata = {m.name: dict(m.metadata) for m in _records_at(handle, summary.metadata, Metadata)}
+    attachments = {a.name: a.data for a in _records_at(handle, summary.attachments, Attachment)}
+    channels = summary.channels
+    wanted = {cid: topic for cid, topic in channels.items() if topics is None or topic in set(topics)}
 
     def messages() -> Iterator[RawMessage]:
         try:
-            for _, channel, message in reader.iter_messages(topics=list(topics) if topics else None, log_time_order=False):
-                yield RawMessage(channel.topic, message.log_time, message.data)
+            for offset, length, uncompressed, ids in summary.chunks:  # only the chunks that hold a wanted channel
+                if not ids.isdisjoint(wanted):
+                    yield from _chunk_messages(handle, offset, length, uncompressed, wanted)
         finally:
             handle.close()
 
@@ -103,9 +205,10 @@ def salvage(path: Path, topics: Iterable[str] | None = None) -> tuple[list[RawMe
     return messages, metadata, attachments, set(channels.values()), error
 
 
-def decode_block(data: bytes) -> dict[str, np.ndarray]:
+def decode_block(data: bytes) -> tuple[list[str], np.ndarray]:
+    """Column names and the [columns, rows] float64 matrix of one telemetry block."""
     block = schemas.TelemetryBlock.FromString(data)
-    return {column.name: np.frombuffer(column.data, dtype=column.dtype) for column in block.columns}
+    return list(block.column_names), np.frombuffer(block.values, dtype="<f8").reshape(len(block.column_names), block.rows)
 
 
 def _as_dict(message: object) -> dict:
@@ -139,10 +242,14 @@ def read_rollout(path: str | Path, *, telemetry: bool = True) -> RolloutData:
                        topics=present, error=error)
     blocks = [decode_block(m.data) for m in messages if m.topic == TOPICS["block"]]
     if blocks:
-        names = blocks[0].keys()
-        columns = {name: np.concatenate([b[name] for b in blocks]) for name in names}
-        order = np.argsort(columns["t_ns"], kind="stable")
-        data.telemetry = {name: values[order] for name, values in columns.items()}
+        names = blocks[0][0]
+        matrix = np.concatenate([values for _, values in blocks], axis=1)  # [columns, rows]
+        t_ns = matrix[names.index("t_ns")]
+        if np.any(t_ns[1:] < t_ns[:-1]):
+            matrix = matrix[:, np.argsort(t_ns, kind="stable")]
+        data.telemetry_matrix, data.telemetry_names = matrix, names
+        data.telemetry = {name: matrix[k].astype(np.int64) if name in INTEGER_COLUMNS else matrix[k]
+                          for k, name in enumerate(names)}
     data.episodes = [decode_episode(m.data) for m in messages if m.topic == TRAIN_TOPICS["episodes"]]
     data.events = sorted((decode_event(m.data) for m in messages if m.topic == TOPICS["events"]), key=lambda e: (e["t_ns"], e["step"]))
     return data

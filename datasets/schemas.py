@@ -48,11 +48,12 @@ _MESSAGES: dict[str, list[tuple[str, int, int, str]]] = {
         ("shape", FDP.TYPE_INT64, FDP.LABEL_REPEATED, ""),
         ("data", FDP.TYPE_BYTES, FDP.LABEL_OPTIONAL, ""),
     ],
-    "TelemetryBlock": [
+    "TelemetryBlock": [  # values: float64 little-endian, column-major [len(column_names), rows]
         ("t_ns_first", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
         ("t_ns_last", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
         ("rows", FDP.TYPE_INT64, FDP.LABEL_OPTIONAL, ""),
-        ("columns", FDP.TYPE_MESSAGE, FDP.LABEL_REPEATED, ".racing.Array"),
+        ("column_names", FDP.TYPE_STRING, FDP.LABEL_REPEATED, ""),
+        ("values", FDP.TYPE_BYTES, FDP.LABEL_OPTIONAL, ""),
     ],
     "ArrayBlock": [
         ("step", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),

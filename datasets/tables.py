@@ -1,4 +1,8 @@
-"""The Parquet tables of the index: their schemas (the SQL contract of DESIGN.md)."""
+"""The Parquet tables of the index: their schemas (the SQL contract of DESIGN.md).
+
+Telemetry values are stored as float32 (micrometres at 100 m, well below any sensor's noise) to
+halve what the indexer writes and DuckDB scans; times are int64 nanoseconds.
+"""
 
 from __future__ import annotations
 
@@ -33,15 +37,15 @@ SCHEMAS: dict[str, pa.Schema] = {
     ]),
     "telemetry": pa.schema([
         *ROLLOUT_COLUMNS, ("lap_index", pa.int64()), ("t_ns", pa.int64()), ("step", pa.int64()),
-        ("px_m", pa.float64()), ("py_m", pa.float64()), ("pz_m", pa.float64()),
-        ("vx_mps", pa.float64()), ("vy_mps", pa.float64()), ("vz_mps", pa.float64()), ("speed_mps", pa.float64()),
-        ("qx", pa.float64()), ("qy", pa.float64()), ("qz", pa.float64()), ("qw", pa.float64()),
-        ("wx_radps", pa.float64()), ("wy_radps", pa.float64()), ("wz_radps", pa.float64()),
-        ("collective_cmd_mps2", pa.float64()), ("wx_cmd_radps", pa.float64()), ("wy_cmd_radps", pa.float64()),
-        ("wz_cmd_radps", pa.float64()),
-        ("thrust0_n", pa.float64()), ("thrust1_n", pa.float64()), ("thrust2_n", pa.float64()), ("thrust3_n", pa.float64()),
-        ("throttle0", pa.float64()), ("throttle1", pa.float64()), ("throttle2", pa.float64()), ("throttle3", pa.float64()),
-        ("voltage_v", pa.float64()), ("current_a", pa.float64()), ("reward", pa.float64()), ("target_gate", pa.int64()),
+        ("px_m", pa.float32()), ("py_m", pa.float32()), ("pz_m", pa.float32()),
+        ("vx_mps", pa.float32()), ("vy_mps", pa.float32()), ("vz_mps", pa.float32()), ("speed_mps", pa.float32()),
+        ("qx", pa.float32()), ("qy", pa.float32()), ("qz", pa.float32()), ("qw", pa.float32()),
+        ("wx_radps", pa.float32()), ("wy_radps", pa.float32()), ("wz_radps", pa.float32()),
+        ("collective_cmd_mps2", pa.float32()), ("wx_cmd_radps", pa.float32()), ("wy_cmd_radps", pa.float32()),
+        ("wz_cmd_radps", pa.float32()),
+        ("thrust0_n", pa.float32()), ("thrust1_n", pa.float32()), ("thrust2_n", pa.float32()), ("thrust3_n", pa.float32()),
+        ("throttle0", pa.float32()), ("throttle1", pa.float32()), ("throttle2", pa.float32()), ("throttle3", pa.float32()),
+        ("voltage_v", pa.float32()), ("current_a", pa.float32()), ("reward", pa.float32()), ("target_gate", pa.int64()),
     ]),
     "index_errors": pa.schema([("run_id", pa.string()), ("path", pa.string()), ("error", pa.string())]),
 }

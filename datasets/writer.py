@@ -46,8 +46,18 @@ TOPICS = {
     "events": "/race/events",
 }
 RUN_METADATA = "run"
-BLOCK_COLUMNS = tuple(TELEMETRY.columns)
+# one float64 matrix row per rollout and step holds every telemetry value, in this order
+BLOCK_COLUMNS = (
+    "t_ns", "step", "px", "py", "pz", "vx", "vy", "vz", "qx", "qy", "qz", "qw", "wx", "wy", "wz",
+    "collective_cmd", "wcmdx", "wcmdy", "wcmdz", "f0", "f1", "f2", "f3", "u0", "u1", "u2", "u3",
+    "voltage_v", "current_a", "reward", "target_gate", "lap_index", "speed_mps",
+)  # fmt: skip
 INTEGER_COLUMNS = frozenset({"t_ns", "step", "target_gate", "lap_index"})
+_COL = {name: k for k, name in enumerate(BLOCK_COLUMNS)}
+_POSE_COLUMNS = ["t_sec", "t_nsec", "px", "py", "pz", "qx", "qy", "qz", "qw"]
+_ENCODE_TELEMETRY = TELEMETRY.matrix_encoder(list(BLOCK_COLUMNS))
+_ENCODE_TF = FRAME_TRANSFORM.matrix_encoder(_POSE_COLUMNS)
+_ENCODE_POSE = POSE_IN_FRAME.matrix_encoder(_POSE_COLUMNS)
 
 
 @dataclass
@@ -157,16 +167,17 @@ class RolloutLogger:
         self.dt_ns = int(round(control_dt_s * 1e9))
         self.block_steps = max(1, int(round(flush_every_s / control_dt_s)))
         self.step = 0
-        self._rows: list[np.ndarray] = []  # per logged step: [n, TELEMETRY.length] encoded messages
-        self._cols: list[dict[str, np.ndarray]] = []
-        self._active_rows: list[np.ndarray] = []
+        # the current second of telemetry: [block_steps, n, columns], and which rollouts were live
+        self._block = np.empty((self.block_steps, self.n, len(BLOCK_COLUMNS)))
+        self._block_live = np.zeros((self.block_steps, self.n), dtype=bool)
+        self._block_len = 0
         self.active = np.ones(self.n, dtype=bool)
         self.laps = np.zeros(self.n, dtype=np.int64)
 
     # -- per step ------------------------------------------------------------------------------
 
     def log_reset(self, state: QuadState, params: QuadParams) -> None:
-        zero = torch.zeros(self.n, dtype=state.p_world_m.dtype)
+        zero = torch.zeros(self.n, dtype=params.mass_kg.dtype)
         self._log(state, params, state.command_history[:, 0], zero, np.full(self.n, -1), self.active.copy())
 
     def log_step(self, state: QuadState, params: QuadParams, command: torch.Tensor, reward: torch.Tensor, info: StepInfo) -> None:
@@ -179,36 +190,31 @@ class RolloutLogger:
     def _log(self, state: QuadState, params: QuadParams, command: torch.Tensor, reward: torch.Tensor,
              target_gate: np.ndarray, active: np.ndarray) -> None:
         t_ns = self.step * self.dt_ns
-        p, v, q, w = (x.detach().cpu().double().numpy() for x in state[:4])
-        f = state.motor_thrust_n.detach().cpu().double().numpy()
-        f_max = (params.thrust_max_n * params.thrust_scale).detach().cpu().double().numpy()[:, None]
-        u = f / f_max
-        cmd = command.detach().cpu().double().numpy()
-        cols = {
-            "t_ns": np.full(self.n, t_ns), "step": np.full(self.n, self.step),
-            "px": p[:, 0], "py": p[:, 1], "pz": p[:, 2], "vx": v[:, 0], "vy": v[:, 1], "vz": v[:, 2],
-            "qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2], "qw": q[:, 3], "wx": w[:, 0], "wy": w[:, 1], "wz": w[:, 2],
-            "collective_cmd": cmd[:, 0], "wcmdx": cmd[:, 1], "wcmdy": cmd[:, 2], "wcmdz": cmd[:, 3],
-            "f0": f[:, 0], "f1": f[:, 1], "f2": f[:, 2], "f3": f[:, 3],
-            "u0": u[:, 0], "u1": u[:, 1], "u2": u[:, 2], "u3": u[:, 3],
-            "voltage_v": np.full(self.n, np.nan), "current_a": np.full(self.n, np.nan),  # nominal model: no battery
-            "reward": reward.detach().cpu().double().numpy(), "target_gate": target_gate, "lap_index": self.laps.copy(),
-            "speed_mps": np.linalg.norm(v, axis=1),
-        }
-        pose_cols = {"t_sec": np.full(self.n, t_ns // 1_000_000_000), "t_nsec": np.full(self.n, t_ns % 1_000_000_000),
-                     "px": cols["px"], "py": cols["py"], "pz": cols["pz"],
-                     "qx": cols["qx"], "qy": cols["qy"], "qz": cols["qz"], "qw": cols["qw"]}
-        tf = FRAME_TRANSFORM.encode(pose_cols, self.n)
-        pose = POSE_IN_FRAME.encode(pose_cols, self.n)
-        telemetry = TELEMETRY.encode(cols, self.n)
+        f_max = params.thrust_max_n * params.thrust_scale
+        x = torch.cat((*state[:5], command, reward[:, None], f_max[:, None]), -1).detach().double().cpu().numpy()
+        # x columns: p 0-2, v 3-5, q 6-9, w 10-12, f 13-16, command 17-20, reward 21, f_max 22
+        m = self._block[self._block_len]
+        m[:, 0], m[:, 1] = t_ns, self.step
+        m[:, 2:15] = x[:, 0:13]
+        m[:, 15:19] = x[:, 17:21]
+        m[:, 19:23] = x[:, 13:17]
+        m[:, 23:27] = x[:, 13:17] / x[:, 22:23]
+        m[:, 27:29] = np.nan  # nominal model: no battery
+        m[:, 29] = x[:, 21]
+        m[:, 30], m[:, 31] = target_gate, self.laps
+        m[:, 32] = np.sqrt((x[:, 3:6] ** 2).sum(1))
+        pose = np.empty((self.n, len(_POSE_COLUMNS)))
+        pose[:, 0], pose[:, 1] = t_ns // 1_000_000_000, t_ns % 1_000_000_000
+        pose[:, 2:5], pose[:, 5:9] = x[:, 0:3], x[:, 6:10]
+        tf, pose_msg, telemetry = _ENCODE_TF(pose), _ENCODE_POSE(pose), _ENCODE_TELEMETRY(m)
         for i in np.flatnonzero(active):
             rollout = self.files[i]
-            rollout.tf.log(tf[i].tobytes(), log_time=t_ns)
-            rollout.pose.log(pose[i].tobytes(), log_time=t_ns)
-            rollout.telemetry.log(telemetry[i].tobytes(), log_time=t_ns)
-        self._cols.append(cols)
-        self._active_rows.append(active)
-        if len(self._cols) >= self.block_steps:
+            rollout.tf.base.log(tf[i].tobytes(), t_ns, None)
+            rollout.pose.base.log(pose_msg[i].tobytes(), t_ns, None)
+            rollout.telemetry.base.log(telemetry[i].tobytes(), t_ns, None)
+        self._block_live[self._block_len] = active
+        self._block_len += 1
+        if self._block_len >= self.block_steps:
             self._write_blocks(flush=True)
 
     def _events(self, info: StepInfo, active: np.ndarray) -> None:
@@ -241,32 +247,27 @@ class RolloutLogger:
 
     def _write_blocks(self, *, flush: bool, only: np.ndarray | None = None) -> None:
         """Per rollout: close the per-step chunk, write pending events and the telemetry block."""
-        active = np.stack(self._active_rows) if self._cols else np.zeros((0, self.n), dtype=bool)  # [T, n]
-        stacked = {name: np.stack([c[name] for c in self._cols]) for name in BLOCK_COLUMNS} if self._cols else {}
-        targets = np.flatnonzero(active.any(0) | self._has_events()) if only is None else only
+        live = self._block_live[: self._block_len]
+        targets = np.flatnonzero(live.any(0) | self._has_events()) if only is None else only
         for i in targets:
             rollout = self.files[i]
             rollout.writer.flush()  # close the chunk of per-step messages
             for data, t_ns in rollout.pending_events:
                 rollout.events.log(data, log_time=t_ns)
             rollout.pending_events.clear()
-            rows = active[:, i]
+            rows = live[:, i]
             if rows.any():
-                t_ns = stacked["t_ns"][rows, i]
-                block = schemas.TelemetryBlock(t_ns_first=int(t_ns[0]), t_ns_last=int(t_ns[-1]), rows=int(rows.sum()))
-                for name in BLOCK_COLUMNS:
-                    dtype = "<i8" if name in INTEGER_COLUMNS else "<f8"
-                    values = stacked[name][rows, i].astype(dtype)
-                    block.columns.add(name=name, dtype=dtype, shape=[values.shape[0]], data=values.tobytes())
+                values = self._block[: self._block_len][rows, i]
+                block = schemas.TelemetryBlock(t_ns_first=int(values[0, 0]), t_ns_last=int(values[-1, 0]),
+                                               rows=values.shape[0], column_names=BLOCK_COLUMNS,
+                                               values=np.ascontiguousarray(values.T, dtype="<f8").tobytes())
                 rollout.block.log(block.SerializeToString(), log_time=block.t_ns_last)
             if flush:
                 rollout.writer.flush()  # events and block in a chunk of their own
         if only is None:
-            self._cols.clear()
-            self._active_rows.clear()
+            self._block_len = 0
         else:
-            for rows in self._active_rows:
-                rows[only] = False
+            self._block_live[:, only] = False
 
     def _has_events(self) -> np.ndarray:
         return np.array([bool(f.pending_events) for f in self.files])
