@@ -69,22 +69,23 @@ def bench_training_blocks(tmp: Path, num_envs: int, steps: int) -> dict:
 
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
-    arrays = {"p_world_m": rng.normal(size=(num_envs, 3)), "v_world_mps": rng.normal(size=(num_envs, 3)),
-              "q_world_from_body_xyzw": rng.normal(size=(num_envs, 4)), "omega_body_radps": rng.normal(size=(num_envs, 3)),
-              "action": rng.uniform(-1, 1, (num_envs, 4)), "reward": rng.normal(size=num_envs)}
-    arrays = {k: v.astype(np.float32) for k, v in arrays.items()}
-    arrays |= {"done": np.zeros(num_envs, dtype=bool), "next_gate": np.zeros(num_envs, dtype=np.int8)}
+
+    def batch() -> dict[str, np.ndarray]:  # random state-like data: compresses about as badly as real states
+        arrays = {"p_world_m": rng.normal(size=(num_envs, 3)) * 5, "v_world_mps": rng.normal(size=(num_envs, 3)) * 10,
+                  "q_world_from_body_xyzw": rng.normal(size=(num_envs, 4)), "omega_body_radps": rng.normal(size=(num_envs, 3)),
+                  "action": rng.uniform(-1, 1, (num_envs, 4)), "reward": rng.normal(size=num_envs)}
+        arrays = {k: v.astype(np.float32) for k, v in arrays.items()}
+        return arrays | {"done": rng.random(num_envs) < 0.01, "next_gate": rng.integers(0, 7, num_envs).astype(np.int8)}
+
+    pool = [batch() for _ in range(24)]  # 24 distinct batches (~7 MB): more than a 4 MB chunk, so no free repeats
     path = tmp / "train.mcap"
     info = RolloutInfo("bench", "train", "worker-0", kind="train")
     started = time.perf_counter()
     with TrainingLogger(path, info, policy=TrainingLogPolicy()) as log:
         for step in range(steps):
-            for value in arrays.values():  # new data every step, as a training loop has
-                if value.dtype.kind == "f":
-                    value[:1] += 1
-            log.log_batch(step, arrays)
+            log.log_batch(step, pool[step % len(pool)])
     elapsed = time.perf_counter() - started
-    bytes_per_step = sum(v.nbytes for v in arrays.values()) / num_envs
+    bytes_per_step = sum(v.nbytes for v in pool[0].values()) / num_envs
     size = path.stat().st_size
     path.unlink()
     return {"benchmark": "training_blocks", "num_envs": num_envs, "batch_steps": steps,
