@@ -244,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-logging-") as tmp_name:
         tmp = Path(tmp_name)
         if "eval" in chosen:
-            _emit(bench_eval_logging(tmp, 4 if q else 16, 50 if q else 1000, False, 1 if q else 2))
+            _emit(bench_eval_logging(tmp, 4 if q else 16, 50 if q else 1000, False, 1 if q else 3))
         if "blocks" in chosen:
             _emit(bench_training_blocks(tmp, 256 if q else 4096, 10 if q else 300))
         if "indexing" in chosen:

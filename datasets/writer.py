@@ -141,11 +141,86 @@ class _RolloutFile:
             self.open = False
 
 
+class _Sink:
+    """The file side of a RolloutLogger: per-step matrices and events in, MCAP files out (numpy only)."""
+
+    def __init__(self, paths: list[Path], infos: list[RolloutInfo], track: TrackSpec, *, control_dt_s: float,
+                 attachments: dict[str, tuple[str, bytes]], flush_every_s: float, compression: str) -> None:
+        options = write_options(compression=compression)
+        self.files = [_RolloutFile(Path(p), info, track, attachments, options) for p, info in zip(paths, infos, strict=True)]
+        self.n = len(self.files)
+        self.block_steps = max(1, int(round(flush_every_s / control_dt_s)))
+        # the current second of telemetry: [block_steps, n, columns], and which rollouts were live
+        self._block = np.empty((self.block_steps, self.n, len(BLOCK_COLUMNS)))
+        self._block_live = np.zeros((self.block_steps, self.n), dtype=bool)
+        self._block_len = 0
+        self.open = np.ones(self.n, dtype=bool)
+
+    def step(self, matrix: np.ndarray, active: np.ndarray, events: list[tuple[int, bytes, int]]) -> None:
+        """One step: ``matrix`` [n, len(BLOCK_COLUMNS)] for every rollout, written for the active ones."""
+        for i, data, t_ns in events:
+            self.files[i].pending_events.append((data, t_ns))
+        t_ns = int(matrix[0, 0])
+        pose = np.empty((self.n, len(_POSE_COLUMNS)))
+        pose[:, 0], pose[:, 1] = t_ns // 1_000_000_000, t_ns % 1_000_000_000
+        pose[:, 2:5], pose[:, 5:9] = matrix[:, _COL["px"] : _COL["pz"] + 1], matrix[:, _COL["qx"] : _COL["qw"] + 1]
+        tf, pose_msg, telemetry = _ENCODE_TF(pose), _ENCODE_POSE(pose), _ENCODE_TELEMETRY(matrix)
+        for i in np.flatnonzero(active):
+            rollout = self.files[i]
+            rollout.tf.base.log(tf[i].tobytes(), t_ns, None)
+            rollout.pose.base.log(pose_msg[i].tobytes(), t_ns, None)
+            rollout.telemetry.base.log(telemetry[i].tobytes(), t_ns, None)
+        self._block[self._block_len] = matrix
+        self._block_live[self._block_len] = active
+        self._block_len += 1
+        if self._block_len >= self.block_steps:
+            self._write_blocks(flush=True)
+
+    def _write_blocks(self, *, flush: bool, only: np.ndarray | None = None) -> None:
+        """Per rollout: close the per-step chunk, write pending events and the telemetry block."""
+        live = self._block_live[: self._block_len]
+        has_events = np.array([bool(f.pending_events) for f in self.files])
+        targets = np.flatnonzero((live.any(0) | has_events) & self.open) if only is None else only
+        for i in targets:
+            rollout = self.files[i]
+            rollout.writer.flush()  # close the chunk of per-step messages
+            for data, t_ns in rollout.pending_events:
+                rollout.events.log(data, log_time=t_ns)
+            rollout.pending_events.clear()
+            rows = live[:, i]
+            if rows.any():
+                values = self._block[: self._block_len][rows, i]
+                block = schemas.TelemetryBlock(t_ns_first=int(values[0, 0]), t_ns_last=int(values[-1, 0]),
+                                               rows=values.shape[0], column_names=BLOCK_COLUMNS,
+                                               values=np.ascontiguousarray(values.T, dtype="<f8").tobytes())
+                rollout.block.log(block.SerializeToString(), log_time=block.t_ns_last)
+            if flush:
+                rollout.writer.flush()  # events and block in a chunk of their own
+        if only is None:
+            self._block_len = 0
+        else:
+            self._block_live[:, only] = False
+
+    def end(self, indices: np.ndarray, events: list[tuple[int, bytes, int]]) -> None:
+        for i, data, t_ns in events:
+            self.files[i].pending_events.append((data, t_ns))
+        self._write_blocks(flush=False, only=indices)
+        for i in indices:
+            self.files[i].close()
+        self.open[indices] = False
+
+    def close(self) -> None:
+        self.end(np.flatnonzero(self.open), [])
+
+
 class RolloutLogger:
     """Streams N rollouts (one per env of a batched env) into N MCAP files.
 
     Call :meth:`log_reset` once with the initial state, :meth:`log_step` after every env step,
     and :meth:`end` for each rollout that has finished (or :meth:`close` for all).
+
+    The front turns tensors into one float64 matrix per step and event records; the :class:`_Sink`
+    encodes and writes them (a separate object, so it can move to a writer process later).
     """
 
     def __init__(
@@ -161,18 +236,16 @@ class RolloutLogger:
     ) -> None:
         if len(paths) != len(infos):
             raise ValueError("one RolloutInfo per path")
-        options = write_options(compression=compression)
-        self.files = [_RolloutFile(Path(p), info, track, attachments or {}, options) for p, info in zip(paths, infos, strict=True)]
-        self.n = len(self.files)
+        self.n = len(paths)
         self.dt_ns = int(round(control_dt_s * 1e9))
-        self.block_steps = max(1, int(round(flush_every_s / control_dt_s)))
         self.step = 0
-        # the current second of telemetry: [block_steps, n, columns], and which rollouts were live
-        self._block = np.empty((self.block_steps, self.n, len(BLOCK_COLUMNS)))
-        self._block_live = np.zeros((self.block_steps, self.n), dtype=bool)
-        self._block_len = 0
         self.active = np.ones(self.n, dtype=bool)
         self.laps = np.zeros(self.n, dtype=np.int64)
+        self._events_out: list[tuple[int, bytes, int]] = []
+        args = ([Path(p) for p in paths], list(infos), track)
+        kwargs = {"control_dt_s": control_dt_s, "attachments": attachments or {}, "flush_every_s": flush_every_s,
+                  "compression": compression}
+        self._sink = _Sink(*args, **kwargs)
 
     # -- per step ------------------------------------------------------------------------------
 
@@ -193,7 +266,7 @@ class RolloutLogger:
         f_max = params.thrust_max_n * params.thrust_scale
         x = torch.cat((*state[:5], command, reward[:, None], f_max[:, None]), -1).detach().double().cpu().numpy()
         # x columns: p 0-2, v 3-5, q 6-9, w 10-12, f 13-16, command 17-20, reward 21, f_max 22
-        m = self._block[self._block_len]
+        m = np.empty((self.n, len(BLOCK_COLUMNS)))
         m[:, 0], m[:, 1] = t_ns, self.step
         m[:, 2:15] = x[:, 0:13]
         m[:, 15:19] = x[:, 17:21]
@@ -203,19 +276,8 @@ class RolloutLogger:
         m[:, 29] = x[:, 21]
         m[:, 30], m[:, 31] = target_gate, self.laps
         m[:, 32] = np.sqrt((x[:, 3:6] ** 2).sum(1))
-        pose = np.empty((self.n, len(_POSE_COLUMNS)))
-        pose[:, 0], pose[:, 1] = t_ns // 1_000_000_000, t_ns % 1_000_000_000
-        pose[:, 2:5], pose[:, 5:9] = x[:, 0:3], x[:, 6:10]
-        tf, pose_msg, telemetry = _ENCODE_TF(pose), _ENCODE_POSE(pose), _ENCODE_TELEMETRY(m)
-        for i in np.flatnonzero(active):
-            rollout = self.files[i]
-            rollout.tf.base.log(tf[i].tobytes(), t_ns, None)
-            rollout.pose.base.log(pose_msg[i].tobytes(), t_ns, None)
-            rollout.telemetry.base.log(telemetry[i].tobytes(), t_ns, None)
-        self._block_live[self._block_len] = active
-        self._block_len += 1
-        if self._block_len >= self.block_steps:
-            self._write_blocks(flush=True)
+        events, self._events_out = self._events_out, []
+        self._sink.step(m, active, events)
 
     def _events(self, info: StepInfo, active: np.ndarray) -> None:
         passed = info.gate_passed.cpu().numpy() & active
@@ -243,34 +305,7 @@ class RolloutLogger:
             self._event(i, schemas.RaceEvent(t_ns=t_ns, step=self.step, kind="finished", lap_index=int(self.laps[i])), t_ns)
 
     def _event(self, i: int, event: object, t_ns: int) -> None:
-        self.files[i].pending_events.append((event.SerializeToString(), t_ns))
-
-    def _write_blocks(self, *, flush: bool, only: np.ndarray | None = None) -> None:
-        """Per rollout: close the per-step chunk, write pending events and the telemetry block."""
-        live = self._block_live[: self._block_len]
-        targets = np.flatnonzero(live.any(0) | self._has_events()) if only is None else only
-        for i in targets:
-            rollout = self.files[i]
-            rollout.writer.flush()  # close the chunk of per-step messages
-            for data, t_ns in rollout.pending_events:
-                rollout.events.log(data, log_time=t_ns)
-            rollout.pending_events.clear()
-            rows = live[:, i]
-            if rows.any():
-                values = self._block[: self._block_len][rows, i]
-                block = schemas.TelemetryBlock(t_ns_first=int(values[0, 0]), t_ns_last=int(values[-1, 0]),
-                                               rows=values.shape[0], column_names=BLOCK_COLUMNS,
-                                               values=np.ascontiguousarray(values.T, dtype="<f8").tobytes())
-                rollout.block.log(block.SerializeToString(), log_time=block.t_ns_last)
-            if flush:
-                rollout.writer.flush()  # events and block in a chunk of their own
-        if only is None:
-            self._block_len = 0
-        else:
-            self._block_live[:, only] = False
-
-    def _has_events(self) -> np.ndarray:
-        return np.array([bool(f.pending_events) for f in self.files])
+        self._events_out.append((int(i), event.SerializeToString(), t_ns))
 
     # -- ending --------------------------------------------------------------------------------
 
@@ -285,13 +320,14 @@ class RolloutLogger:
             for i, kind in zip(indices, outcome, strict=True):
                 if kind == "timeout":
                     self._event(int(i), schemas.RaceEvent(t_ns=t_ns, step=self.step, kind="timeout", lap_index=int(self.laps[i])), t_ns)
-        self._write_blocks(flush=False, only=indices)
-        for i in indices:
-            self.files[i].close()
+        events, self._events_out = self._events_out, []
+        self._sink.end(indices, events)
         self.active[indices] = False
 
     def close(self) -> None:
+        """Finish every rollout still open and close the files."""
         self.end(np.flatnonzero(self.active))
+        self._sink.close()
 
     def __enter__(self) -> RolloutLogger:
         return self

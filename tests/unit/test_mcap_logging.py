@@ -102,3 +102,4 @@ def test_a_truncated_file_keeps_every_complete_chunk(logged_storage, tmp_path, f
         assert rows % 100 == 0 or rows == len(full.telemetry["step"])
     # about the share of the file that is left (blocks are flushed every second)
     assert rows >= (fraction - 0.1) * len(full.telemetry["step"]) - 100
+
