@@ -251,22 +251,43 @@ def _stale(root: Path, index_dir: Path, experiment_id: str, run_id: str) -> bool
     return run_dir.stat().st_mtime > built or any(p.stat().st_mtime > built for p in run_dir.glob("*.mcap"))
 
 
+def _prune(index_dir: Path, logs: Path, wanted: set[str] | None) -> None:
+    """Remove the fragments of runs and experiments whose logs no longer exist."""
+    for table in TABLES:
+        for partition in sorted((index_dir / table).glob("experiment_id=*")):
+            experiment = partition.name.split("=", 1)[1]
+            if wanted is not None and experiment not in wanted:
+                continue
+            if not (logs / experiment).is_dir():
+                shutil.rmtree(partition, ignore_errors=True)
+                continue
+            for fragment in partition.glob("run-*.parquet"):
+                if not (logs / experiment / fragment.stem.removeprefix("run-")).is_dir():
+                    fragment.unlink(missing_ok=True)
+
+
 def index(root: str | Path, *, experiments: Iterable[str] | None = None, rebuild: bool = False) -> IndexReport:
     """Index every run under ``<root>/logs`` (only the changed ones unless ``rebuild``), then the catalog.
 
-    ``rebuild`` recreates the whole index from the logs into a new folder and swaps it in.
+    ``rebuild`` recreates the whole index from the logs into a new folder and swaps it in (with
+    ``experiments``, only their partitions are recreated). Fragments of runs whose logs are gone
+    are removed.
     """
     from datasets.catalog import build_catalog  # late: the catalog imports the table list
 
     root = Path(root)
     logs = root / "logs"
     index_dir = root / "index"
-    target = root / f"index.new{os.getpid()}" if rebuild else index_dir
     wanted = set(experiments) if experiments is not None else None
+    swap = rebuild and wanted is None
+    target = root / f"index.new{os.getpid()}" if swap else index_dir
     total = IndexReport()
     for exp_dir in sorted(p for p in logs.glob("*") if p.is_dir()) if logs.exists() else []:
         if wanted is not None and exp_dir.name not in wanted:
             continue
+        if rebuild and not swap:
+            for table in TABLES:
+                shutil.rmtree(index_dir / table / f"experiment_id={exp_dir.name}", ignore_errors=True)
         touched = False
         for run_dir in sorted(p for p in exp_dir.glob("*") if p.is_dir()):
             if not rebuild and not _stale(root, index_dir, exp_dir.name, run_dir.name):
@@ -277,13 +298,15 @@ def index(root: str | Path, *, experiments: Iterable[str] | None = None, rebuild
                 setattr(total, name, getattr(total, name) + getattr(report, name))
         if touched or rebuild:
             _write_experiment(root, target, exp_dir.name)
-    if rebuild:
+    if swap:
         old = root / f"index.old{os.getpid()}"
         if index_dir.exists():
             os.replace(index_dir, old)
         if target.exists():
             os.replace(target, index_dir)
         shutil.rmtree(old, ignore_errors=True)
+    else:
+        _prune(index_dir, logs, wanted)
     build_catalog(root)
     return total
 

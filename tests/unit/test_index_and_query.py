@@ -171,3 +171,21 @@ def test_fragments_are_hive_partitioned_parquet(indexed):
     root, _, _ = indexed
     table = pq.read_table(root / "index/laps/experiment_id=exp-a/run-baseline.parquet")
     assert table.num_rows == 9 and "experiment_id" not in table.column_names  # it lives in the path
+
+
+def test_removed_runs_leave_the_index_and_partial_rebuilds_keep_other_experiments(indexed, tmp_path):
+    root, _, _ = indexed
+    work = tmp_path / "store"
+    shutil.copytree(root / "logs", work / "logs")
+    shutil.copytree(root / "logs/exp-a", work / "logs/exp-b")
+    index(work)
+    assert _query(work, "SELECT count(*) AS n FROM rollouts")[0]["n"] == 10
+    index(work, experiments=["exp-b"], rebuild=True)  # only exp-b is recreated; exp-a stays
+    assert _query(work, "SELECT experiment_id, count(*) AS n FROM rollouts GROUP BY ALL ORDER BY ALL") == [
+        {"experiment_id": "exp-a", "n": 5}, {"experiment_id": "exp-b", "n": 5}]
+    shutil.rmtree(work / "logs/exp-b/drop")
+    index(work)
+    assert _query(work, "SELECT count(*) AS n FROM rollouts WHERE experiment_id = 'exp-b'")[0]["n"] == 3
+    shutil.rmtree(work / "logs/exp-b")
+    index(work)
+    assert _query(work, "SELECT DISTINCT experiment_id FROM laps") == [{"experiment_id": "exp-a"}]

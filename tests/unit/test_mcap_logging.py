@@ -8,7 +8,6 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from datasets.reader import read_rollout
-from datasets.writer import TOPICS
 
 
 def _decoded(path):

@@ -103,7 +103,6 @@ def test_a_lap_ends_at_the_last_gate_and_success_after_the_configured_laps():
     env = _env(laps=1)
     track = env.track
     lap_times, success_steps = [], []
-    t = 0.0
     for gate in range(track.num_gates):
         centre = track.center_world_m[gate]
         direction = track.world_from_gate[gate][:, 0]
