@@ -46,6 +46,15 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _python() -> str:
+    """How to call this interpreter from the repository root (``.venv/bin/python`` after make)."""
+    exe = Path(sys.executable)
+    try:
+        return str(exe.relative_to(Path.cwd()))
+    except ValueError:
+        return "python"
+
+
 def _git_sha() -> str:
     done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False,
                           cwd=Path(__file__).resolve().parents[1])
@@ -126,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
         report = index(root, experiments=[experiment])
         console.print(
             f"logged {len(summaries)} rollouts to {root / 'logs' / experiment} ({report.telemetry_rows} telemetry rows"
-            f" indexed); query them:\n  python -m platform.query --storage {root} "
+            f" indexed); query them:\n  {_python()} -m platform.query --storage {root} "
             f"\"SELECT rollout_id, lap_time_s, max_speed_kmh FROM lap_times WHERE experiment_id = '{experiment}'\"",
             highlight=False,
         )
