@@ -31,7 +31,7 @@ import torch
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
 from datasets import schemas
-from datasets.fixed_encoding import FRAME_TRANSFORM, POSE_IN_FRAME, TELEMETRY
+from datasets.fixed_encoding import FRAME_TRANSFORM, POSE_IN_FRAME, TELEMETRY, Layout
 from sim.quadrotor import QuadParams, QuadState
 from sim.race import StepInfo
 from sim.task import CrashReason
@@ -53,11 +53,11 @@ BLOCK_COLUMNS = (
     "voltage_v", "current_a", "reward", "target_gate", "lap_index", "speed_mps",
 )  # fmt: skip
 INTEGER_COLUMNS = frozenset({"t_ns", "step", "target_gate", "lap_index"})
-_COL = {name: k for k, name in enumerate(BLOCK_COLUMNS)}
-_POSE_COLUMNS = ["t_sec", "t_nsec", "px", "py", "pz", "qx", "qy", "qz", "qw"]
-_ENCODE_TELEMETRY = TELEMETRY.matrix_encoder(list(BLOCK_COLUMNS))
-_ENCODE_TF = FRAME_TRANSFORM.matrix_encoder(_POSE_COLUMNS)
-_ENCODE_POSE = POSE_IN_FRAME.matrix_encoder(_POSE_COLUMNS)
+# the three per-step messages side by side in one row: one vectorised encoding per step
+_STEP_MESSAGES = Layout(FRAME_TRANSFORM.segments, POSE_IN_FRAME.segments, TELEMETRY.segments)
+_TF_END = FRAME_TRANSFORM.length
+_POSE_END = _TF_END + POSE_IN_FRAME.length
+_ENCODE_STEP = _STEP_MESSAGES.matrix_encoder([*BLOCK_COLUMNS, "t_sec", "t_nsec"])
 
 
 @dataclass
@@ -161,15 +161,15 @@ class _Sink:
         for i, data, t_ns in events:
             self.files[i].pending_events.append((data, t_ns))
         t_ns = int(matrix[0, 0])
-        pose = np.empty((self.n, len(_POSE_COLUMNS)))
-        pose[:, 0], pose[:, 1] = t_ns // 1_000_000_000, t_ns % 1_000_000_000
-        pose[:, 2:5], pose[:, 5:9] = matrix[:, _COL["px"] : _COL["pz"] + 1], matrix[:, _COL["qx"] : _COL["qw"] + 1]
-        tf, pose_msg, telemetry = _ENCODE_TF(pose), _ENCODE_POSE(pose), _ENCODE_TELEMETRY(matrix)
+        stamped = np.empty((self.n, matrix.shape[1] + 2))
+        stamped[:, :-2] = matrix
+        stamped[:, -2], stamped[:, -1] = t_ns // 1_000_000_000, t_ns % 1_000_000_000
+        encoded = _ENCODE_STEP(stamped)
         for i in np.flatnonzero(active):
-            rollout = self.files[i]
-            rollout.tf.base.log(tf[i].tobytes(), t_ns, None)
-            rollout.pose.base.log(pose_msg[i].tobytes(), t_ns, None)
-            rollout.telemetry.base.log(telemetry[i].tobytes(), t_ns, None)
+            rollout, row = self.files[i], encoded[i].tobytes()
+            rollout.tf.base.log(row[:_TF_END], t_ns, None)
+            rollout.pose.base.log(row[_TF_END:_POSE_END], t_ns, None)
+            rollout.telemetry.base.log(row[_POSE_END:], t_ns, None)
         self._block[self._block_len] = matrix
         self._block_live[self._block_len] = active
         self._block_len += 1
