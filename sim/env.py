@@ -33,6 +33,7 @@ class StepResult(NamedTuple):
     terminated: Tensor  # [N] bool: crash or finished
     truncated: Tensor  # [N] bool: time limit
     info: StepInfo
+    command: Tensor  # [N, 4] the applied command (collective m/s^2, body rates rad/s) before the delay line
 
 
 class RacingEnv:
@@ -181,4 +182,4 @@ class RacingEnv:
             keep = out.info.gate_passed & ~out.info.success
             if bool(keep.any()):
                 self.buffer.add(self.state, self.race.next_gate, keep)
-        return StepResult(out.observation, out.reward, out.terminated, out.truncated, out.info)
+        return StepResult(out.observation, out.reward, out.terminated, out.truncated, out.info, out.command)

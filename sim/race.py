@@ -17,7 +17,7 @@ from torch import Tensor
 
 from sim import task
 from sim.config import RewardConfig
-from sim.quadrotor import QuadParams, QuadState
+from sim.quadrotor import QuadParams, QuadState, clip_command
 from sim.task import CrashReason
 from sim.track import TrackGeometry
 
@@ -70,6 +70,7 @@ class RaceStepOutput(NamedTuple):
     terminated: Tensor  # [N] bool: crash or finished
     truncated: Tensor  # [N] bool: time limit
     info: StepInfo
+    command: Tensor  # [N, 4] the command the actions mapped to (collective m/s^2, body rates rad/s), clipped
 
 
 @dataclass(frozen=True)
@@ -103,7 +104,8 @@ def race_step(
     action = action.clamp(-1.0, 1.0)
     p0 = quad.p_world_m
     target = race.next_gate
-    quad = physics_step(params, quad, task.action_to_command(params, action))
+    command = clip_command(params, task.action_to_command(params, action))
+    quad = physics_step(params, quad, command)
     p1 = quad.p_world_m
     steps = race.steps + 1
     t0, t1 = race.t_s, steps.to(race.t_s.dtype) * dt
@@ -175,4 +177,4 @@ def race_step(
         crash_reason=crash,
         success=success,
     )
-    return RaceStepOutput(quad, race_next, observe(rules, quad, race_next), reward, terminated, truncated, info)
+    return RaceStepOutput(quad, race_next, observe(rules, quad, race_next), reward, terminated, truncated, info, command)

@@ -10,8 +10,7 @@ import torch
 from controllers.base import Controller, ControllerInput
 from datasets.writer import RolloutLogger
 from sim.env import RacingEnv
-from sim.quadrotor import clip_command
-from sim.task import CrashReason, action_to_command
+from sim.task import CrashReason
 
 
 @dataclass
@@ -56,8 +55,7 @@ def fly_races(
         result = env.step(action)
         obs, info, live = result.observation, result.info, ~done
         if logger is not None:
-            command = clip_command(env.params, action_to_command(env.params, action.clamp(-1.0, 1.0)))
-            logger.log_step(env.state, env.params, command, result.reward, info)
+            logger.log_step(env.state, env.params, result.command, result.reward, info)
         speed = env.state.v_world_mps.norm(dim=-1)
         max_speed = torch.where(live, torch.maximum(max_speed, speed), max_speed)
         margin = torch.where(info.gate_passed & live, info.pass_margin_m, torch.full_like(min_margin, math.inf))

@@ -153,3 +153,12 @@ def test_time_limit_truncates():
     results = _fly(env, 50)
     assert results[-1].truncated.item() and not results[-1].terminated.item()
     assert not any(r.truncated.item() for r in results[:-1])
+
+
+def test_step_returns_the_applied_command():
+    env = _env(2)
+    action = torch.tensor([[0.0, 0.5, -0.5, 0.0], [3.0, -2.0, 0.1, 1.0]], dtype=torch.float64)
+    command = env.step(action).command
+    c_max = 4 * 8.5 / 0.752
+    assert torch.allclose(command[0], torch.tensor([c_max / 2, 5.0, -5.0, 0.0], dtype=torch.float64))
+    assert torch.allclose(command[1], torch.tensor([c_max, -10.0, 1.0, 4.0], dtype=torch.float64))  # clipped
