@@ -26,6 +26,7 @@ test-unit: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.sim_throughput --json
+	$(PY) -m benchmarks.logging --json
 
 clean:
 	rm -rf $(VENV)
