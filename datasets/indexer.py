@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from datasets.reader import RolloutData, read_rollout
@@ -234,7 +235,7 @@ def _write_experiment(root: Path, index_dir: Path, experiment_id: str) -> None:
     times = [p.stat().st_mtime for p in logs]
     row = {
         "n_runs": 0 if runs is None else runs.num_rows,
-        "n_rollouts": 0 if runs is None else int(pa.compute.sum(runs["n_rollouts"]).as_py() or 0),
+        "n_rollouts": 0 if runs is None else int(pc.sum(runs["n_rollouts"]).as_py() or 0),
         "kinds": "" if runs is None else ",".join(sorted({k for ks in runs["kind"].to_pylist() for k in ks.split(",") if k})),
         "first_log_time": np.datetime64(int(min(times) * 1e6), "us").astype(object) if times else None,
         "last_log_time": np.datetime64(int(max(times) * 1e6), "us").astype(object) if times else None,
