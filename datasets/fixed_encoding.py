@@ -133,21 +133,6 @@ class Layout:
                 out[:, positions] = values.view(np.uint8).reshape(n, -1)
         return out
 
-    def decode(self, data: np.ndarray) -> dict[str, np.ndarray]:
-        """Columns from an ``[n, length]`` uint8 array written by :meth:`encode`."""
-        out = {}
-        n = data.shape[0]
-        for kind, names, positions in self._kinds:
-            raw = np.ascontiguousarray(data[:, positions])
-            if kind == "v5":
-                groups = raw.reshape(n, len(names), 5).astype(np.uint64) & np.uint64(0x7F)
-                values = (groups << (np.arange(5, dtype=np.uint64) * np.uint64(7))).sum(axis=2).astype(np.int64)
-            else:
-                values = raw.view({"f8": "<f8", "i8": "<i8", "i4": "<i4"}[kind]).reshape(n, len(names))
-            for k, name in enumerate(names):
-                out[name] = values[:, k].copy()
-        return out
-
 
 def _timestamp(number: int, prefix: str) -> list[Segment]:
     # google.protobuf.Timestamp {int64 seconds = 1; int32 nanos = 2;}
