@@ -23,6 +23,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from datasets.compaction import compacted_runs, manifest_path, remove_compacted_run
 from datasets.reader import RolloutData, read_rollout
 from datasets.tables import SCHEMAS, TABLES, TELEMETRY_RENAMES
 from datasets.training_log import TRAIN_TOPICS
@@ -197,6 +198,7 @@ def index_run(root: Path, experiment_id: str, run_id: str, *, index_dir: Path | 
     run_dir = root / "logs" / experiment_id / run_id
     rows: dict[str, list] = {name: [] for name in ("rollouts", "laps", "gate_passes", "index_errors")}
     telemetry: list[tuple[dict[str, str], list[str], np.ndarray]] = []
+    remove_compacted_run(index_dir, experiment_id, run_id)  # its rows come back below, from its files
     report = IndexReport(runs=1)
     for path in sorted(run_dir.glob("*.mcap")):
         try:
@@ -245,9 +247,13 @@ def _write_experiment(root: Path, index_dir: Path, experiment_id: str) -> None:
 
 def _stale(root: Path, index_dir: Path, experiment_id: str, run_id: str) -> bool:
     fragment = fragment_path(index_dir, "runs", experiment_id, run_id)
-    if not fragment.exists():
+    compacted = compacted_runs(index_dir, experiment_id)
+    if fragment.exists():
+        built = fragment.stat().st_mtime
+    elif run_id in compacted:
+        built = compacted[run_id]
+    else:
         return True
-    built = fragment.stat().st_mtime
     run_dir = root / "logs" / experiment_id / run_id
     return run_dir.stat().st_mtime > built or any(p.stat().st_mtime > built for p in run_dir.glob("*.mcap"))
 
@@ -265,6 +271,16 @@ def _prune(index_dir: Path, logs: Path, wanted: set[str] | None) -> None:
             for fragment in partition.glob("run-*.parquet"):
                 if not (logs / experiment / fragment.stem.removeprefix("run-")).is_dir():
                     fragment.unlink(missing_ok=True)
+    for manifest in sorted((index_dir / "_manifests").glob("experiment_id=*.json")):
+        experiment = manifest.stem.split("=", 1)[1]
+        if wanted is not None and experiment not in wanted:
+            continue
+        if not (logs / experiment).is_dir():
+            manifest.unlink()
+            continue
+        for run_id in list(compacted_runs(index_dir, experiment)):
+            if not (logs / experiment / run_id).is_dir():
+                remove_compacted_run(index_dir, experiment, run_id)
 
 
 def index(root: str | Path, *, experiments: Iterable[str] | None = None, rebuild: bool = False) -> IndexReport:
@@ -289,6 +305,7 @@ def index(root: str | Path, *, experiments: Iterable[str] | None = None, rebuild
         if rebuild and not swap:
             for table in TABLES:
                 shutil.rmtree(index_dir / table / f"experiment_id={exp_dir.name}", ignore_errors=True)
+            manifest_path(index_dir, exp_dir.name).unlink(missing_ok=True)
         touched = False
         for run_dir in sorted(p for p in exp_dir.glob("*") if p.is_dir()):
             if not rebuild and not _stale(root, index_dir, exp_dir.name, run_dir.name):

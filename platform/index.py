@@ -2,6 +2,7 @@
 
     python -m platform.index                # index the runs that changed
     python -m platform.index --rebuild      # recreate the whole index from the MCAP files
+    python -m platform.index --compact EXP  # merge a finished experiment's fragments into one file per table
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import time
 
 from rich.console import Console
 
+from datasets.catalog import build_catalog
+from datasets.compaction import compact
 from datasets.indexer import index
 from platform.storage import storage_root
 
@@ -22,6 +25,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--storage", help="storage root (default $RACING_STORAGE or ./runs)")
     parser.add_argument("--rebuild", action="store_true", help="recreate the whole index from the logs")
     parser.add_argument("--experiment", action="append", help="only this experiment (repeatable)")
+    parser.add_argument("--compact", action="append", metavar="EXPERIMENT",
+                        help="after indexing, compact this experiment's fragments (repeatable)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     root = storage_root(args.storage)
@@ -31,6 +36,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     started = time.perf_counter()
     report = index(root, experiments=args.experiment, rebuild=args.rebuild)
+    for experiment in args.compact or []:
+        if not (root / "logs" / experiment).is_dir():
+            Console(stderr=True).print(f"[red]error:[/red] no experiment {experiment!r} under {root}/logs", highlight=False)
+            return 2
+        files = compact(root, experiment)
+        build_catalog(root)
+        console.print(f"compacted {experiment}: {files} fragment(s) merged into one file per table", highlight=False)
     console.print(
         f"indexed {report.runs} run(s), {report.rollouts} rollout(s), {report.telemetry_rows} telemetry rows"
         f" in {time.perf_counter() - started:.1f} s; {report.errors} file(s) in index_errors; catalog {root / 'catalog.duckdb'}",

@@ -70,3 +70,13 @@ def test_query_without_a_catalog_exits_2(tmp_path):
 def test_index_rebuild(storage):
     done = _run("platform.index", "--storage", str(storage), "--rebuild")
     assert done.returncode == 0 and "5 rollout(s)" in done.stdout
+
+
+def test_index_compact(storage, tmp_path):
+    work = tmp_path / "store"
+    shutil.copytree(storage / "logs", work / "logs")
+    done = _run("platform.index", "--storage", str(work), "--compact", "exp-a")
+    assert done.returncode == 0 and "compacted exp-a" in done.stdout
+    count = _run("platform.query", "--storage", str(work), "--format", "json", "SELECT count(*) AS n FROM lap_times")
+    assert count.stdout.strip() == '{"n": 9}'
+    assert _run("platform.index", "--storage", str(work), "--compact", "nope").returncode == 2

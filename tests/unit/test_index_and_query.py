@@ -189,3 +189,31 @@ def test_removed_runs_leave_the_index_and_partial_rebuilds_keep_other_experiment
     shutil.rmtree(work / "logs/exp-b")
     index(work)
     assert _query(work, "SELECT DISTINCT experiment_id FROM laps") == [{"experiment_id": "exp-a"}]
+
+
+def test_compaction_keeps_every_row_once_through_reindex_and_deletion(indexed, tmp_path):
+    from datasets.catalog import build_catalog
+    from datasets.compaction import compact
+
+    root, _, _ = indexed
+    work = tmp_path / "store"
+    shutil.copytree(root / "logs", work / "logs")
+    index(work)
+    tables = ("rollouts", "laps", "gate_passes", "telemetry", "runs", "experiments")
+    before = {t: _query(work, f"SELECT * FROM {t} ORDER BY ALL") for t in tables}
+    assert compact(work, "exp-a") > 6
+    build_catalog(work)
+    files = sorted(p.name for p in (work / "index").glob("*/experiment_id=exp-a/*.parquet"))
+    assert set(files) == {"compacted.parquet", "experiment.parquet"}
+    assert {t: _query(work, f"SELECT * FROM {t} ORDER BY ALL") for t in tables} == before
+    index(work)  # nothing changed: nothing is re-indexed
+    assert {t: _query(work, f"SELECT * FROM {t} ORDER BY ALL") for t in tables if t != "experiments"} == {
+        t: before[t] for t in tables if t != "experiments"}
+    path = work / "logs/exp-a/baseline/r001.mcap"  # a retried task rewrites one file of a compacted run
+    path.write_bytes(path.read_bytes())
+    index(work)
+    assert _query(work, "SELECT count(*) AS n FROM rollouts")[0]["n"] == 5
+    assert _query(work, "SELECT count(*) AS n FROM laps WHERE run_id = 'baseline' AND complete")[0]["n"] == 9
+    shutil.rmtree(work / "logs/exp-a/drop")
+    index(work)
+    assert _query(work, "SELECT DISTINCT run_id FROM rollouts") == [{"run_id": "baseline"}]
