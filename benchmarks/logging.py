@@ -29,7 +29,8 @@ def _emit(row: dict) -> None:
     print(json.dumps(row), flush=True)
 
 
-def _eval_loop(num_envs: int, steps: int, compile_mode: bool | str, root: Path | None) -> float:
+def _eval_loop(num_envs: int, steps: int, compile_mode: bool | str, root: Path | None) -> tuple[float, float]:
+    """Wall-clock and CPU seconds of one evaluation loop (CPU time is less disturbed by a noisy host)."""
     from controllers.baseline import BaselinePilot
     from datasets.writer import RolloutInfo, RolloutLogger, rollout_path
     from sim.config import RacingConfig
@@ -45,9 +46,9 @@ def _eval_loop(num_envs: int, steps: int, compile_mode: bool | str, root: Path |
         infos = [RolloutInfo("bench", "eval", f"r{i:04d}", controller="baseline") for i in range(num_envs)]
         logger = RolloutLogger([rollout_path(root, "bench", "eval", i.rollout_id) for i in infos], infos, env.track.spec,
                                control_dt_s=env.control_dt_s)
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     fly_races(env, pilot, seed=0, logger=logger)
-    return time.perf_counter() - started
+    return time.perf_counter() - started, time.process_time() - cpu_started
 
 
 def bench_eval_logging(tmp: Path, num_envs: int, steps: int, compile_mode: bool | str, repeats: int) -> dict:
@@ -57,10 +58,13 @@ def bench_eval_logging(tmp: Path, num_envs: int, steps: int, compile_mode: bool 
         root = tmp / f"eval{r}"
         logged.append(_eval_loop(num_envs, steps, compile_mode, root))
         shutil.rmtree(root, ignore_errors=True)
-    best_plain, best_logged = min(plain), min(logged)
+    best_plain, best_logged = min(w for w, _ in plain), min(w for w, _ in logged)
+    cpu_plain, cpu_logged = min(c for _, c in plain), min(c for _, c in logged)
     return {"benchmark": "eval_logging", "num_envs": num_envs, "steps": steps, "env_mode": str(compile_mode or "eager"),
             "unlogged_s": round(best_plain, 3), "logged_s": round(best_logged, 3),
-            "logged_over_unlogged": round(best_plain / best_logged, 3), "target": 0.95}
+            "logged_over_unlogged": round(best_plain / best_logged, 3),
+            "unlogged_cpu_s": round(cpu_plain, 3), "logged_cpu_s": round(cpu_logged, 3),
+            "logged_over_unlogged_cpu": round(cpu_plain / cpu_logged, 3), "target": 0.95}
 
 
 def bench_training_blocks(tmp: Path, num_envs: int, steps: int) -> dict:
