@@ -245,9 +245,9 @@ def _write_experiment(root: Path, index_dir: Path, experiment_id: str) -> None:
     _write_fragment(index_dir / "experiments" / f"experiment_id={experiment_id}" / "experiment.parquet", _to_table("experiments", [row]))
 
 
-def _stale(root: Path, index_dir: Path, experiment_id: str, run_id: str) -> bool:
+def _stale(root: Path, index_dir: Path, experiment_id: str, run_id: str, compacted: dict[str, float]) -> bool:
+    """Whether a run's logs changed since it was indexed (``compacted``: the experiment's compacted runs)."""
     fragment = fragment_path(index_dir, "runs", experiment_id, run_id)
-    compacted = compacted_runs(index_dir, experiment_id)
     if fragment.exists():
         built = fragment.stat().st_mtime
     elif run_id in compacted:
@@ -307,8 +307,9 @@ def index(root: str | Path, *, experiments: Iterable[str] | None = None, rebuild
                 shutil.rmtree(index_dir / table / f"experiment_id={exp_dir.name}", ignore_errors=True)
             manifest_path(index_dir, exp_dir.name).unlink(missing_ok=True)
         touched = False
+        compacted = compacted_runs(index_dir, exp_dir.name)
         for run_dir in sorted(p for p in exp_dir.glob("*") if p.is_dir()):
-            if not rebuild and not _stale(root, index_dir, exp_dir.name, run_dir.name):
+            if not rebuild and not _stale(root, index_dir, exp_dir.name, run_dir.name, compacted):
                 continue
             report = index_run(root, exp_dir.name, run_dir.name, index_dir=target)
             touched = True

@@ -242,10 +242,8 @@ class RolloutLogger:
         self.active = np.ones(self.n, dtype=bool)
         self.laps = np.zeros(self.n, dtype=np.int64)
         self._events_out: list[tuple[int, bytes, int]] = []
-        args = ([Path(p) for p in paths], list(infos), track)
-        kwargs = {"control_dt_s": control_dt_s, "attachments": attachments or {}, "flush_every_s": flush_every_s,
-                  "compression": compression}
-        self._sink = _Sink(*args, **kwargs)
+        self._sink = _Sink([Path(p) for p in paths], list(infos), track, control_dt_s=control_dt_s,
+                           attachments=attachments or {}, flush_every_s=flush_every_s, compression=compression)
 
     # -- per step ------------------------------------------------------------------------------
 

@@ -34,15 +34,18 @@ def main(argv: list[str] | None = None) -> int:
     if not (root / "logs").is_dir():
         Console(stderr=True).print(f"[red]error:[/red] no logs under {root}/logs", highlight=False)
         return 2
+    unknown = [e for e in args.compact or [] if not (root / "logs" / e).is_dir()]
+    if unknown:  # refused before anything is indexed
+        Console(stderr=True).print(f"[red]error:[/red] --compact: no experiment {unknown[0]!r} under {root}/logs",
+                                   highlight=False)
+        return 2
     started = time.perf_counter()
     report = index(root, experiments=args.experiment, rebuild=args.rebuild)
     for experiment in args.compact or []:
-        if not (root / "logs" / experiment).is_dir():
-            Console(stderr=True).print(f"[red]error:[/red] no experiment {experiment!r} under {root}/logs", highlight=False)
-            return 2
         files = compact(root, experiment)
-        build_catalog(root)
         console.print(f"compacted {experiment}: {files} fragment(s) merged into one file per table", highlight=False)
+    if args.compact:
+        build_catalog(root)
     console.print(
         f"indexed {report.runs} run(s), {report.rollouts} rollout(s), {report.telemetry_rows} telemetry rows"
         f" in {time.perf_counter() - started:.1f} s; {report.errors} file(s) in index_errors; catalog {root / 'catalog.duckdb'}",

@@ -80,3 +80,8 @@ def test_index_compact(storage, tmp_path):
     count = _run("platform.query", "--storage", str(work), "--format", "json", "SELECT count(*) AS n FROM lap_times")
     assert count.stdout.strip() == '{"n": 9}'
     assert _run("platform.index", "--storage", str(work), "--compact", "nope").returncode == 2
+    fresh = tmp_path / "fresh"
+    shutil.copytree(storage / "logs", fresh / "logs")
+    refused = _run("platform.index", "--storage", str(fresh), "--compact", "nope")
+    assert refused.returncode == 2 and "no experiment 'nope'" in refused.stderr
+    assert not (fresh / "index").exists() and not (fresh / "catalog.duckdb").exists()  # nothing ran
