@@ -50,12 +50,18 @@ class _LinedDict(dict):
         self.lines = lines
         self.line = line
 
+    def __reduce__(self) -> tuple:  # copies and pickles are plain dicts
+        return (dict, (dict(self),))
+
 
 class _LinedList(list):
     def __init__(self, data: list, lines: list[int], line: int) -> None:
         super().__init__(data)
         self.lines = lines
         self.line = line
+
+    def __reduce__(self) -> tuple:  # copies and pickles are plain lists
+        return (list, (list(self),))
 
 
 _LineLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
@@ -103,11 +109,28 @@ def line_of(data: Any, loc: tuple[Any, ...]) -> int | None:
     return line
 
 
+def _data_path(data: Any, loc: tuple[Any, ...]) -> tuple[Any, ...]:
+    """``loc`` without the tags pydantic inserts for unions (``jobs.0.train.name`` -> ``jobs.0.name``)."""
+    path: list[Any] = []
+    node = data
+    for i, key in enumerate(loc):
+        if isinstance(node, dict) and key not in node and i + 1 < len(loc) and isinstance(key, str):
+            continue  # a union member's tag, not a key of the data
+        path.append(key)
+        if isinstance(node, dict):
+            node = node.get(key)
+        elif isinstance(node, list) and isinstance(key, int) and 0 <= key < len(node):
+            node = node[key]
+        else:
+            node = None
+    return tuple(path)
+
+
 def format_validation_error(error: pydantic.ValidationError, data: Any, source: str) -> str:
     """One line per problem: ``source:line: field.path: message``."""
     problems = []
     for item in error.errors(include_url=False):
-        loc = tuple(item["loc"])
+        loc = _data_path(data, tuple(item["loc"]))
         line = line_of(data, loc)
         field = ".".join(str(part) for part in loc) or "(top level)"
         where = f"{source}:{line}" if line else source

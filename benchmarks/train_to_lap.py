@@ -1,0 +1,110 @@
+"""Time for PPO to learn to race: ``python -m benchmarks.train_to_lap --track split_s --json``.
+
+Trains from scratch on the nominal race_4s with 40 ms delay (the PPO defaults of
+controllers/rl) and evaluates the deterministic policy every few iterations from 50 noisy race
+starts. One JSON object per evaluation: ``elapsed_s`` (wall clock since the start of training,
+evaluations included), ``env_steps``, ``success_rate``, ``mean_lap_time_s``, ``best_lap_time_s``,
+``gates_passed``; then a final object with ``time_to_first_lap_s`` (first evaluation with a
+completed lap), ``time_to_95pct_s`` (first evaluation with >= 95 % success; null if never) and
+``inference_us`` (one observation through the exported TorchScript policy).
+
+The trained policy is kept as a policy-only checkpoint (``--keep``, default
+examples/policies/<track>_<drone>.pt) that examples and evaluations can load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from controllers.rl import checkpoint as ckpt
+from controllers.rl.config import EvalConfig, PPOConfig, TrainConfig, training_env
+from controllers.rl.export import to_torchscript
+from controllers.rl.ppo import Hooks, IterationReport, train
+
+
+def _clean(value: object) -> object:
+    return None if isinstance(value, float) and not math.isfinite(value) else value
+
+
+def inference_us(model: torch.nn.Module, obs_dim: int, path: Path) -> float:
+    scripted = torch.jit.load(str(to_torchscript(model, path, obs_dim=obs_dim)))
+    x = torch.zeros(1, obs_dim)
+    with torch.no_grad():
+        for _ in range(200):
+            scripted(x)
+        t0 = time.perf_counter()
+        for _ in range(2000):
+            scripted(x)
+    return (time.perf_counter() - t0) / 2000 * 1e6
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--track", default="split_s")
+    parser.add_argument("--drone", default="race_4s")
+    parser.add_argument("--budget-s", type=float, default=600.0, help="stop after this much wall clock")
+    parser.add_argument("--max-steps", type=int, default=200_000_000)
+    parser.add_argument("--eval-every", type=int, default=10, help="iterations between evaluations")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--keep", type=Path, default=None, help="policy checkpoint to write")
+    parser.add_argument("--json", action="store_true", help="JSON lines (the default output)")
+    args = parser.parse_args(argv)
+
+    env = training_env().model_copy(update={"track": args.track, "drone": args.drone})
+    env = type(env).model_validate(env.model_dump())  # validate the track and drone names
+    config = TrainConfig(env=env, ppo=PPOConfig(), eval=EvalConfig(every_iterations=args.eval_every),
+                         total_env_steps=args.max_steps, seed=args.seed, threads=args.threads)
+    first_lap_s: float | None = None
+    first_95_s: float | None = None
+    kept: dict = {}
+
+    def on_iteration(report: IterationReport, state) -> bool:  # noqa: ANN001 - the hook's signature
+        nonlocal first_lap_s, first_95_s
+        if report.eval is not None:
+            e = report.eval
+            line = {"elapsed_s": round(report.elapsed_s, 2), "env_steps": report.env_steps,
+                    "success_rate": e.success_rate, "mean_lap_time_s": _clean(e.mean_lap_time_s),
+                    "best_lap_time_s": _clean(e.best_lap_time_s), "gates_passed": e.mean_gates_passed,
+                    "train_env_steps_per_s": round(report.env_steps_per_s)}
+            print(json.dumps(line), flush=True)
+            if first_lap_s is None and math.isfinite(e.mean_lap_time_s):
+                first_lap_s = report.elapsed_s
+            if e.success_rate >= 0.95:
+                first_95_s = report.elapsed_s
+                kept.update(state())
+                return True
+            kept.clear()
+            kept.update(state())
+        return report.elapsed_s >= args.budget_s
+
+    started = time.perf_counter()
+    result = train(config, hooks=Hooks(on_iteration=on_iteration))
+    wall_s = time.perf_counter() - started
+    final = result.final
+    keep = args.keep or Path("examples/policies") / f"{args.track}_{args.drone}.pt"
+    if kept:
+        ckpt.save(keep, ckpt.policy_only(kept))
+    obs_dim = result.model.obs_dim
+    summary = {
+        "track": args.track, "drone": args.drone, "delay_s": env.physics.delay_s, "seed": args.seed,
+        "time_to_first_lap_s": first_lap_s, "time_to_95pct_s": first_95_s,
+        "final_success_rate": final.eval.success_rate if final and final.eval else None,
+        "final_mean_lap_time_s": _clean(final.eval.mean_lap_time_s) if final and final.eval else None,
+        "env_steps": final.env_steps if final else 0, "wall_s": round(wall_s, 1),
+        "inference_us": round(inference_us(result.model, obs_dim, keep.with_suffix(".ts")), 1),
+        "checkpoint": str(keep) if kept else None,
+    }
+    print(json.dumps(summary), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

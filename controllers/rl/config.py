@@ -1,0 +1,148 @@
+"""The typed configuration of PPO training (owned by controllers/rl, composed into specs by platform/).
+
+One object holds everything a training run depends on: the environment (a :class:`RacingConfig`
+with training defaults), the reward objective, the networks, the PPO hyperparameters, the
+evaluation protocol, what is logged, the budget and the seed. Unknown keys are rejected.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from sim.config import InitialStateConfig, ObservationConfig, RacingConfig
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+def training_env() -> RacingConfig:
+    """The study's training set-up: hover starts near segment centres, then gate-pass buffer starts.
+
+    Also observes body rates and the previous action: with 40 ms of actuation delay the command
+    in flight is otherwise invisible to the policy.
+    """
+    return RacingConfig(
+        max_time_s=20.0,
+        initial_state=InitialStateConfig(
+            race_start_weight=0.2, segment_weight=1.0, buffer_weight=1.0, segment_noise_m=1.0, buffer_min_size=1000
+        ),
+        observation=ObservationConfig(extras=("body_rates", "last_action")),
+    )
+
+
+class TrackingRewardConfig(_Strict):
+    """The MPC's objective as a reward: minus the quadratic state/input cost against a reference.
+
+    ``r = -(q_position * |p - p_ref|^2 + q_velocity * |v - v_ref|^2 + r_rates * |omega_cmd|^2) * dt``
+    where the reference sample is the nearest one (in position) within ``search_window`` samples
+    ahead of the previous match, plus the environment's crash and finish rewards.
+    """
+
+    reference: Path
+    """A reference trajectory file (.npz or .csv with columns t_s, p_x..p_z, v_x..v_z)."""
+    q_position: Annotated[float, Field(ge=0)] = 1.0
+    q_velocity: Annotated[float, Field(ge=0)] = 0.05
+    r_rates: Annotated[float, Field(ge=0)] = 0.001
+    search_window: Annotated[int, Field(ge=1)] = 50
+
+
+class ObjectiveConfig(_Strict):
+    """What the policy is trained to maximise."""
+
+    name: Literal["gate_progress", "trajectory_tracking"] = "gate_progress"
+    """gate_progress: the study's reward (coefficients in env.reward); trajectory_tracking: see below."""
+    tracking: TrackingRewardConfig | None = None
+
+    @model_validator(mode="after")
+    def _tracking_needs_reference(self) -> ObjectiveConfig:
+        if self.name == "trajectory_tracking" and self.tracking is None:
+            raise ValueError("objective trajectory_tracking needs tracking.reference")
+        return self
+
+
+class PolicyConfig(_Strict):
+    actor_hidden: tuple[int, ...] = (256, 256)
+    """The study's policy: two hidden layers of 256 (tanh), tanh-squashed Gaussian output."""
+    critic_hidden: tuple[int, ...] = (128, 128)
+    """Smaller than the actor: the update is the bottleneck on a CPU."""
+    activation: Literal["tanh", "elu", "leaky_relu", "relu"] = "leaky_relu"
+    """Hidden-layer activation (the study names only the tanh output); bf16 tanh is slow on CPUs."""
+    init_log_std: float = -2.0
+    """Initial log standard deviation of the (pre-tanh) action noise."""
+    obs_clip: Annotated[float, Field(gt=0)] = 10.0
+    """Normalised observations are clipped to +-obs_clip."""
+
+
+class PPOConfig(_Strict):
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    """Matrix products in bf16 (autocast; distributions, losses and optimiser stay fp32).
+    auto: bf16 where the CPU has AMX tiles (5x faster products), else fp32."""
+    num_envs: Annotated[int, Field(ge=1)] = 4096
+    rollout_steps: Annotated[int, Field(ge=1)] = 16
+    """Env steps per env between updates (the batch is num_envs x rollout_steps)."""
+    epochs: Annotated[int, Field(ge=1)] = 2
+    minibatches: Annotated[int, Field(ge=1)] = 16
+    learning_rate: Annotated[float, Field(gt=0)] = 1e-3
+    lr_schedule: Literal["constant", "linear"] = "linear"
+    """linear: decays to lr_final_fraction x learning_rate over total_env_steps."""
+    lr_final_fraction: Annotated[float, Field(ge=0, le=1)] = 0.2
+    gamma: Annotated[float, Field(gt=0, le=1)] = 0.99
+    gae_lambda: Annotated[float, Field(ge=0, le=1)] = 0.95
+    clip_epsilon: Annotated[float, Field(gt=0)] = 0.2
+    entropy_coef: Annotated[float, Field(ge=0)] = 0.0
+    value_coef: Annotated[float, Field(ge=0)] = 0.5
+    max_grad_norm: Annotated[float, Field(gt=0)] = 1.0
+    normalize_advantage: bool = True
+    critic_warmup_iterations: Annotated[int, Field(ge=0)] = 2
+    """First iterations train the critic only: advantages from an untrained critic are noise that
+    knocks the hover-initialised policy out of balance."""
+
+
+class EvalConfig(_Strict):
+    """How the policy is evaluated during training (deterministic: the mean action)."""
+
+    every_iterations: Annotated[int, Field(ge=1)] = 10
+    num_starts: Annotated[int, Field(ge=1)] = 50
+    """Race starts with position noise, flown once each."""
+    start_noise_m: Annotated[float, Field(ge=0)] = 0.3
+    laps: Annotated[int, Field(ge=1)] = 2
+    max_time_s: Annotated[float, Field(gt=0)] = 20.0
+    stall_timeout_s: Annotated[float, Field(gt=0)] | None = 5.0
+    """A rollout that passes no gate for this long stops (counted as failed)."""
+    compile: bool = False
+    """torch.compile the evaluation env (a one-off 20-50 s, then evaluations cost ~20x less)."""
+    seed: int = 12345
+
+
+class BlockLogging(_Strict):
+    """What the training loop hands to its batch logger (datasets writes it; see workers.train)."""
+
+    blocks: Literal["every_step", "every_k", "none"] = "every_step"
+    every_k: Annotated[int, Field(ge=1)] = 10
+
+
+class TrainConfig(_Strict):
+    """One PPO training run."""
+
+    env: RacingConfig = Field(default_factory=training_env)
+    objective: ObjectiveConfig = ObjectiveConfig()
+    policy: PolicyConfig = PolicyConfig()
+    ppo: PPOConfig = PPOConfig()
+    eval: EvalConfig = EvalConfig()
+    logging: BlockLogging = BlockLogging()
+    total_env_steps: Annotated[int, Field(ge=1)] = 20_000_000
+    seed: int = 0
+    threads: Annotated[int, Field(ge=0)] = 0
+    """torch intra-op threads (0: leave torch's default)."""
+
+    @property
+    def batch_size(self) -> int:
+        return self.ppo.num_envs * self.ppo.rollout_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        return max(1, self.batch_size // self.ppo.minibatches)

@@ -1,0 +1,360 @@
+"""PPO on the batched racing env, read top to bottom (CleanRL / torchrl sota-implementations style).
+
+    report = train(TrainConfig(...), hooks=..., resume=checkpoint_path)
+
+Built on torchrl's primitives (``ProbabilisticActor`` + ``TanhNormal``, ``ValueOperator``, ``GAE``,
+``ClipPPOLoss``, a ``ReplayBuffer`` sampled without replacement) while the batched env is stepped
+directly: torchrl's collector costs ~3 ms per batched step on this CPU, more than the physics.
+
+Plain Python, no Ray: a Tune trainable (workers.train) calls it with hooks that report metrics,
+log training batches and write checkpoints. Resuming from a checkpoint restores the networks,
+optimiser, normaliser, counters, every env's state and every random generator, so a resumed run
+continues the same curve.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import torch
+from tensordict import TensorDict
+from torch import Tensor
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers import SamplerWithoutReplacement
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+from controllers.rl import checkpoint as ckpt
+from controllers.rl.config import TrainConfig
+from controllers.rl.evaluate import EvalSummary, evaluate, summarize
+from controllers.rl.policy import ActorCritic, autocast
+from controllers.rl.rewards import make_reward
+from sim import task
+from sim.env import RacingEnv
+from sim.task import CrashReason
+
+
+@dataclass
+class IterationReport:
+    """Metrics of one PPO iteration (what Tune and the logs receive)."""
+
+    iteration: int
+    env_steps: int
+    elapsed_s: float  # wall clock of the whole run (evaluations included), across resumes
+    env_steps_per_s: float  # of this iteration, collection + update
+    collect_s: float  # wall clock of this iteration's collection
+    update_s: float  # ... of its advantage estimation and PPO epochs
+    learning_rate: float
+    reward_per_step: float  # mean reward of this iteration's transitions
+    episodes: int  # training episodes finished in this iteration
+    episode_return: float  # mean over them (nan if none)
+    success_rate: float  # share of them that finished the race
+    gates_passed: float  # mean gates passed per episode
+    mean_lap_time_s: float  # mean of the timed laps completed in this iteration (nan if none)
+    crash_reasons: dict[str, int]
+    losses: dict[str, float]
+    eval: EvalSummary | None = None
+
+    def metrics(self) -> dict[str, Any]:
+        """Flat, JSON-friendly metrics; the evaluation's under ``eval_*``."""
+        out = {k: v for k, v in self.__dict__.items() if k not in ("crash_reasons", "losses", "eval")}
+        out.update({f"crash_{k}": v for k, v in self.crash_reasons.items()})
+        out.update({f"loss_{k}": v for k, v in self.losses.items()})
+        if self.eval is not None:
+            out.update({f"eval_{k}": v for k, v in self.eval.metrics().items()})
+        return out
+
+
+class TrainHooks(Protocol):
+    """What the caller of :func:`train` may observe; every method is optional in :class:`Hooks`."""
+
+    def on_batch_step(self, iteration: int, step: int, arrays: dict[str, Tensor]) -> None: ...
+    def on_episodes(self, iteration: int, episodes: dict[str, Tensor]) -> None: ...
+    def on_iteration(self, report: IterationReport, state: Callable[[], dict[str, Any]]) -> bool: ...
+
+
+@dataclass
+class Hooks:
+    """Plain callbacks; ``on_iteration`` returns True to stop training."""
+
+    on_batch_step: Callable[[int, int, dict[str, Tensor]], None] | None = None
+    on_episodes: Callable[[int, dict[str, Tensor]], None] | None = None
+    on_iteration: Callable[[IterationReport, Callable[[], dict[str, Any]]], bool] | None = None
+
+
+@dataclass
+class TrainResult:
+    model: ActorCritic
+    config: TrainConfig
+    reports: list[IterationReport] = field(default_factory=list)
+
+    @property
+    def final(self) -> IterationReport | None:
+        return self.reports[-1] if self.reports else None
+
+
+def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path | dict | None = None) -> TrainResult:
+    """Train a PPO policy; returns the model and every iteration's report."""
+    hooks = hooks or Hooks()
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    ppo = config.ppo
+    n, horizon = ppo.num_envs, ppo.rollout_steps
+
+    # -- environment and objective ------------------------------------------------------------------
+    env = RacingEnv(config.env, num_envs=n, seed=config.seed)
+    objective = make_reward(config.objective, env)
+    obs = env.reset()
+    objective.reset(None, env)
+    hover = task.command_to_action(env.nominal_params, hover_command(env))[0]
+
+    # -- networks, loss, advantage, optimiser, buffer ------------------------------------------------
+    model = ActorCritic(env.observation_dim, config.policy, initial_action=hover)
+    model.norm.update(obs)  # statistics from the first observations, not (0, 1)
+    loss_module = ClipPPOLoss(
+        model.actor,
+        model.critic,
+        clip_epsilon=ppo.clip_epsilon,
+        entropy_bonus=ppo.entropy_coef > 0,
+        entropy_coeff=ppo.entropy_coef,
+        critic_coeff=ppo.value_coef,
+        loss_critic_type="l2",
+        normalize_advantage=ppo.normalize_advantage,
+    )
+    advantage = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=model.critic, average_gae=False)
+    optimizer = torch.optim.Adam(model.parameters(), lr=ppo.learning_rate, eps=1e-5)
+    actor_params, critic_params = list(model.actor_net.parameters()), list(model.critic_net.parameters())
+    sample_generator = torch.Generator().manual_seed(config.seed + 1)
+    buffer = ReplayBuffer(
+        storage=LazyTensorStorage(n * horizon),
+        sampler=SamplerWithoutReplacement(),
+        batch_size=config.minibatch_size,
+        generator=sample_generator,
+    )
+
+    # -- per-env episode accumulators and counters ---------------------------------------------------
+    episode_return = torch.zeros(n)
+    episode_max_speed = torch.zeros(n)
+    episode_laps = torch.full((n, config.env.laps), float("nan"))  # timed lap times of the running episodes
+    iteration, env_steps, elapsed_before_s = 0, 0, 0.0
+    if resume is not None:
+        state = ckpt.load(resume) if not isinstance(resume, dict) else resume
+        ckpt.check_compatible(state, config)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        iteration, env_steps, elapsed_before_s = state["iteration"], state["env_steps"], state["elapsed_s"]
+        episode_return, episode_max_speed, episode_laps = (state["episode"][k] for k in ("return", "max_speed", "laps"))
+        obs = ckpt.restore_env(env, state["env"])
+        objective.load_state(state["objective"])
+        torch.set_rng_state(state["torch_rng"])
+        sample_generator.set_state(state["sample_rng"])
+
+    started = time.perf_counter()
+    result = TrainResult(model, config)
+    eval_env_config = config.env.model_copy(
+        update={
+            "laps": config.eval.laps,
+            "max_time_s": config.eval.max_time_s,
+            "initial_state": config.env.initial_state.model_copy(
+                update={"race_start_weight": 1.0, "segment_weight": 0.0, "buffer_weight": 0.0,
+                        "race_start_noise_m": config.eval.start_noise_m}
+            ),
+        }
+    )
+
+    def learning_rate(steps: int) -> float:
+        if ppo.lr_schedule == "constant":
+            return ppo.learning_rate
+        frac = min(1.0, steps / config.total_env_steps)
+        return ppo.learning_rate * (1.0 - (1.0 - ppo.lr_final_fraction) * frac)
+
+    def snapshot() -> dict[str, Any]:
+        return {
+            "format": ckpt.FORMAT,
+            "config": config.model_dump_json(),
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "iteration": iteration,
+            "env_steps": env_steps,
+            "elapsed_s": elapsed_before_s + time.perf_counter() - started,
+            "episode": {"return": episode_return.clone(), "max_speed": episode_max_speed.clone(),
+                        "laps": episode_laps.clone()},
+            "env": ckpt.env_state(env, obs),
+            "objective": objective.state(),
+            "torch_rng": torch.get_rng_state(),
+            "sample_rng": sample_generator.get_state(),
+        }
+
+    shape = (horizon, n)
+    while env_steps < config.total_env_steps:
+        iter_start = time.perf_counter()
+        lr = learning_rate(env_steps)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+
+        # 1. collect horizon x N transitions with the stochastic policy
+        obs_buf = torch.empty(*shape, env.observation_dim)
+        next_obs_buf = torch.empty_like(obs_buf)
+        action_buf = torch.empty(*shape, 4)
+        logp_buf = torch.empty(shape)
+        reward_buf = torch.empty(shape)
+        terminated_buf = torch.empty(shape, dtype=torch.bool)
+        done_buf = torch.empty(shape, dtype=torch.bool)
+        finished: list[dict[str, Tensor]] = []
+        lap_times: list[Tensor] = []
+        with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+            for t in range(horizon):
+                with autocast(ppo.precision):  # the networks only: the physics stays fp32
+                    acted = model.actor(TensorDict(observation=obs, batch_size=[n]))
+                action = acted["action"]
+                before = env.state
+                step = env.step(action)
+                reward = objective(step, before, env)
+                done = step.terminated | step.truncated
+                obs_buf[t], next_obs_buf[t], action_buf[t] = obs, step.observation, action
+                logp_buf[t], reward_buf[t] = acted["action_log_prob"], reward
+                terminated_buf[t], done_buf[t] = step.terminated, done
+                episode_return += reward
+                torch.maximum(episode_max_speed, env.state.v_world_mps.norm(dim=-1), out=episode_max_speed)
+                timed = step.info.lap_completed & step.info.lap_timed
+                if bool(timed.any()):
+                    lap_times.append(step.info.lap_time_s[timed])
+                    rows = torch.nonzero(timed).flatten()
+                    episode_laps[rows, step.info.laps_completed[rows] - 1] = step.info.lap_time_s[rows]
+                if hooks.on_batch_step is not None:
+                    hooks.on_batch_step(iteration, t, {
+                        "observation": obs, "action": action, "reward": reward,
+                        "terminated": step.terminated, "truncated": step.truncated,
+                        "p_world_m": env.state.p_world_m, "next_gate": step.info.next_gate,
+                    })
+                if bool(done.any()):
+                    finished.append({
+                        "env": torch.nonzero(done).flatten(),
+                        "return": episode_return[done].clone(),
+                        "length_steps": env.race.steps[done],
+                        "max_speed_mps": episode_max_speed[done].clone(),
+                        "lap_times_s": episode_laps[done].clone(),
+                        "success": step.info.success[done],
+                        "crash_reason": step.info.crash_reason[done],
+                        "gates_passed": step.info.gates_passed[done],
+                        "duration_s": step.info.t_s[done],
+                        "laps_completed": step.info.laps_completed[done],
+                    })
+                    episode_return[done] = 0.0
+                    episode_max_speed[done] = 0.0
+                    episode_laps[done] = float("nan")
+                    obs = env.reset(done)
+                    objective.reset(done, env)
+                else:
+                    obs = step.observation
+        env_steps += n * horizon
+        collected = time.perf_counter()
+
+        # 2. advantages (GAE over the time dimension; truncated episodes bootstrap from their last state)
+        batch = TensorDict(
+            observation=obs_buf,
+            action=action_buf,
+            action_log_prob=logp_buf,
+            next=TensorDict(
+                observation=next_obs_buf,
+                reward=reward_buf[..., None],
+                done=done_buf[..., None],
+                terminated=terminated_buf[..., None],
+                batch_size=shape,
+            ),
+            batch_size=shape,
+        ).transpose(0, 1)  # [N, T]: time last, as GAE expects
+        with torch.no_grad(), autocast(ppo.precision):
+            advantage(batch)
+        buffer.empty()
+        buffer.extend(batch.reshape(-1))
+
+        # 3. clipped-PPO epochs over minibatches drawn without replacement
+        sums: dict[str, float] = {}
+        updates = ppo.epochs * max(1, (n * horizon) // config.minibatch_size)
+        for _ in range(updates):
+            minibatch = buffer.sample()
+            with autocast(ppo.precision):
+                losses = loss_module(minibatch)
+            loss = losses["loss_critic"]
+            if iteration >= ppo.critic_warmup_iterations:
+                loss = loss + losses["loss_objective"]
+                if "loss_entropy" in losses.keys():
+                    loss = loss + losses["loss_entropy"]
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            # clipped apart: the critic's large value errors must not shrink the actor's step
+            torch.nn.utils.clip_grad_norm_(actor_params, ppo.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(critic_params, ppo.max_grad_norm)
+            optimizer.step()
+            for key in ("loss_objective", "loss_critic", "entropy", "kl_approx", "clip_fraction"):
+                if key in losses.keys():
+                    sums[key] = sums.get(key, 0.0) + float(losses[key].detach().mean())
+        model.norm.update(obs_buf)  # after the update, so collection and loss saw the same statistics
+        iteration += 1
+        updated = time.perf_counter()
+
+        # 4. report (and evaluate every few iterations)
+        eps = _concat(finished)
+        if eps and hooks.on_episodes is not None:
+            hooks.on_episodes(iteration, eps)
+        iter_s = time.perf_counter() - iter_start
+        summary = None
+        if iteration % config.eval.every_iterations == 0 or env_steps >= config.total_env_steps:
+            summary = summarize(evaluate(model.deterministic(), eval_env_config, num_starts=config.eval.num_starts,
+                                         seed=config.eval.seed, stall_timeout_s=config.eval.stall_timeout_s,
+                                         compile=config.eval.compile))
+        report = _report(iteration, env_steps, elapsed_before_s + time.perf_counter() - started,
+                         n * horizon / iter_s, collected - iter_start, updated - collected, lr, float(reward_buf.mean()), eps, lap_times, {k: v / updates for k, v in sums.items()}, summary)
+        result.reports.append(report)
+        if hooks.on_iteration is not None and hooks.on_iteration(report, snapshot):
+            break
+    return result
+
+
+def hover_command(env: RacingEnv) -> Tensor:
+    """[N, 4] the command that holds the nominal drone in hover (collective g, no rates)."""
+    command = torch.zeros(env.num_envs, 4)
+    command[:, 0] = 9.81 * env.nominal_params.mass_kg / (env.nominal_params.thrust_scale * env.nominal_params.model_mass_kg)
+    return command
+
+
+def _concat(finished: list[dict[str, Tensor]]) -> dict[str, Tensor]:
+    if not finished:
+        return {}
+    return {key: torch.cat([f[key] for f in finished]) for key in finished[0]}
+
+
+def _report(iteration: int, env_steps: int, elapsed_s: float, steps_per_s: float, collect_s: float,
+            update_s: float, lr: float, reward_per_step: float,
+            eps: dict[str, Tensor], lap_times: list[Tensor], losses: dict[str, float],
+            summary: EvalSummary | None) -> IterationReport:
+    nan = float("nan")
+    count = int(eps["return"].numel()) if eps else 0
+    laps = torch.cat(lap_times) if lap_times else torch.empty(0)
+    crashes = {reason.label: int((eps["crash_reason"] == int(reason)).sum()) if eps else 0
+               for reason in CrashReason if reason != CrashReason.NONE}
+    return IterationReport(
+        iteration=iteration,
+        env_steps=env_steps,
+        elapsed_s=elapsed_s,
+        env_steps_per_s=steps_per_s,
+        collect_s=collect_s,
+        update_s=update_s,
+        learning_rate=lr,
+        reward_per_step=reward_per_step,
+        episodes=count,
+        episode_return=float(eps["return"].mean()) if count else nan,
+        success_rate=float(eps["success"].float().mean()) if count else nan,
+        gates_passed=float(eps["gates_passed"].float().mean()) if count else nan,
+        mean_lap_time_s=float(laps.mean()) if laps.numel() else nan,
+        crash_reasons=crashes,
+        losses=losses,
+        eval=summary,
+    )

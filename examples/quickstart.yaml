@@ -1,0 +1,32 @@
+# The `make demo` experiment: two short PPO trainings that differ in the body-rate penalty, then
+# the better policy and the scripted baseline flown from the same 20 noisy race starts.
+# About 3-5 minutes on 2 CPU cores with the embedded Ray:
+#   python -m platform.submit examples/quickstart.yaml
+experiment: quickstart
+track: split_s
+drone: race_4s
+jobs:
+  - kind: train
+    name: ppo
+    total_steps: 1_000_000          # env steps per trial: far too few to race, enough to see the loop
+    config:
+      ppo: {num_envs: 2048, rollout_steps: 16}
+      eval: {every_iterations: 10, num_starts: 20}
+      logging: {blocks: every_k, every_k: 16}
+    resources: {cpus: 1}
+    sweep:
+      method: grid
+      parameters:
+        reward.bodyrate_coef: {values: [0.005, 0.01]}
+      metric: {name: eval_mean_gates_passed, goal: maximize}
+  - kind: evaluate
+    name: table
+    controllers:
+      - {name: ppo-best, policy: {from_job: ppo, select: best}}
+      - {name: baseline, type: baseline}
+    models: [nominal]
+    initial_states: {count: 20, seed: 7, noise_m: 0.3}
+    delay_s: 0.04
+    laps: 1
+    max_time_s: 45
+    rollouts_per_task: 10

@@ -1,0 +1,317 @@
+"""Running a plan on Ray (driver side): Tune for training sweeps, tasks for evaluations and flights.
+
+Only the driver lives here; everything that runs remotely is a plain function of ``workers/``
+wrapped with ``ray.remote`` at call time, and code is shipped with a ``working_dir`` that
+excludes ``/platform/`` (see DESIGN.md, the name trap), so workers import the stdlib ``platform``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from platform.plan import EvalTaskPlan, FlightPlan, Plan, TrialPlan
+from platform.spec import EvaluateJob, FlightJob, Spec, TrainJob
+from sim.errors import BadInputError, InfrastructureError
+
+log = logging.getLogger(__name__)
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHIP_EXCLUDES = ["/platform/", "/.venv/", "/.git/", "/runs/", "*.mcap", "*.parquet", "*.duckdb", "*.pt", "*.rrd",
+                 "__pycache__/", "/.pytest_cache/", "/benchmarks/results/"]
+
+
+def experiment_dir(root: Path, experiment_id: str) -> Path:
+    return root / "experiments" / experiment_id
+
+
+def done_dir(root: Path, experiment_id: str) -> Path:
+    return experiment_dir(root, experiment_id) / "done"
+
+
+def mark_done(root: Path, experiment_id: str, task_id: str, summary: dict[str, Any]) -> None:
+    directory = done_dir(root, experiment_id)
+    directory.mkdir(parents=True, exist_ok=True)
+    tmp = directory / f".{task_id}.json.tmp"
+    tmp.write_text(json.dumps(summary))
+    tmp.replace(directory / f"{task_id}.json")
+
+
+def done_summaries(root: Path, experiment_id: str) -> dict[str, dict[str, Any]]:
+    directory = done_dir(root, experiment_id)
+    if not directory.is_dir():
+        return {}
+    return {p.stem: json.loads(p.read_text()) for p in sorted(directory.glob("*.json"))}
+
+
+@dataclass
+class Progress:
+    """What the CLI shows; the runner calls these as work advances."""
+
+    on_trial: Callable[[str, dict[str, Any]], None] = lambda trial, metrics: None
+    on_rollouts: Callable[[str, int, int], None] = lambda job, done, total: None
+    on_job: Callable[[str, str], None] = lambda job, state: None
+
+
+@dataclass
+class RunSettings:
+    root: Path
+    address: str | None = None
+    num_cpus: int | None = None
+    max_in_flight: int = 0  # evaluation tasks in flight (0: CPUs of the cluster + 1)
+    tune_quiet: bool = True
+    extra_env: dict[str, str] = field(default_factory=dict)
+
+
+def start_ray(settings: RunSettings) -> dict[str, Any]:
+    """Embedded local Ray (with ``arena: 1``) or a connection to a cluster; returns the cluster's resources."""
+    import ray
+
+    runtime_env = {"working_dir": str(REPO_ROOT), "excludes": SHIP_EXCLUDES,
+                   "env_vars": {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_CHDIR_TO_TRIAL_DIR": "0",
+                                **settings.extra_env}}
+    address = settings.address or os.environ.get("RAY_ADDRESS")
+    if address:
+        os.environ.setdefault("RAY_AUTH_MODE", "token")  # clusters run with token authentication
+        try:
+            ray.init(address=address, runtime_env=runtime_env, log_to_driver=False, logging_level=logging.WARNING)
+        except ConnectionError as exc:
+            raise InfrastructureError(f"cannot connect to the Ray cluster at {address}: {exc}") from exc
+    else:
+        ray.init(num_cpus=settings.num_cpus or os.cpu_count(), resources={"arena": 1}, include_dashboard=False,
+                 dashboard_host="127.0.0.1", runtime_env=runtime_env, log_to_driver=False,
+                 logging_level=logging.WARNING, configure_logging=True)
+    return ray.cluster_resources()
+
+
+def check_storage(root: Path, address: str | None) -> None:
+    """Refuse a node-local storage root for a cluster whose nodes live on other machines."""
+    import ray
+
+    if str(root).startswith(("s3://", "gs://")) or not address:
+        return
+    alive = [n for n in ray.nodes() if n.get("Alive")]
+    hosts = {n.get("NodeManagerAddress") for n in alive}
+    if len(hosts) <= 1:
+        return  # one machine: every node sees the same disk
+    if _on_shared_filesystem(root):
+        return
+    raise BadInputError(f"storage {root} is on a local disk but the cluster spans {len(hosts)} machines; "
+                        "use a shared path (NFS) or an s3:// or gs:// URI", where="--storage")
+
+
+def _on_shared_filesystem(path: Path) -> bool:
+    shared = ("nfs", "nfs4", "cifs", "smb3", "lustre", "gpfs", "beegfs", "glusterfs", "fuse.sshfs", "ceph", "fuse.juicefs")
+    path = path.resolve()
+    best, kind = "", ""
+    try:
+        for line in Path("/proc/mounts").read_text().splitlines():
+            parts = line.split()
+            if len(parts) >= 3 and str(path).startswith(parts[1]) and len(parts[1]) > len(best):
+                best, kind = parts[1], parts[2]
+    except OSError:
+        return False
+    return kind in shared
+
+
+# -- training ---------------------------------------------------------------------------------------
+
+
+def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress: Progress) -> dict[str, dict[str, Any]]:
+    """Run the job's unfinished trials on Tune; returns every trial's result (finished ones included)."""
+    from ray import tune
+
+    from workers.tune_trial import finished_result, train_trial
+
+    root = settings.root
+    trials = plan.trials_of(job.name)
+    payloads = [_trial_payload(plan, job, t, root) for t in trials]
+    results = {p["trial_id"]: r for p in payloads if (r := finished_result(p)) is not None}
+    todo = [p for p in payloads if p["trial_id"] not in results]
+    if todo:
+        sweep = job.sweep
+        metric = sweep.metric if sweep else None
+        scheduler = None
+        if sweep is not None and sweep.early_stop is not None and metric is not None:
+            from ray.tune.schedulers import ASHAScheduler
+
+            iterations = max(1, max(t.config["total_env_steps"] // (t.config["ppo"]["num_envs"] * t.config["ppo"]["rollout_steps"])
+                                    for t in trials))
+            scheduler = ASHAScheduler(metric=metric.name, mode="max" if metric.goal == "maximize" else "min",
+                                      grace_period=sweep.early_stop.grace_iterations,
+                                      reduction_factor=sweep.early_stop.reduction_factor, max_t=iterations)
+        os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "1")
+        by_id = {p["trial_id"]: p for p in todo}
+        _PROGRESS["current"] = progress
+
+        tuner = tune.Tuner(
+            tune.with_resources(train_trial, {"cpu": job.resources.cpus}),
+            param_space={"trial": tune.grid_search(list(by_id.values()))},
+            tune_config=tune.TuneConfig(
+                scheduler=scheduler,
+                max_concurrent_trials=sweep.budget.max_concurrent_trials if sweep else None,
+                time_budget_s=sweep.budget.time_s if sweep else None,
+                trial_dirname_creator=lambda t: t.config["trial"]["trial_id"],
+                trial_name_creator=lambda t: t.config["trial"]["trial_id"],
+            ),
+            run_config=tune.RunConfig(name=f"{plan.experiment_id}-{job.name}", storage_path=str((root / "tune").resolve()),
+                                      verbose=0, callbacks=[_progress_callback()],
+                                      failure_config=tune.FailureConfig(max_failures=2)),
+        )
+        grid = tuner.fit()
+        for result in grid:
+            if result.error is not None:
+                log.warning("trial failed: %s", result.error)
+        for p in todo:
+            r = finished_result(p)
+            if r is not None:
+                results[p["trial_id"]] = r
+            else:
+                last = next((res.metrics for res in grid if res.metrics and res.metrics.get("trial") == p["trial_id"]), None)
+                if last is not None:  # stopped early by the scheduler or the budget: its last checkpoint counts
+                    results[p["trial_id"]] = {"trial_id": p["trial_id"], "stopped": True,
+                                              "checkpoint": str(root / "checkpoints" / plan.experiment_id / p["trial_id"] / "checkpoint.pt"),
+                                              "metrics": {k: v for k, v in last.items() if isinstance(v, int | float)}}
+    for trial_id, result in results.items():
+        mark_done(root, plan.experiment_id, trial_id, {"kind": "train", "job": job.name, **result})
+    return results
+
+
+_PROGRESS: dict[str, Progress] = {}  # the driver's progress display, out of what Tune pickles
+
+
+def _progress_callback():  # noqa: ANN202 - a ray.tune.Callback, built where ray is imported
+    from ray import tune
+
+    global _ProgressCallback  # noqa: PLW0603 - one class per process, defined on first use
+    if "_ProgressCallback" not in globals():
+        class _ProgressCallback(tune.Callback):
+            def on_trial_result(self, iteration, trials, trial, result, **info):  # noqa: ANN001, ARG002
+                hook = _PROGRESS.get("current")
+                if hook is not None:
+                    hook.on_trial(result.get("trial", trial.trial_id), result)
+
+        globals()["_ProgressCallback"] = _ProgressCallback
+    return globals()["_ProgressCallback"]()
+
+
+def _trial_payload(plan: Plan, job: TrainJob, trial: TrialPlan, root: Path) -> dict[str, Any]:
+    return {"trial_id": trial.trial_id, "config": trial.config, "storage_root": str(root.resolve()),
+            "experiment_id": plan.experiment_id, "checkpoint_every": job.checkpoint_every, "cpus": job.resources.cpus}
+
+
+def select_policy(plan: Plan, spec: Spec, job_name: str, select: str, root: Path) -> str:
+    """The checkpoint of a training job's best (or last) trial."""
+    job = spec.job(job_name)
+    assert isinstance(job, TrainJob)
+    done = done_summaries(root, plan.experiment_id)
+    trials = [t for t in plan.trials_of(job_name) if t.trial_id in done and Path(done[t.trial_id]["checkpoint"]).is_file()]
+    if not trials:
+        raise InfrastructureError(f"training job {job_name!r} left no checkpoint")
+    if select == "last":
+        return done[trials[-1].trial_id]["checkpoint"]
+    metric = job.sweep.metric if job.sweep else None
+    name, sign = (metric.name, 1 if metric.goal == "maximize" else -1) if metric else ("eval_success_rate", 1)
+    def score(t: TrialPlan) -> float:
+        value = done[t.trial_id]["metrics"].get(name)
+        return sign * value if isinstance(value, int | float) else float("-inf")
+    return done[max(trials, key=score).trial_id]["checkpoint"]
+
+
+def resolve_policies(plan: Plan, spec: Spec, controllers: list[dict[str, Any]], root: Path) -> dict[str, str]:
+    policies = {}
+    for c in controllers:
+        ref = c.get("policy")
+        if not ref:
+            continue
+        if ref.get("checkpoint"):
+            policies[c["name"]] = str(Path(ref["checkpoint"]).resolve())
+        else:
+            policies[c["name"]] = select_policy(plan, spec, ref["from_job"], ref.get("select", "best"), root)
+    return policies
+
+
+# -- evaluations and flights ------------------------------------------------------------------------------
+
+
+def run_evaluation_job(plan: Plan, spec: Spec, job: EvaluateJob, settings: RunSettings, progress: Progress) -> list[dict[str, Any]]:
+    import ray
+
+    from workers.evaluate import run_eval_task
+
+    root = settings.root
+    tasks = plan.tasks_of(job.name)
+    done = done_summaries(root, plan.experiment_id)
+    policies = resolve_policies(plan, spec, [c.model_dump(mode="json") for c in job.controllers], root)
+    summaries = [done[t.task_id] for t in tasks if t.task_id in done]
+    todo = [t for t in tasks if t.task_id not in done]
+    total = sum(t.count for t in tasks)
+    finished = sum(s["n"] for s in summaries)
+    progress.on_rollouts(job.name, finished, total)
+    remote = ray.remote(num_cpus=1, max_retries=3, retry_exceptions=[InfrastructureError])(run_eval_task)
+    limit = settings.max_in_flight or int(ray.cluster_resources().get("CPU", 1)) + 1
+    pending: dict[Any, EvalTaskPlan] = {}
+    queue = list(todo)
+    root_s = str(root.resolve())
+    while queue or pending:
+        while queue and len(pending) < limit:
+            task = queue.pop(0)
+            ref = remote.remote(_task_dict(task), root_s, plan.experiment_id, policies)
+            pending[ref] = task
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        for ref in ready:
+            task = pending.pop(ref)
+            summary = ray.get(ref)
+            mark_done(root, plan.experiment_id, task.task_id, {"kind": "evaluate", **summary})
+            summaries.append(summary)
+            finished += summary["n"]
+            progress.on_rollouts(job.name, finished, total)
+    return summaries
+
+
+def _task_dict(task: EvalTaskPlan | FlightPlan) -> dict[str, Any]:
+    return dict(task.__dict__)
+
+
+def run_flight_job(plan: Plan, spec: Spec, job: FlightJob, settings: RunSettings, progress: Progress) -> list[dict[str, Any]]:
+    import ray
+
+    from workers.flight import run_flight
+
+    root = settings.root
+    done = done_summaries(root, plan.experiment_id)
+    out = []
+    policies = resolve_policies(plan, spec, [job.controller.model_dump(mode="json")], root)
+    # flights hold the arena (one at a time, only on the node that owns it) and are never retried
+    remote = ray.remote(num_cpus=1, resources={"arena": 1}, max_retries=0)(run_flight)
+    for flight in plan.flights_of(job.name):
+        if flight.task_id in done:
+            out.append(done[flight.task_id])
+            continue
+        progress.on_job(job.name, "flying")
+        summary = ray.get(remote.remote(_task_dict(flight), str(root.resolve()), plan.experiment_id, policies))
+        mark_done(root, plan.experiment_id, flight.task_id, {"kind": "flight", **summary})
+        out.append(summary)
+    return out
+
+
+def run_plan(plan: Plan, spec: Spec, settings: RunSettings, progress: Progress) -> dict[str, Any]:
+    """Every job in order (each after the jobs it depends on); returns their results by job name."""
+    results: dict[str, Any] = {}
+    started = time.perf_counter()
+    for job in spec.jobs:
+        progress.on_job(job.name, "running")
+        if isinstance(job, TrainJob):
+            results[job.name] = run_training_job(plan, job, settings, progress)
+        elif isinstance(job, EvaluateJob):
+            results[job.name] = run_evaluation_job(plan, spec, job, settings, progress)
+        else:
+            results[job.name] = run_flight_job(plan, spec, job, settings, progress)
+        progress.on_job(job.name, "done")
+    results["_wall_s"] = time.perf_counter() - started
+    return results

@@ -1,0 +1,338 @@
+"""The submission schema: one YAML file describes an experiment (train, evaluate, flight jobs).
+
+Composed from the configs the other packages own: training jobs carry overrides of
+:class:`controllers.rl.config.TrainConfig`, evaluations and flights of
+:class:`sim.config.RacingConfig`. Unknown keys are rejected everywhere; every error names the file,
+line and field path (:func:`load_spec`). Nothing here talks to Ray.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from sim.config_io import parse_yaml, read_yaml, validate
+from sim.drone import DRONES
+from sim.errors import BadInputError
+from sim.models import MODELS
+from sim.track import TRACKS
+
+NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
+Name = Annotated[str, Field(pattern=NAME)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+# -- sweeps -------------------------------------------------------------------------------------------
+
+
+class Distribution(_Strict):
+    kind: Literal["uniform", "log_uniform", "int_uniform", "normal"]
+    low: float | None = None
+    high: float | None = None
+    mean: float | None = None
+    std: Annotated[float, Field(gt=0)] | None = None
+
+    @model_validator(mode="after")
+    def _bounds(self) -> Distribution:
+        if self.kind == "normal":
+            if self.mean is None or self.std is None:
+                raise ValueError("a normal distribution needs mean and std")
+        else:
+            if self.low is None or self.high is None:
+                raise ValueError(f"a {self.kind} distribution needs low and high")
+            if self.low >= self.high:
+                raise ValueError(f"low {self.low} must be below high {self.high}")
+            if self.kind == "log_uniform" and self.low <= 0:
+                raise ValueError("log_uniform needs low > 0")
+        return self
+
+
+class Parameter(_Strict):
+    """Exactly one of ``value`` (fixed), ``values`` (grid axis / random choice) or ``distribution``."""
+
+    value: Any = None
+    values: list[Any] | None = Field(None, min_length=1)
+    distribution: Distribution | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _shorthand(cls, data: Any) -> Any:
+        # {distribution: uniform, low: 0, high: 1} as well as {distribution: {kind: uniform, ...}}
+        if isinstance(data, dict) and isinstance(data.get("distribution"), str):
+            rest = {k: v for k, v in data.items() if k in ("low", "high", "mean", "std")}
+            others = {k: v for k, v in data.items() if k not in rest and k != "distribution"}
+            return {**others, "distribution": {"kind": data["distribution"], **rest}}
+        return data
+
+    @model_validator(mode="after")
+    def _exactly_one(self) -> Parameter:
+        given = [name for name in ("value", "values", "distribution") if getattr(self, name) is not None]
+        if len(given) != 1:
+            raise ValueError(f"give exactly one of value, values, distribution (got {given or 'none'})")
+        return self
+
+
+class Metric(_Strict):
+    name: str = "eval_success_rate"
+    goal: Literal["maximize", "minimize"] = "maximize"
+
+
+class EarlyStop(_Strict):
+    """ASHA: stop the worse trials at rungs of ``grace_iterations`` x reduction_factor^k."""
+
+    kind: Literal["asha"] = "asha"
+    grace_iterations: Annotated[int, Field(ge=1)] = 10
+    reduction_factor: Annotated[float, Field(gt=1)] = 3.0
+
+
+class Budget(_Strict):
+    max_concurrent_trials: Annotated[int, Field(ge=1)] | None = None
+    time_s: Annotated[float, Field(gt=0)] | None = None
+    """Wall-clock limit of the whole sweep."""
+
+
+class Sweep(_Strict):
+    method: Literal["grid", "random"] = "grid"
+    parameters: dict[str, Parameter] = Field(default_factory=dict)
+    """Dotted keys into the job's training config (``ppo.learning_rate``) or its environment
+    (``reward.bodyrate_coef``, ``randomize.thrust_scale``: keys not of the training config are
+    looked up in ``env``)."""
+    num_samples: Annotated[int, Field(ge=1)] = 1
+    """random: trials drawn; grid: repeats of the grid."""
+    seed: int = 0
+    """Seeds the random draws, so the trial list is the same at every submission and resume."""
+    metric: Metric = Metric()
+    early_stop: EarlyStop | None = None
+    budget: Budget = Budget()
+
+    @field_validator("parameters")
+    @classmethod
+    def _keys(cls, value: dict[str, Parameter]) -> dict[str, Parameter]:
+        for key in value:
+            if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*", key):
+                raise ValueError(f"parameter key {key!r} is not a dotted field path")
+        return value
+
+
+# -- controllers --------------------------------------------------------------------------------------
+
+
+class PolicyRef(_Strict):
+    """A trained policy: from an earlier training job of this spec, or a checkpoint file."""
+
+    from_job: Name | None = None
+    select: Literal["best", "last"] = "best"
+    """best: the trial with the best sweep metric; last: the last trial of the list."""
+    checkpoint: Path | None = None
+
+    @model_validator(mode="after")
+    def _one_source(self) -> PolicyRef:
+        if (self.from_job is None) == (self.checkpoint is None):
+            raise ValueError("give exactly one of from_job or checkpoint")
+        return self
+
+
+CONTROLLER_TYPES = ("rl", "baseline", "mpc_tracking", "mpcc")
+AVAILABLE_CONTROLLERS = ("rl", "baseline")
+
+
+class ControllerSpec(_Strict):
+    name: Name
+    """How this controller is called in logs, tables and the index."""
+    type: Literal["rl", "baseline", "mpc_tracking", "mpcc"] | None = None
+    """Default: rl when a policy is given, else baseline."""
+    policy: PolicyRef | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ControllerSpec:
+        kind = self.kind
+        if kind == "rl" and self.policy is None:
+            raise ValueError("an rl controller needs policy: {from_job: ...} or {checkpoint: ...}")
+        if kind != "rl" and self.policy is not None:
+            raise ValueError(f"a {kind} controller takes no policy")
+        if kind not in AVAILABLE_CONTROLLERS:
+            raise ValueError(f"controller type {kind!r} is not available yet (available: {', '.join(AVAILABLE_CONTROLLERS)})")
+        return self
+
+    @property
+    def kind(self) -> str:
+        return self.type or ("rl" if self.policy is not None else "baseline")
+
+
+# -- jobs ---------------------------------------------------------------------------------------------
+
+
+class Resources(_Strict):
+    cpus: Annotated[float, Field(gt=0)] = 1.0
+
+
+class TrainJob(_Strict):
+    kind: Literal["train"]
+    name: Name
+    total_steps: Annotated[int, Field(ge=1)] | None = None
+    """Env steps per trial (TrainConfig.total_env_steps)."""
+    seeds: list[int] = Field(default_factory=lambda: [0], min_length=1)
+    """A repeat axis: every trial runs once per seed."""
+    config: dict[str, Any] = Field(default_factory=dict)
+    """Overrides of the training config (controllers.rl.config.TrainConfig), nested."""
+    sweep: Sweep | None = None
+    checkpoint_every: Annotated[int, Field(ge=1)] = 10
+    resources: Resources = Resources(cpus=2.0)
+
+
+class InitialStates(_Strict):
+    count: Annotated[int, Field(ge=1)] = 20
+    seed: int = 0
+    noise_m: Annotated[float, Field(ge=0)] = 0.3
+    """Standard deviation of the race-start position, per axis."""
+
+
+class EvaluateJob(_Strict):
+    kind: Literal["evaluate"]
+    name: Name
+    controllers: list[ControllerSpec] = Field(min_length=1)
+    models: list[str] = Field(default_factory=lambda: ["nominal"], min_length=1)
+    initial_states: InitialStates = InitialStates()
+    delay_s: Annotated[float, Field(ge=0, le=0.5)] | list[Annotated[float, Field(ge=0, le=0.5)]] = 0.04
+    """One delay, or a list: an axis of the evaluation."""
+    laps: Annotated[int, Field(ge=1, le=100)] = 2
+    max_time_s: Annotated[float, Field(gt=0)] = 30.0
+    env: dict[str, Any] = Field(default_factory=dict)
+    """Further environment overrides (sim.config.RacingConfig), e.g. randomize."""
+    rollouts_per_task: Annotated[int, Field(ge=1)] = 50
+    """Rollouts flown together by one Ray task (one batched env, one index fragment)."""
+    log_telemetry: bool = True
+
+    @field_validator("models")
+    @classmethod
+    def _known_models(cls, value: list[str]) -> list[str]:
+        for name in value:
+            MODELS.get(name)
+        return value
+
+    @model_validator(mode="after")
+    def _unique_controllers(self) -> EvaluateJob:
+        names = [c.name for c in self.controllers]
+        if len(set(names)) != len(names):
+            raise ValueError(f"controller names must be unique, got {names}")
+        return self
+
+    @property
+    def delays_s(self) -> list[float]:
+        return list(self.delay_s) if isinstance(self.delay_s, list) else [self.delay_s]
+
+
+class DroneDriver(_Strict):
+    driver: Literal["virtual", "mavlink"] = "virtual"
+    url: str | None = None
+
+    @model_validator(mode="after")
+    def _url(self) -> DroneDriver:
+        if self.driver == "mavlink":
+            raise ValueError("the mavlink driver is not available yet (use driver: virtual)")
+        return self
+
+
+class SafetyLimits(_Strict):
+    max_speed_mps: Annotated[float, Field(gt=0)] = 30.0
+    max_time_s: Annotated[float, Field(gt=0)] = 120.0
+    """The session ends after this long, whatever happens."""
+
+
+class FlightJob(_Strict):
+    kind: Literal["flight"]
+    name: Name
+    controller: ControllerSpec
+    drone: DroneDriver = DroneDriver()
+    laps: Annotated[int, Field(ge=1, le=100)] = 3
+    rate_hz: Annotated[float, Field(gt=0, le=1000)] = 100.0
+    """Control rate, paced to the wall clock."""
+    safety: SafetyLimits = SafetyLimits()
+    seed: int = 0
+
+
+Job = Annotated[TrainJob | EvaluateJob | FlightJob, Field(discriminator="kind")]
+
+
+class Spec(_Strict):
+    experiment: Name
+    """Name of the experiment; each submission gets an id ``<experiment>-<UTC time>``."""
+    track: str = "split_s"
+    drone: str = "race_4s"
+    description: str = ""
+    jobs: list[Job] = Field(min_length=1)
+
+    @field_validator("track")
+    @classmethod
+    def _track(cls, value: str) -> str:
+        TRACKS.load(value)
+        return value
+
+    @field_validator("drone")
+    @classmethod
+    def _drone(cls, value: str) -> str:
+        DRONES.load(value)
+        return value
+
+    @model_validator(mode="after")
+    def _references(self) -> Spec:
+        seen: dict[str, str] = {}
+        for index, job in enumerate(self.jobs):
+            if job.name in seen:
+                raise ValueError(f"jobs[{index}]: job name {job.name!r} is used twice")
+            controllers = job.controllers if isinstance(job, EvaluateJob) else [job.controller] if isinstance(job, FlightJob) else []
+            for controller in controllers:
+                ref = controller.policy
+                if ref is not None and ref.from_job is not None:
+                    if ref.from_job not in seen:
+                        known = ", ".join(n for n, k in seen.items() if k == "train") or "none"
+                        raise ValueError(f"jobs[{index}] ({job.name}): controller {controller.name!r} uses "
+                                         f"from_job {ref.from_job!r}, which is not an earlier training job (earlier: {known})")
+                    if seen[ref.from_job] != "train":
+                        raise ValueError(f"jobs[{index}] ({job.name}): from_job {ref.from_job!r} is a {seen[ref.from_job]} job, not train")
+            seen[job.name] = job.kind
+        return self
+
+    def job(self, name: str) -> TrainJob | EvaluateJob | FlightJob:
+        return next(job for job in self.jobs if job.name == name)
+
+
+def apply_overrides(data: Any, overrides: list[str]) -> Any:
+    """``--set key.path=value`` (value parsed as YAML) applied to the parsed spec; ``jobs.NAME.x`` picks a job."""
+    for item in overrides:
+        if "=" not in item:
+            raise BadInputError(f"--set {item!r}: expected key=value")
+        key, raw = item.split("=", 1)
+        value = parse_yaml(raw, source=f"--set {key}")
+        node = data
+        parts = key.split(".")
+        for depth, part in enumerate(parts[:-1]):
+            if isinstance(node, list):
+                match = [j for j in node if isinstance(j, dict) and j.get("name") == part]
+                if not match:
+                    raise BadInputError(f"--set {key}: no job named {part!r}")
+                node = match[0]
+            elif isinstance(node, dict):
+                node = node.setdefault(part, {})
+            else:
+                raise BadInputError(f"--set {key}: {'.'.join(parts[:depth + 1])} is not a mapping")
+        if not isinstance(node, dict):
+            raise BadInputError(f"--set {key}: cannot set a field of a {type(node).__name__}")
+        node[parts[-1]] = value
+    return data
+
+
+def load_spec(path: str | Path, *, overrides: list[str] | None = None) -> tuple[Spec, Any]:
+    """Read and validate a spec file; returns the spec and the parsed data (with line numbers)."""
+    data = read_yaml(path)
+    if not isinstance(data, dict):
+        raise BadInputError("a spec is a mapping with experiment and jobs", where=f"{path}:1")
+    if overrides:
+        data = apply_overrides(data, overrides)
+    return validate(Spec, data, source=str(path)), data

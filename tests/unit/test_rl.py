@@ -1,0 +1,187 @@
+"""PPO building blocks: config, normaliser, policy, checkpoints, export, evaluation, objectives."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from pydantic import ValidationError
+
+from controllers.rl import checkpoint as ckpt
+from controllers.rl.config import PolicyConfig, TrainConfig
+from controllers.rl.evaluate import evaluate, summarize
+from controllers.rl.export import load_torchscript, to_onnx, to_torchscript
+from controllers.rl.policy import ActorCritic, RunningNorm
+from controllers.rl.rewards import TrajectoryTracking, load_reference, save_reference
+from sim.config import RacingConfig
+from sim.env import RacingEnv
+from sim.errors import BadInputError
+from tests.logged import TINY_TRACK
+
+
+def tiny_config(**update) -> TrainConfig:
+    base = {
+        "env": {"track": str(TINY_TRACK), "max_time_s": 3.0, "physics": {"delay_s": 0.0},
+                "initial_state": {"race_start_weight": 0.0, "segment_weight": 1.0}},
+        "ppo": {"num_envs": 64, "rollout_steps": 8, "minibatches": 2, "epochs": 1},
+        "eval": {"every_iterations": 1000, "num_starts": 4, "max_time_s": 1.0},
+        "total_env_steps": 64 * 8 * 3,
+        "threads": 1,
+    }
+    for key, value in update.items():
+        node = base
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return TrainConfig.model_validate(base)
+
+
+def test_config_rejects_unknown_keys_and_missing_reference():
+    with pytest.raises(ValidationError, match="lerning_rate"):
+        TrainConfig.model_validate({"ppo": {"lerning_rate": 1e-3}})
+    with pytest.raises(ValidationError, match="tracking.reference"):
+        TrainConfig.model_validate({"objective": {"name": "trajectory_tracking"}})
+    with pytest.raises(ValidationError, match="unknown track"):
+        TrainConfig.model_validate({"env": {"track": "no_such_track"}})
+    config = TrainConfig()
+    assert config.env.observation.extras == ("body_rates", "last_action")
+    assert config.batch_size == config.ppo.num_envs * config.ppo.rollout_steps
+
+
+def test_running_norm_matches_the_statistics_of_all_batches():
+    norm = RunningNorm(3)
+    batches = [torch.randn(n, 3) * torch.tensor([1.0, 5.0, 0.1]) + 2.0 for n in (10, 100, 1)]
+    for batch in batches:
+        norm.update(batch)
+    everything = torch.cat(batches)
+    assert torch.allclose(norm.mean, everything.mean(0), atol=1e-5)
+    assert torch.allclose(norm.var, everything.var(0, unbiased=False), rtol=1e-4)
+    assert float(norm.count) == everything.shape[0]
+    assert norm(torch.full((1, 3), 1e9)).max() == norm.clip
+
+
+def test_policy_starts_at_the_initial_action_and_stays_in_bounds():
+    hover = torch.tensor([-0.7, 0.0, 0.0, 0.0])
+    model = ActorCritic(43, PolicyConfig(), initial_action=hover)
+    obs = torch.randn(256, 43)
+    action = model.deterministic()(obs)
+    assert torch.allclose(action, hover.expand_as(action), atol=0.05)
+    sampled = model.actor(__import__("tensordict").TensorDict(observation=obs * 100, batch_size=[256]))["action"]
+    assert sampled.abs().max() <= 1.0
+    assert [m.out_features for m in model.actor_net.body if isinstance(m, torch.nn.Linear)] == [256, 256, 4]
+
+
+def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
+    from controllers.rl.ppo import Hooks, train
+
+    saved = {}
+
+    def keep(report, state):
+        saved.update(state())
+        return False
+
+    result = train(tiny_config(), hooks=Hooks(on_iteration=keep))
+    assert saved["iteration"] == 3
+    path = ckpt.save(tmp_path / "ckpt", saved)
+    assert path.name == ckpt.FILE_NAME
+    model, config = ckpt.load_policy(path)
+    assert config == tiny_config()
+    obs = torch.randn(32, result.model.obs_dim) * 3
+    assert torch.equal(model.deterministic()(obs), result.model.deterministic()(obs))
+    small = ckpt.save(tmp_path / "policy.pt", ckpt.policy_only(saved))
+    assert torch.equal(ckpt.load_policy(small)[0].deterministic()(obs), result.model.deterministic()(obs))
+    with pytest.raises(BadInputError, match="policy only"):
+        train(tiny_config(), resume=small)
+
+
+def test_checkpoint_refuses_foreign_files(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(BadInputError, match="bad.pt"):
+        ckpt.load(bad)
+    with pytest.raises(BadInputError, match="no checkpoint"):
+        ckpt.load(tmp_path / "missing.pt")
+    torch.save({"format": "something else"}, tmp_path / "other.pt")
+    with pytest.raises(BadInputError, match="not a racing-ppo"):
+        ckpt.load(tmp_path / "other.pt")
+
+
+def test_resume_continues_the_same_curve(tmp_path):
+    """Three iterations straight equal two, a checkpoint, a new process state, and one more."""
+    from controllers.rl.ppo import Hooks, train
+
+    straight = train(tiny_config())
+    saved = {}
+
+    def stop_after_two(report, state):
+        if report.iteration == 2:
+            saved.update(state())
+            return True
+        return False
+
+    train(tiny_config(), hooks=Hooks(on_iteration=stop_after_two))
+    path = ckpt.save(tmp_path / "c.pt", saved)
+    torch.manual_seed(999)  # the resumed run must not depend on the caller's generator
+    resumed = train(tiny_config(), resume=path)
+    assert [r.iteration for r in resumed.reports] == [3]
+    assert resumed.reports[0].env_steps == straight.reports[-1].env_steps
+    for a, b in zip(straight.model.state_dict().values(), resumed.model.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    assert resumed.reports[0].reward_per_step == straight.reports[-1].reward_per_step
+    with pytest.raises(BadInputError, match="num_envs"):
+        train(tiny_config(**{"ppo.num_envs": 32}), resume=path)
+
+
+def test_exported_policies_match_the_eager_one(tmp_path):
+    model = ActorCritic(43, PolicyConfig(), initial_action=torch.tensor([-0.5, 0.1, 0.0, 0.0]))
+    model.norm.update(torch.randn(500, 43) * 4 + 1)
+    obs = torch.randn(16, 43) * 4
+    eager = model.deterministic()(obs).detach()
+    scripted = load_torchscript(to_torchscript(model, tmp_path / "policy.ts"))
+    assert torch.allclose(scripted(obs), eager, atol=1e-6)
+    ort = pytest.importorskip("onnxruntime")
+    session = ort.InferenceSession(str(to_onnx(model, tmp_path / "policy.onnx")), providers=["CPUExecutionProvider"])
+    out = session.run(None, {"observation": obs.numpy()})[0]
+    np.testing.assert_allclose(out, eager.numpy(), atol=1e-5)
+
+
+def test_evaluation_is_deterministic_and_reports_every_start():
+    model = ActorCritic(43, PolicyConfig(), initial_action=torch.tensor([-1.0, 0.0, 0.0, 0.0]))
+    env_config = RacingConfig(track=str(TINY_TRACK), max_time_s=3.0, observation={"extras": ["body_rates", "last_action"]},
+                              initial_state={"race_start_noise_m": 0.3})
+    first = evaluate(model.deterministic(), env_config, num_starts=5, seed=3)
+    again = evaluate(model.deterministic(), env_config, num_starts=5, seed=3)
+    assert first == again and len(first) == 5
+    assert all(r.crash_reason == "ground" and not r.success for r in first)  # no thrust: it drops
+    summary = summarize(first)
+    assert summary.success_rate == 0.0 and summary.crash_rate == 1.0 and np.isnan(summary.mean_lap_time_s)
+    sampled = evaluate(model, env_config, num_starts=5, seed=3, deterministic=False)
+    assert len(sampled) == 5
+
+
+def test_trajectory_tracking_reward_prefers_the_reference(tmp_path):
+    t = np.linspace(0, 4, 401)
+    p = np.column_stack([4 * np.cos(t), 4 * np.sin(t), np.full_like(t, 2.0)])
+    v = np.column_stack([-4 * np.sin(t), 4 * np.cos(t), np.zeros_like(t)])
+    save_reference(tmp_path / "ref.npz", t, p, v)
+    assert load_reference(tmp_path / "ref.npz").shape == (401, 7)
+    config = tiny_config(**{"objective.name": "trajectory_tracking", "objective.tracking": {"reference": str(tmp_path / "ref.npz")}})
+    env = RacingEnv(config.env, num_envs=2, seed=0)
+    env.reset()
+    reward = TrajectoryTracking(config.objective.tracking, env)
+    env.state = env.state._replace(p_world_m=torch.tensor([[4.0, 0.0, 2.0], [4.0, 0.0, 3.0]]),
+                                   v_world_mps=torch.tensor([[0.0, 4.0, 0.0], [0.0, 4.0, 0.0]]))
+    reward.reset(None, env)
+    before = env.state
+    step = env.step(torch.tensor([[-0.7, 0.0, 0.0, 0.0]] * 2))
+    r = reward(step, before, env)
+    assert r[0] > r[1]  # the one a metre off the reference pays for it
+    assert int(reward.index[0]) > 0  # the match moved along the reference
+    (tmp_path / "bad.csv").write_text("t_s,p_x\n0,1\n")
+    with pytest.raises(BadInputError, match="lacks columns"):
+        load_reference(tmp_path / "bad.csv")
+    from controllers.rl.ppo import train
+
+    result = train(config)  # the whole loop runs on the tracking objective
+    assert result.final.env_steps == config.total_env_steps

@@ -1,0 +1,149 @@
+"""Monte-Carlo evaluation tasks: one controller x model x delay x chunk of initial states.
+
+    summary = run_eval_task(task, storage_root, experiment_id, policies)
+
+Plain Python, called by a Ray task (or directly). A task flies its rollouts in one batched env,
+streams each to its MCAP file under deterministic names (``logs/<exp>/<task_id>/r<k>.mcap``, k the
+index of the initial state), indexes its own run (one Parquet fragment per task) and returns a
+small summary. A retried task rewrites the same files and fragment, so every rollout is in the
+index exactly once.
+"""
+
+from __future__ import annotations
+
+import subprocess
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from controllers.base import Controller
+from controllers.baseline import BaselinePilot
+from controllers.rl.controller import RLController
+from datasets.indexer import index_run
+from datasets.writer import RolloutInfo, RolloutLogger, rollout_path
+from sim.config import RacingConfig
+from sim.env import RacingEnv
+from sim.errors import BadInputError
+from sim.track import TRACKS
+from workers.race import fly_races
+
+PILOT_KINDS = {"rl": "policy", "baseline": "scripted", "mpc_tracking": "mpc", "mpcc": "mpc"}
+
+
+@dataclass
+class TaskSummary:
+    task_id: str
+    job: str
+    controller: str
+    model: str
+    delay_s: float
+    n: int
+    successes: int
+    lap_times_s: list[float] = field(default_factory=list)
+    crash_reasons: dict[str, int] = field(default_factory=dict)
+    rows_indexed: int = 0
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def git_sha() -> str:
+    done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False,
+                          cwd=Path(__file__).resolve().parents[1])
+    return done.stdout.strip() if done.returncode == 0 else ""
+
+
+def make_controller(spec: dict[str, Any], env_config: RacingConfig, policies: dict[str, str]) -> tuple[Controller, RacingConfig]:
+    """The controller of a plan entry and the env config it must fly (an rl policy's observation)."""
+    kind = spec.get("type") or ("rl" if spec.get("policy") else "baseline")
+    if kind == "rl":
+        path = policies.get(spec["name"])
+        if path is None:
+            raise BadInputError(f"no policy checkpoint resolved for controller {spec['name']!r}")
+        controller = RLController.from_checkpoint(path, name=spec["name"])
+        return controller, env_config.model_copy(update={"observation": controller.observation})
+    if kind == "baseline":
+        return _Baseline(spec["name"]), env_config
+    raise BadInputError(f"controller type {kind!r} is not available yet")
+
+
+class _Baseline:
+    """The scripted pilot, built lazily for the env it flies (it needs the track and drone)."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.pilot: BaselinePilot | None = None
+
+    def bind(self, env: RacingEnv) -> None:
+        self.pilot = BaselinePilot(env.track, env.drone)
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        if self.pilot is not None:
+            self.pilot.reset(mask)
+
+    def act(self, inputs: Any) -> torch.Tensor:
+        assert self.pilot is not None
+        return self.pilot.act(inputs)
+
+
+def track_file(config: RacingConfig) -> Path:
+    return Path(config.track) if config.track.endswith((".yaml", ".yml")) else TRACKS.directory / f"{config.track}.yaml"
+
+
+def rollout_logger(root: Path, experiment_id: str, run_id: str, rollout_ids: list[str], env: RacingEnv,
+                   controller: Controller, *, kind: str, controller_type: str, seeds: list[int],
+                   attachments_json: str) -> RolloutLogger:
+    track = env.track.spec
+    sha = git_sha()
+    infos = [
+        RolloutInfo(experiment_id, run_id, rid, kind=kind, controller=controller.name, pilot=controller.name,
+                    pilot_kind=PILOT_KINDS.get(controller_type, "policy"), model=env.config.model, track=track.name,
+                    drone=env.drone.name, seed=seed, git_sha=sha,
+                    extra={"delay_s": str(env.config.physics.delay_s)})
+        for rid, seed in zip(rollout_ids, seeds, strict=True)
+    ]
+    return RolloutLogger(
+        [rollout_path(root, experiment_id, run_id, info.rollout_id) for info in infos], infos, track,
+        control_dt_s=env.control_dt_s,
+        attachments={"spec.json": ("application/json", attachments_json.encode()),
+                     "track.yaml": ("text/yaml", track_file(env.config).read_bytes())},
+    )
+
+
+def run_eval_task(task: dict[str, Any], storage_root: str, experiment_id: str, policies: dict[str, str],
+                  *, threads: int = 1) -> dict[str, Any]:
+    """Fly one evaluation task, log and index it; returns its :class:`TaskSummary` as a dict."""
+    torch.set_num_threads(threads)
+    root = Path(storage_root)
+    env_config = RacingConfig.model_validate(task["env"])
+    controller, env_config = make_controller(task["controller"], env_config, policies)
+    # the chunk's initial states depend only on the start seed and the chunk, so every controller
+    # and model of the job flies the same starts
+    env = RacingEnv(env_config, num_envs=task["count"], seed=task["start_seed"] * 1_000_003 + task["first_start"])
+    if isinstance(controller, _Baseline):
+        controller.bind(env)
+    kind = task["controller"].get("type") or ("rl" if task["controller"].get("policy") else "baseline")
+    starts = range(task["first_start"], task["first_start"] + task["count"])
+    logger = None
+    if task.get("log_telemetry", True):
+        logger = rollout_logger(root, experiment_id, task["task_id"], [f"r{k:04d}" for k in starts], env, controller,
+                                kind="evaluate", controller_type=kind, seeds=list(starts),
+                                attachments_json=_json(task))
+    summaries = fly_races(env, controller, seed=task["start_seed"] * 1_000_003 + task["first_start"], logger=logger)
+    rows = index_run(root, experiment_id, task["task_id"]).telemetry_rows if logger is not None else 0
+    crash: dict[str, int] = {}
+    for s in summaries:
+        if not s.success:
+            reason = "timeout" if s.truncated else s.crash_reason
+            crash[reason] = crash.get(reason, 0) + 1
+    return TaskSummary(task["task_id"], task["job"], controller.name, env_config.model, env_config.physics.delay_s,
+                       len(summaries), sum(s.success for s in summaries),
+                       [t for s in summaries for t in s.lap_times_s], crash, rows).as_dict()
+
+
+def _json(task: dict[str, Any]) -> str:
+    import json
+
+    return json.dumps(task, indent=1)

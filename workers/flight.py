@@ -1,0 +1,83 @@
+"""Flight sessions: a controller flies laps paced to the wall clock (a virtual drone for now).
+
+    summary = run_flight(flight, storage_root, experiment_id, policies)
+
+The loop runs at ``rate_hz`` against wall-clock deadlines, as the real flight worker will against
+a MAVLink drone; the virtual drone is the simulator with one env. The session is logged like
+any rollout (kind ``flight``) and ends on finishing the laps, a crash, the safety speed limit or
+the session time limit. Deadline misses are counted. Run as a Ray task holding ``{"arena": 1}``
+and never retried.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from controllers.base import ControllerInput
+from datasets.indexer import index_run
+from sim.config import RacingConfig
+from sim.env import RacingEnv
+from sim.task import CrashReason
+from workers.evaluate import _Baseline, _json, make_controller, rollout_logger
+
+
+def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, policies: dict[str, str]) -> dict[str, Any]:
+    torch.set_num_threads(1)
+    root = Path(storage_root)
+    env_config = RacingConfig.model_validate(flight["env"])
+    controller, env_config = make_controller(flight["controller"], env_config, policies)
+    env = RacingEnv(env_config, num_envs=1, seed=flight["seed"])
+    if isinstance(controller, _Baseline):
+        controller.bind(env)
+    kind = flight["controller"].get("type") or ("rl" if flight["controller"].get("policy") else "baseline")
+    logger = rollout_logger(root, experiment_id, flight["task_id"], ["session"], env, controller, kind="flight",
+                            controller_type=kind, seeds=[flight["seed"]], attachments_json=_json(flight))
+    period_s = 1.0 / flight["rate_hz"]
+    obs = env.reset(seed=flight["seed"])
+    controller.reset()
+    logger.log_reset(env.state, env.params)
+    outcome, laps, misses, worst_late_s = "time_limit", [], 0, 0.0
+    started = time.monotonic()
+    deadline = started
+    steps = 0
+    try:
+        while True:
+            action = controller.act(ControllerInput(obs, env.state, env.next_gate, env.t_s))
+            result = env.step(action)
+            logger.log_step(env.state, env.params, result.command, result.reward, result.info)
+            obs, info = result.observation, result.info
+            steps += 1
+            if bool(info.lap_completed[0] & info.lap_timed[0]):
+                laps.append(float(info.lap_time_s[0]))
+            if bool(info.success[0]):
+                outcome = "finished"
+            elif int(info.crash_reason[0]):
+                outcome = f"crash: {CrashReason(int(info.crash_reason[0])).label}"
+            elif float(env.state.v_world_mps[0].norm()) > flight["max_speed_mps"]:
+                outcome = "safety: speed limit"
+            elif bool(result.truncated[0]) or time.monotonic() - started >= flight["max_time_s"]:
+                outcome = "time_limit"
+            else:
+                deadline += period_s
+                late = time.monotonic() - deadline
+                if late > 0:
+                    misses += 1
+                    worst_late_s = max(worst_late_s, late)
+                else:
+                    time.sleep(-late)
+                continue
+            break
+    finally:
+        # crashes and the finish are race events already; a stopped session ends with a timeout event
+        logger.end([0], outcome=["" if outcome.startswith(("finished", "crash")) else "timeout"])
+        logger.close()
+    rows = index_run(root, experiment_id, flight["task_id"]).telemetry_rows
+    return {
+        "task_id": flight["task_id"], "job": flight["job"], "controller": controller.name, "outcome": outcome,
+        "laps_s": laps, "steps": steps, "wall_s": time.monotonic() - started, "deadline_misses": misses,
+        "worst_late_ms": worst_late_s * 1e3, "rows_indexed": rows,
+    }

@@ -1,0 +1,119 @@
+"""The training worker: one PPO run with its batches logged to MCAP and checkpoints on disk.
+
+    result = run_training(TrainConfig(...), TrainOutputs(storage_root, experiment_id, run_id))
+
+Plain Python (runs without Ray); the Tune trainable of the submission layer calls it with a
+``report`` callback that forwards metrics and checkpoints to Tune. Checkpoints go to a
+deterministic per-run directory (``<root>/checkpoints/<experiment>/<run>/``), and a run whose
+directory already holds one resumes from it, so a restarted trial continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from torch import Tensor
+
+from controllers.rl import checkpoint as ckpt
+from controllers.rl.config import TrainConfig
+from controllers.rl.ppo import Hooks, IterationReport, TrainResult, train
+from datasets.training_log import TrainingLogger, TrainingLogPolicy
+from datasets.writer import RolloutInfo, rollout_path
+from sim.task import CrashReason
+
+Reporter = Callable[[dict[str, Any], Path | None], None]
+"""Called every iteration with the flat metrics and the checkpoint written at it (or None)."""
+
+
+@dataclass(frozen=True)
+class TrainOutputs:
+    """Where one training run writes: its MCAP log and its checkpoints."""
+
+    storage_root: Path
+    experiment_id: str
+    run_id: str
+    checkpoint_every: int = 10
+    """Iterations between checkpoints (the last iteration always writes one)."""
+    log_compression: str = "zstd"
+
+    @property
+    def checkpoint_dir(self) -> Path:
+        return Path(self.storage_root) / "checkpoints" / self.experiment_id / self.run_id
+
+    @property
+    def log_path(self) -> Path:
+        return rollout_path(Path(self.storage_root), self.experiment_id, self.run_id, "train")
+
+
+def latest_checkpoint(outputs: TrainOutputs) -> Path | None:
+    path = outputs.checkpoint_dir / ckpt.FILE_NAME
+    return path if path.is_file() else None
+
+
+def run_training(
+    config: TrainConfig,
+    outputs: TrainOutputs,
+    *,
+    report: Reporter | None = None,
+    resume: Path | None = None,
+    log: bool = True,
+) -> TrainResult:
+    """Train, log every batch step (per ``config.logging``) and checkpoint every few iterations.
+
+    ``resume``: a checkpoint to continue from; by default the run's own latest checkpoint, if any.
+    """
+    resume = resume if resume is not None else latest_checkpoint(outputs)
+    logger = None
+    if log:
+        policy = TrainingLogPolicy(blocks=config.logging.blocks, every_k=config.logging.every_k,
+                                   compression=outputs.log_compression)  # type: ignore[arg-type]
+        path = outputs.log_path
+        if resume is not None and path.exists():  # keep the log of the run before the resume
+            path = path.with_name(f"train-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}.mcap")
+        info = RolloutInfo(
+            experiment_id=outputs.experiment_id, run_id=outputs.run_id, rollout_id=path.stem, kind="train",
+            controller="ppo", pilot="ppo", pilot_kind="policy", model=config.env.model, track=config.env.track,
+            drone=config.env.drone, seed=config.seed, extra={"config": config.model_dump_json()},
+        )
+        logger = TrainingLogger(path, info, policy=policy)
+    horizon = config.ppo.rollout_steps
+    labels = {int(r): r.label for r in CrashReason}
+
+    def on_batch_step(iteration: int, step: int, arrays: dict[str, Tensor]) -> None:
+        assert logger is not None
+        logger.log_batch(iteration * horizon + step, {k: v.numpy() for k, v in arrays.items()})
+
+    def on_episodes(iteration: int, eps: dict[str, Tensor]) -> None:
+        assert logger is not None
+        success = eps["success"].numpy()
+        reasons = [labels[int(r)] for r in eps["crash_reason"]]
+        outcome = ["success" if s else ("crash" if r != "none" else "timeout") for s, r in zip(success, reasons, strict=True)]
+        laps = [[float(t) for t in row if np.isfinite(t)] for row in eps["lap_times_s"].numpy()]
+        logger.log_episodes(iteration * horizon, eps["env"].numpy(), eps["return"].numpy(), eps["length_steps"].numpy(),
+                            outcome, reasons, eps["gates_passed"].numpy(), laps, eps["max_speed_mps"].numpy())
+
+    def on_iteration(rep: IterationReport, state: Callable[[], dict[str, Any]]) -> bool:
+        last = rep.env_steps >= config.total_env_steps
+        path = None
+        if rep.iteration % outputs.checkpoint_every == 0 or last:
+            path = ckpt.save(outputs.checkpoint_dir, state())
+        if report is not None:
+            report(rep.metrics(), path)
+        return False
+
+    hooks = Hooks(
+        on_batch_step=on_batch_step if logger is not None and config.logging.blocks != "none" else None,
+        on_episodes=on_episodes if logger is not None else None,
+        on_iteration=on_iteration,
+    )
+    try:
+        return train(config, hooks=hooks, resume=resume)
+    finally:
+        if logger is not None:
+            logger.close()

@@ -1,0 +1,60 @@
+"""The Ray Tune trainable of training jobs: one trial = one :func:`workers.train.run_training`.
+
+Tune gets the metrics of every iteration through ``ray.tune.report``; checkpoints live in the
+platform's own deterministic per-trial directory (``<root>/checkpoints/<exp>/<trial_id>/``), so
+a restarted or resumed trial continues from its latest checkpoint whatever Tune's experiment
+state says. A finished trial leaves ``result.json`` next to its checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+from controllers.rl.config import TrainConfig
+from workers.train import TrainOutputs, run_training
+
+RESULT_FILE = "result.json"
+
+
+def trial_outputs(trial: dict[str, Any]) -> TrainOutputs:
+    return TrainOutputs(Path(trial["storage_root"]), trial["experiment_id"], trial["trial_id"],
+                        checkpoint_every=trial.get("checkpoint_every", 10))
+
+
+def finished_result(trial: dict[str, Any]) -> dict[str, Any] | None:
+    path = trial_outputs(trial).checkpoint_dir / RESULT_FILE
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def train_trial(param: dict[str, Any]) -> None:
+    """Tune function trainable; ``param["trial"]`` = {trial_id, config, storage_root, experiment_id, ...}."""
+    from ray import tune  # a worker-side import: the trainable runs inside Ray
+
+    trial = param["trial"]
+    config = TrainConfig.model_validate(trial["config"])
+    if not config.threads:
+        config = config.model_copy(update={"threads": max(1, int(trial.get("cpus", 1)))})
+    outputs = trial_outputs(trial)
+    carried: dict[str, float] = {}
+
+    def report(metrics: dict[str, Any], checkpoint: Path | None) -> None:
+        clean = {k: float(v) for k, v in metrics.items()
+                 if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)}
+        for key in [k for k in clean if k.startswith("eval_")]:
+            carried[key] = clean[key]
+        # schedulers need the metric in every result: carry the latest evaluation forward
+        tune.report({**carried, **clean, "trial": trial["trial_id"]})
+
+    result = run_training(config, outputs, report=report)
+    final = result.final.metrics() if result.final else {}
+    summary = {"trial_id": trial["trial_id"], "checkpoint": str(outputs.checkpoint_dir / "checkpoint.pt"),
+               "metrics": {k: v for k, v in {**carried, **final}.items()
+                           if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)}}
+    path = outputs.checkpoint_dir / RESULT_FILE
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(summary, indent=1))
+    tmp.replace(path)
