@@ -1,0 +1,162 @@
+"""platform.submit on an embedded local Ray: a whole small experiment, a killed worker, a killed driver."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import REPO_ROOT
+
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
+SPEC = """\
+experiment: small
+track: tests/data/tiny_loop.yaml
+jobs:
+  - kind: train
+    name: ppo
+    total_steps: {steps}
+    config:
+      ppo: {{num_envs: 64, rollout_steps: 16, minibatches: 2}}
+      eval: {{every_iterations: 2, num_starts: 4, max_time_s: 2.0}}
+      env: {{max_time_s: 0.5}}
+    checkpoint_every: 1
+    resources: {{cpus: 1}}
+    sweep:
+      parameters:
+        reward.bodyrate_coef: {{values: [0.005, 0.01]}}
+      metric: {{name: eval_mean_gates_passed}}
+  - kind: evaluate
+    name: table
+    controllers:
+      - {{name: ppo-best, policy: {{from_job: ppo}}}}
+      - {{name: baseline, type: baseline}}
+    initial_states: {{count: {count}, seed: 7}}
+    laps: 1
+    max_time_s: {max_time}
+    rollouts_per_task: 3
+  - kind: flight
+    name: session
+    controller: {{name: baseline, type: baseline}}
+    laps: 1
+    safety: {{max_time_s: 2}}
+"""
+
+
+def submit(args: list[str], **kwargs) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "platform.submit", *args], cwd=REPO_ROOT, capture_output=True,
+                          text=True, timeout=600, **kwargs)
+
+
+def query(storage: Path, sql: str) -> list[dict]:
+    out = subprocess.run([sys.executable, "-m", "platform.query", "--storage", str(storage), "--format", "json", sql],
+                         cwd=REPO_ROOT, capture_output=True, text=True, timeout=120, check=True).stdout
+    return [json.loads(line) for line in out.splitlines() if line.strip()]
+
+
+def experiment_id(storage: Path) -> str:
+    (exp,) = [p.name for p in (storage / "experiments").iterdir()]
+    return exp
+
+
+def test_a_small_experiment_end_to_end(tmp_path):
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(SPEC.format(steps=2048, count=6, max_time=12))
+    storage = tmp_path / "storage"
+    done = submit([str(spec), "--storage", str(storage)])
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "evaluation: success rate and lap time" in done.stdout
+    exp = experiment_id(storage)
+    rows = query(storage, f"SELECT kind, controller, count(*) AS n, count(DISTINCT rollout_id) AS ids, "
+                          f"sum(success::int)::BIGINT AS ok FROM rollouts WHERE experiment_id = '{exp}' GROUP BY ALL ORDER BY ALL")
+    by = {(r["kind"], r["controller"]): r for r in rows}
+    assert by[("evaluate", "baseline")]["n"] == 6 and by[("evaluate", "baseline")]["ok"] == 6
+    assert by[("evaluate", "ppo-best")]["n"] == 6
+    assert by[("flight", "baseline")]["n"] == 1
+    for trial in ("ppo-000", "ppo-001"):
+        assert (storage / "checkpoints" / exp / trial / "checkpoint.pt").is_file()
+        assert (storage / "logs" / exp / trial / "train.mcap").is_file()
+    status = subprocess.run([sys.executable, "-m", "platform.status", "--storage", str(storage), exp], cwd=REPO_ROOT,
+                            capture_output=True, text=True, timeout=120)
+    assert status.returncode == 0 and "2/2" in status.stdout and "4/4" in status.stdout
+    # no Ray left behind
+    leftover = subprocess.run(["pgrep", "-f", f"ray.*{tmp_path.name}"], capture_output=True, text=True)
+    assert leftover.stdout.strip() == ""
+
+
+def _wait_for(predicate, timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.2)
+    return False
+
+
+def test_a_killed_worker_leaves_every_rollout_once(tmp_path):
+    """SIGKILL the worker of an evaluation task mid-flight: Ray retries it; the index holds each rollout once."""
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(SPEC.format(steps=1024, count=9, max_time=12).split("  - kind: flight")[0])
+    storage = tmp_path / "storage"
+    proc = subprocess.Popen([sys.executable, "-m", "platform.submit", str(spec), "--storage", str(storage)],
+                            cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        logs = storage / "logs"
+        assert _wait_for(lambda: any(logs.glob("*/table-baseline-*/*.mcap")), 300), "no evaluation started"
+        killed = subprocess.run(["pkill", "-9", "-f", "ray::run_eval_task"], capture_output=True)
+        assert killed.returncode == 0, "no evaluation worker to kill"
+        out, _ = proc.communicate(timeout=600)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, out
+    exp = experiment_id(storage)
+    rows = query(storage, f"SELECT controller, count(*) AS n, count(DISTINCT rollout_id || run_id) AS ids "
+                          f"FROM rollouts WHERE experiment_id = '{exp}' AND kind = 'evaluate' GROUP BY ALL")
+    assert {r["controller"]: (r["n"], r["ids"]) for r in rows} == {"baseline": (9, 9), "ppo-best": (9, 9)}
+
+
+def test_a_killed_driver_resumes_without_losing_or_repeating_trials(tmp_path):
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(SPEC.format(steps=64 * 16 * 30, count=3, max_time=5).split("  - kind: evaluate")[0]
+                    .replace("values: [0.005, 0.01]", "values: [0.005, 0.01, 0.02]"))
+    storage = tmp_path / "storage"
+    proc = subprocess.Popen([sys.executable, "-m", "platform.submit", str(spec), "--storage", str(storage)],
+                            cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    checkpoints = storage / "checkpoints"
+    try:
+        assert _wait_for(lambda: any(checkpoints.glob("*/*/checkpoint.pt")), 300), "no checkpoint written"
+        time.sleep(1.0)
+        os.killpg(proc.pid, signal.SIGKILL)  # the driver and the Ray it started
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    subprocess.run([str(Path(sys.executable).parent / "ray"), "stop", "--force"], capture_output=True, check=False)
+    exp = experiment_id(storage)
+    before = {p.parent.name: p.stat().st_mtime for p in checkpoints.glob(f"{exp}/*/result.json")}
+    iterations = {}
+    for path in checkpoints.glob(f"{exp}/*/checkpoint.pt"):
+        import torch
+
+        iterations[path.parent.name] = torch.load(path, weights_only=True)["iteration"]
+    resumed = submit([str(spec), "--storage", str(storage), "--resume", exp])
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    results = {p.parent.name: json.loads(p.read_text()) for p in checkpoints.glob(f"{exp}/*/result.json")}
+    assert sorted(results) == ["ppo-000", "ppo-001", "ppo-002"]
+    for trial, mtime in before.items():  # finished before the kill: not run again
+        assert (checkpoints / exp / trial / "result.json").stat().st_mtime == mtime
+    for trial, r in results.items():
+        assert r["metrics"]["env_steps"] == 64 * 16 * 30
+    # a trial interrupted mid-way resumed from its checkpoint: its log of the resumed part starts later
+    interrupted = [t for t in iterations if t not in before]
+    for trial in interrupted:
+        resumed_logs = sorted((storage / "logs" / exp / trial).glob("train-*.mcap"))
+        assert resumed_logs, f"{trial} did not resume from its checkpoint"
