@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test test-unit bench install clean
+.PHONY: demo test test-unit bench bench-train install clean
 
 install: $(STAMP)
 
@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml tools/requirements.py
 	@touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m platform.race --track split_s --races 8 --laps 1
+	$(PY) -m platform.submit examples/quickstart.yaml
 
 test: $(STAMP)
 	$(PY) -m pytest
@@ -27,6 +27,10 @@ test-unit: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m benchmarks.sim_throughput --json
 	$(PY) -m benchmarks.logging --json
+	$(PY) -m benchmarks.scheduling --json
+
+bench-train: $(STAMP)
+	$(PY) -m benchmarks.train_to_lap --track split_s --json
 
 clean:
 	rm -rf $(VENV)

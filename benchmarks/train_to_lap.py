@@ -73,7 +73,9 @@ def main(argv: list[str] | None = None) -> int:
             line = {"elapsed_s": round(report.elapsed_s, 2), "env_steps": report.env_steps,
                     "success_rate": e.success_rate, "mean_lap_time_s": _clean(e.mean_lap_time_s),
                     "best_lap_time_s": _clean(e.best_lap_time_s), "gates_passed": e.mean_gates_passed,
-                    "train_env_steps_per_s": round(report.env_steps_per_s)}
+                    "train_env_steps_per_s": round(report.env_steps_per_s),
+                    "train_gates_per_episode": _clean(report.gates_passed),
+                    "train_crash_reasons": report.crash_reasons}
             print(json.dumps(line), flush=True)
             if first_lap_s is None and math.isfinite(e.mean_lap_time_s):
                 first_lap_s = report.elapsed_s

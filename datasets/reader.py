@@ -89,7 +89,8 @@ def _chunk_messages(handle: BinaryIO, offset: int, length: int, uncompressed: in
 @dataclass
 class _Summary:
     channels: dict[int, str]
-    chunks: list[tuple[int, int, int, frozenset[int]]]  # offset, length, uncompressed size, channel ids
+    chunks: list[tuple[int, int, int, frozenset[int], int, int]]  # offset, length, uncompressed size, channel ids,
+    # first and last message log time (ns)
     metadata: list[tuple[int, int]]  # offset, length of each metadata record
     attachments: list[tuple[int, int]]
 
@@ -123,12 +124,12 @@ def _read_summary(handle: BinaryIO) -> _Summary | None:
             (channel_id,) = struct.unpack_from("<H", buf, body)
             out.channels[channel_id], _ = _string(buf, body + 4)
         elif opcode == 0x08:  # ChunkIndex
-            _, _, offset, chunk_length, map_len = struct.unpack_from("<QQQQI", buf, body)
+            start_ns, end_ns, offset, chunk_length, map_len = struct.unpack_from("<QQQQI", buf, body)
             ids = frozenset(struct.unpack_from("<H", buf, body + 36 + 10 * k)[0] for k in range(map_len // 10))
             at = body + 36 + map_len + 8  # skip message_index_length
             _, at = _string(buf, at)  # compression
             _, uncompressed = struct.unpack_from("<QQ", buf, at)
-            out.chunks.append((offset, chunk_length, uncompressed, ids))
+            out.chunks.append((offset, chunk_length, uncompressed, ids, start_ns, end_ns))
         elif opcode == 0x0D:  # MetadataIndex: offset, length, name
             out.metadata.append(struct.unpack_from("<QQ", buf, body))
         elif opcode == 0x0A:  # AttachmentIndex: offset, length, ...
@@ -145,10 +146,13 @@ def _records_at(handle: BinaryIO, places: list[tuple[int, int]], kind: type) -> 
         yield kind.read(ReadDataStream(io.BytesIO(record[9:])))
 
 
-def iter_raw(path: Path, topics: Iterable[str] | None = None) -> tuple[Iterator[RawMessage], dict, dict, dict]:
+def iter_raw(path: Path, topics: Iterable[str] | None = None, *, time_range_ns: tuple[int, int] | None = None,
+             ) -> tuple[Iterator[RawMessage], dict, dict, dict]:
     """Messages of ``topics`` (all when None) plus metadata, attachments and channels of a whole file.
 
-    Raises on a file without a valid summary; use :func:`salvage` for those.
+    ``time_range_ns``: only the chunks whose messages overlap [start, end] are read and decompressed
+    (messages outside the range may still come with them). Raises on a file without a valid
+    summary; use :func:`salvage` for those.
     """
     handle = path.open("rb")
     summary = _read_summary(handle)
@@ -162,8 +166,10 @@ def iter_raw(path: Path, topics: Iterable[str] | None = None) -> tuple[Iterator[
 
     def messages() -> Iterator[RawMessage]:
         try:
-            for offset, length, uncompressed, ids in summary.chunks:  # only the chunks that hold a wanted channel
-                if not ids.isdisjoint(wanted):
+            for offset, length, uncompressed, ids, start_ns, end_ns in summary.chunks:
+                if time_range_ns is not None and (end_ns < time_range_ns[0] or start_ns > time_range_ns[1]):
+                    continue
+                if not ids.isdisjoint(wanted):  # only the chunks that hold a wanted channel
                     yield from _chunk_messages(handle, offset, length, uncompressed, wanted)
         finally:
             handle.close()

@@ -9,7 +9,6 @@ provider:
 auth:
   ssh_user: racing
   ssh_private_key: ~/.ssh/id_ed25519
-min_workers: 2
 max_workers: 2
 upscaling_speed: 1.0
 idle_timeout_minutes: 30

@@ -64,6 +64,7 @@ class RunSettings:
     address: str | None = None
     num_cpus: int | None = None
     max_in_flight: int = 0  # evaluation tasks in flight (0: CPUs of the cluster + 1)
+    dashboard: bool = False  # the embedded Ray's dashboard (always bound to 127.0.0.1)
     tune_quiet: bool = True
     extra_env: dict[str, str] = field(default_factory=dict)
 
@@ -83,7 +84,7 @@ def start_ray(settings: RunSettings) -> dict[str, Any]:
         except ConnectionError as exc:
             raise InfrastructureError(f"cannot connect to the Ray cluster at {address}: {exc}") from exc
     else:
-        ray.init(num_cpus=settings.num_cpus or os.cpu_count(), resources={"arena": 1}, include_dashboard=False,
+        ray.init(num_cpus=settings.num_cpus or os.cpu_count(), resources={"arena": 1}, include_dashboard=settings.dashboard,
                  dashboard_host="127.0.0.1", runtime_env=runtime_env, log_to_driver=False,
                  logging_level=logging.WARNING, configure_logging=True)
     return ray.cluster_resources()
@@ -93,7 +94,7 @@ def check_storage(root: Path, address: str | None) -> None:
     """Refuse a node-local storage root for a cluster whose nodes live on other machines."""
     import ray
 
-    if str(root).startswith(("s3://", "gs://")) or not address:
+    if not address:
         return
     alive = [n for n in ray.nodes() if n.get("Alive")]
     hosts = {n.get("NodeManagerAddress") for n in alive}
@@ -102,7 +103,7 @@ def check_storage(root: Path, address: str | None) -> None:
     if _on_shared_filesystem(root):
         return
     raise BadInputError(f"storage {root} is on a local disk but the cluster spans {len(hosts)} machines; "
-                        "use a shared path (NFS) or an s3:// or gs:// URI", where="--storage")
+                        "use a shared path (NFS)", where="--storage")
 
 
 def _on_shared_filesystem(path: Path) -> bool:

@@ -44,6 +44,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--resume", metavar="EXPERIMENT_ID", help="continue an experiment: finished work is kept")
     parser.add_argument("--detach", action="store_true", help="submit through the Ray Jobs API and return")
     parser.add_argument("--num-cpus", type=int, help="CPUs of the embedded Ray (default: all)")
+    parser.add_argument("--dashboard", action="store_true", help="start the embedded Ray's dashboard (on 127.0.0.1)")
     return parser
 
 
@@ -107,6 +108,9 @@ def main(argv: list[str] | None = None) -> int:
     console = Console(stderr=False, width=None if sys.stdout.isatty() else 160)
     root = storage_root(args.storage)
     try:
+        if str(args.storage or "").startswith(("s3:", "gs:")) or "://" in str(root):
+            raise BadInputError("object-store storage (s3://, gs://) is not supported yet: use a path that every "
+                                "node sees (NFS)", where="--storage")
         spec, data = load_spec(args.spec, overrides=args.overrides)
         if args.resume:
             plan = load_plan(experiment_dir(root, args.resume))
@@ -136,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     import ray
 
     try:
-        resources = start_ray(RunSettings(root=root, address=args.address, num_cpus=args.num_cpus))
+        resources = start_ray(RunSettings(root=root, address=args.address, num_cpus=args.num_cpus, dashboard=args.dashboard))
         check_storage(root, args.address or os.environ.get("RAY_ADDRESS"))
         save_plan(plan, experiment_dir(root, experiment_id))
         if not args.resume:

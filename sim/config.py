@@ -122,8 +122,9 @@ class InitialStateConfig(_Strict):
 
 
 class ObservationConfig(_Strict):
-    extras: tuple[Literal["body_rates", "last_action"], ...] = ()
-    """Appended after the study's 36 values: body rates (3) and/or the previous action (4)."""
+    extras: tuple[Literal["body_rates", "last_action", "gate_frame"], ...] = ()
+    """Appended after the study's 36 values: body rates (3), the previous action (4), and/or the
+    drone's position and velocity in the next gate's frame (6: x along the passing direction)."""
 
 
 class RacingConfig(_Strict):

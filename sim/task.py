@@ -101,13 +101,18 @@ def observe(
             parts.append(state.omega_body_radps)
         elif extra == "last_action":
             parts.append(last_action if last_action is not None else torch.zeros(n, 4, dtype=state.p_world_m.dtype))
+        elif extra == "gate_frame":  # gate_from_world (p - centre) and gate_from_world v
+            world_from_gate = track.world_from_gate[next_gate]  # [N, 3, 3]
+            rel = state.p_world_m - track.center_world_m[next_gate]
+            parts.append(torch.einsum("nji,nj->ni", world_from_gate, rel))
+            parts.append(torch.einsum("nji,nj->ni", world_from_gate, state.v_world_mps))
         else:
             raise ValueError(f"unknown observation extra {extra!r}")
     return torch.cat(parts, -1)
 
 
 def observation_dim(extras: tuple[str, ...] = ()) -> int:
-    return STUDY_OBSERVATION_DIM + sum({"body_rates": 3, "last_action": 4}[extra] for extra in extras)
+    return STUDY_OBSERVATION_DIM + sum({"body_rates": 3, "last_action": 4, "gate_frame": 6}[extra] for extra in extras)
 
 
 def action_to_command(params: QuadParams, action: Tensor) -> Tensor:

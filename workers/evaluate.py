@@ -44,9 +44,20 @@ class TaskSummary:
     lap_times_s: list[float] = field(default_factory=list)
     crash_reasons: dict[str, int] = field(default_factory=dict)
     rows_indexed: int = 0
+    node_id: str = ""
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def node_id() -> str:
+    """The Ray node this runs on ("" outside Ray)."""
+    try:
+        import ray
+
+        return ray.get_runtime_context().get_node_id() if ray.is_initialized() else ""
+    except Exception:  # noqa: BLE001 - only informative
+        return ""
 
 
 def git_sha() -> str:
@@ -140,7 +151,7 @@ def run_eval_task(task: dict[str, Any], storage_root: str, experiment_id: str, p
             crash[reason] = crash.get(reason, 0) + 1
     return TaskSummary(task["task_id"], task["job"], controller.name, env_config.model, env_config.physics.delay_s,
                        len(summaries), sum(s.success for s in summaries),
-                       [t for s in summaries for t in s.lap_times_s], crash, rows).as_dict()
+                       [t for s in summaries for t in s.lap_times_s], crash, rows, node_id()).as_dict()
 
 
 def _json(task: dict[str, Any]) -> str:

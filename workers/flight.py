@@ -22,7 +22,7 @@ from datasets.indexer import index_run
 from sim.config import RacingConfig
 from sim.env import RacingEnv
 from sim.task import CrashReason
-from workers.evaluate import _Baseline, _json, make_controller, rollout_logger
+from workers.evaluate import _Baseline, _json, make_controller, node_id, rollout_logger
 
 
 def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, policies: dict[str, str]) -> dict[str, Any]:
@@ -42,6 +42,7 @@ def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, po
     logger.log_reset(env.state, env.params)
     outcome, laps, misses, worst_late_s = "time_limit", [], 0, 0.0
     started = time.monotonic()
+    started_unix_s = time.time()
     deadline = started
     steps = 0
     try:
@@ -79,5 +80,6 @@ def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, po
     return {
         "task_id": flight["task_id"], "job": flight["job"], "controller": controller.name, "outcome": outcome,
         "laps_s": laps, "steps": steps, "wall_s": time.monotonic() - started, "deadline_misses": misses,
-        "worst_late_ms": worst_late_s * 1e3, "rows_indexed": rows,
+        "worst_late_ms": worst_late_s * 1e3, "rows_indexed": rows, "node_id": node_id(),
+        "started_unix_s": started_unix_s, "ended_unix_s": time.time(),
     }

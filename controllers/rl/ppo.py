@@ -58,6 +58,7 @@ class IterationReport:
     mean_lap_time_s: float  # mean of the timed laps completed in this iteration (nan if none)
     crash_reasons: dict[str, int]
     losses: dict[str, float]
+    action_std: float = float("nan")  # mean std of the (pre-tanh) action noise
     eval: EvalSummary | None = None
 
     def metrics(self) -> dict[str, Any]:
@@ -312,6 +313,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                                          compile=config.eval.compile))
         report = _report(iteration, env_steps, elapsed_before_s + time.perf_counter() - started,
                          n * horizon / iter_s, collected - iter_start, updated - collected, lr, float(reward_buf.mean()), eps, lap_times, {k: v / updates for k, v in sums.items()}, summary)
+        report.action_std = float(model.actor_net.log_std.exp().mean())
         result.reports.append(report)
         if hooks.on_iteration is not None and hooks.on_iteration(report, snapshot):
             break

@@ -148,6 +148,20 @@ def test_observation_layout():
     assert torch.allclose(side, torch.full_like(side, 1.5))
 
 
+def test_gate_frame_extra_is_the_drone_in_the_next_gates_frame():
+    env = _env(observation={"extras": ["gate_frame"]})
+    # g3 of split_s faces -144 deg: 1 m behind its plane, 0.5 m to its left, 0.2 m up, flying through at 4 m/s
+    yaw = math.radians(-144.0)
+    forward, left = torch.tensor([math.cos(yaw), math.sin(yaw), 0.0]), torch.tensor([-math.sin(yaw), math.cos(yaw), 0.0])
+    centre = env.track.center_world_m[2]
+    position = centre - 1.0 * forward + 0.5 * left + torch.tensor([0.0, 0.0, 0.2])
+    _place(env, position.tolist(), (4.0 * forward).tolist(), next_gate=2)
+    obs = env.observe()[0]
+    assert obs.shape == (42,)
+    assert torch.allclose(obs[36:39], torch.tensor([-1.0, 0.5, 0.2], dtype=torch.float64), atol=1e-6)
+    assert torch.allclose(obs[39:42], torch.tensor([4.0, 0.0, 0.0], dtype=torch.float64), atol=1e-6)
+
+
 def test_time_limit_truncates():
     env = _env(max_time_s=0.5)
     results = _fly(env, 50)

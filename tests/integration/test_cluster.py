@@ -1,0 +1,78 @@
+"""A two-node cluster started with ``ray start`` (deploy/local-cluster.sh): flights only on the arena
+node and one at a time, evaluations over both nodes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import REPO_ROOT
+
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
+PORT = 6391
+SPEC = """\
+experiment: {name}
+track: tests/data/tiny_loop.yaml
+jobs:
+  - kind: evaluate
+    name: mc
+    controllers: [{{name: baseline, type: baseline}}]
+    initial_states: {{count: 8, seed: 1}}
+    laps: 1
+    max_time_s: 12
+    rollouts_per_task: 1
+  - kind: flight
+    name: session
+    controller: {{name: baseline, type: baseline}}
+    laps: 1
+    safety: {{max_time_s: 3}}
+"""
+
+
+@pytest.fixture()
+def cluster():
+    env = {**os.environ, "RAY_PORT": str(PORT), "RAY_DASHBOARD_PORT": "8267", "RAY": str(Path(sys.executable).parent / "ray")}
+    script = REPO_ROOT / "deploy" / "local-cluster.sh"
+    started = subprocess.run([str(script), "start"], env=env, capture_output=True, text=True, timeout=180)
+    assert started.returncode == 0, started.stdout + started.stderr
+    try:
+        yield f"127.0.0.1:{PORT}"
+    finally:
+        subprocess.run([str(script), "stop"], env=env, capture_output=True, timeout=120)
+
+
+def test_flights_hold_the_arena_and_evaluations_spread(cluster, tmp_path):
+    import ray
+
+    storage = tmp_path / "storage"
+    procs = []
+    for name in ("one", "two"):
+        spec = tmp_path / f"{name}.yaml"
+        spec.write_text(SPEC.format(name=name))
+        procs.append(subprocess.Popen([sys.executable, "-m", "platform.submit", str(spec), "--address", cluster,
+                                       "--storage", str(storage)], cwd=REPO_ROOT, stdout=subprocess.PIPE,
+                                      stderr=subprocess.STDOUT, text=True))
+    outputs = [p.communicate(timeout=600)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], "\n".join(outputs)
+
+    os.environ["RAY_AUTH_MODE"] = "token"
+    ray.init(address=cluster, log_to_driver=False)
+    try:
+        arena = {n["NodeID"] for n in ray.nodes() if n["Alive"] and n["Resources"].get("arena")}
+        nodes = {n["NodeID"] for n in ray.nodes() if n["Alive"]}
+    finally:
+        ray.shutdown()
+    assert len(nodes) == 2 and len(arena) == 1
+    done = [json.loads(p.read_text()) for p in storage.glob("experiments/*/done/*.json")]
+    flights = sorted((d for d in done if d["kind"] == "flight"), key=lambda d: d["started_unix_s"])
+    evaluations = [d for d in done if d["kind"] == "evaluate"]
+    assert len(flights) == 2 and len(evaluations) == 16
+    assert {f["node_id"] for f in flights} == arena
+    assert flights[0]["ended_unix_s"] <= flights[1]["started_unix_s"]  # never two at once
+    assert {e["node_id"] for e in evaluations} == nodes  # both nodes did evaluation work
