@@ -11,12 +11,18 @@ Bad input exits 2 before anything is written or started; a failure while running
 
 from __future__ import annotations
 
-import argparse
-import logging
 import os
-import shutil
-import statistics
 import sys
+
+# Ray reads RAY_AUTH_MODE when it is imported (and torchrl, pulled in below, may import it): a
+# client of a cluster, which runs with token authentication, must set it before anything else.
+if os.environ.get("RAY_ADDRESS") or any(arg == "--address" or arg.startswith("--address=") for arg in sys.argv):
+    os.environ.setdefault("RAY_AUTH_MODE", "token")
+
+import argparse  # noqa: E402
+import logging  # noqa: E402
+import shutil  # noqa: E402
+import statistics  # noqa: E402
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -137,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
             console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
             return 2
     logging.basicConfig(level=logging.WARNING)
+    if args.address or os.environ.get("RAY_ADDRESS"):
+        os.environ.setdefault("RAY_AUTH_MODE", "token")  # read when ray is imported: clusters use token auth
     import ray
 
     try:

@@ -48,8 +48,6 @@ def cluster():
 
 
 def test_flights_hold_the_arena_and_evaluations_spread(cluster, tmp_path):
-    import ray
-
     storage = tmp_path / "storage"
     procs = []
     for name in ("one", "two"):
@@ -61,13 +59,14 @@ def test_flights_hold_the_arena_and_evaluations_spread(cluster, tmp_path):
     outputs = [p.communicate(timeout=600)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], "\n".join(outputs)
 
-    os.environ["RAY_AUTH_MODE"] = "token"
-    ray.init(address=cluster, log_to_driver=False)
-    try:
-        arena = {n["NodeID"] for n in ray.nodes() if n["Alive"] and n["Resources"].get("arena")}
-        nodes = {n["NodeID"] for n in ray.nodes() if n["Alive"]}
-    finally:
-        ray.shutdown()
+    # a fresh process: ray reads RAY_AUTH_MODE when it is imported
+    probe = ("import json, ray; ray.init(address=%r, log_to_driver=False); "
+             "print(json.dumps([[n['NodeID'], bool(n['Resources'].get('arena'))] for n in ray.nodes() if n['Alive']]))" % cluster)
+    listed = subprocess.run([sys.executable, "-c", probe], env={**os.environ, "RAY_AUTH_MODE": "token"}, cwd=tmp_path,
+                            capture_output=True, text=True, timeout=120)
+    alive = json.loads(listed.stdout.strip().splitlines()[-1])
+    arena = {node for node, has_arena in alive if has_arena}
+    nodes = {node for node, _ in alive}
     assert len(nodes) == 2 and len(arena) == 1
     done = [json.loads(p.read_text()) for p in storage.glob("experiments/*/done/*.json")]
     flights = sorted((d for d in done if d["kind"] == "flight"), key=lambda d: d["started_unix_s"])
