@@ -259,3 +259,23 @@ def read_rollout(path: str | Path, *, telemetry: bool = True) -> RolloutData:
     data.episodes = [decode_episode(m.data) for m in messages if m.topic == TRAIN_TOPICS["episodes"]]
     data.events = sorted((decode_event(m.data) for m in messages if m.topic == TOPICS["events"]), key=lambda e: (e["t_ns"], e["step"]))
     return data
+
+
+def read_track(path: str | Path, name: str = ""):  # noqa: ANN201 - a sim.track.TrackSpec or None
+    """The track attached to a rollout file (``track.yaml``), else the registered track ``name``, else None."""
+    import tempfile
+
+    from sim.errors import BadInputError
+    from sim.track import load_track
+
+    _, _, attachments, _ = iter_raw(Path(path), [])
+    data = attachments.get("track.yaml")
+    if data is not None:
+        with tempfile.TemporaryDirectory() as tmp:
+            file = Path(tmp) / "track.yaml"
+            file.write_bytes(data)
+            return load_track(str(file))
+    try:
+        return load_track(name)
+    except BadInputError:
+        return None

@@ -16,6 +16,8 @@ DASHBOARD_PORT="${RAY_DASHBOARD_PORT:-8266}"
 HEAD_CPUS="${HEAD_CPUS:-1}"
 ARENA_CPUS="${ARENA_CPUS:-1}"
 export RAY_AUTH_MODE=token
+# jobs submitted with --detach run `python -m platform.submit` on the head: the project's venv first
+[ -d .venv/bin ] && export PATH="$PWD/.venv/bin:$PATH"
 
 case "${1:-}" in
   start)

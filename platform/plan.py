@@ -207,6 +207,7 @@ def make_plan(spec: Spec, experiment_id: str, *, data: Any = None, source: str =
                                                  config.model_dump(mode="json")))
                     index += 1
         elif isinstance(job, EvaluateJob):
+            _check_checkpoints(job.controllers, at, number)
             states = job.initial_states
             for controller, model, delay in itertools.product(job.controllers, job.models, job.delays_s):
                 env = _env_config(spec, job, model=model, laps=job.laps, max_time_s=job.max_time_s,
@@ -221,12 +222,21 @@ def make_plan(spec: Spec, experiment_id: str, *, data: Any = None, source: str =
                         env=env.model_dump(mode="json"), start_seed=states.seed, first_start=first, count=count,
                         log_telemetry=job.log_telemetry))
         elif isinstance(job, FlightJob):
+            _check_checkpoints([job.controller], at, number)
             env = _env_config(spec, job, laps=job.laps, max_time_s=job.safety.max_time_s,
                               physics={"control_hz": job.rate_hz})
             plan.flights.append(FlightPlan(f"{job.name}-000", job.name, job.controller.model_dump(mode="json"),
                                            env.model_dump(mode="json"), job.rate_hz, job.safety.max_speed_mps,
                                            job.safety.max_time_s, job.seed))
     return plan
+
+
+def _check_checkpoints(controllers: list, at: str, number: int) -> None:  # noqa: ANN001 - ControllerSpec
+    for controller in controllers:
+        ref = controller.policy
+        if ref is not None and ref.checkpoint is not None and not Path(ref.checkpoint).is_file():
+            raise BadInputError(f"controller {controller.name!r}: checkpoint file {ref.checkpoint} does not exist",
+                                where=f"{at}: jobs.{number}")
 
 
 def save_plan(plan: Plan, directory: Path) -> Path:

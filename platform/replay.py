@@ -27,11 +27,11 @@ import numpy as np
 from rich.console import Console
 
 from datasets.catalog import QueryRefusedError, connect, run_query
-from datasets.reader import decode_block, iter_raw
+from datasets.reader import decode_block, iter_raw, read_track
 from datasets.writer import TOPICS
-from platform.storage import storage_root
+from platform.storage import indexed_root
 from sim.errors import BadInputError
-from sim.track import TrackGeometry, TrackSpec, load_track
+from sim.track import TrackGeometry, TrackSpec
 
 SERIES = {  # entity under the lap -> telemetry block columns
     "speed_mps": ("speed_mps",),
@@ -118,21 +118,7 @@ def lap_telemetry(lap: Lap) -> dict[str, np.ndarray]:
 
 
 def track_of(laps: list[Lap]) -> TrackSpec | None:
-    _, _, attachments, _ = iter_raw(laps[0].path, [])
-    data = attachments.get("track.yaml")
-    if data is not None:
-        import tempfile
-
-        with tempfile.NamedTemporaryFile("wb", suffix=".yaml", delete=False) as handle:
-            handle.write(data)
-        try:
-            return load_track(handle.name)
-        finally:
-            os.unlink(handle.name)
-    try:
-        return load_track(laps[0].track)
-    except BadInputError:
-        return None
+    return read_track(laps[0].path, laps[0].track)
 
 
 def speed_colours(speed: np.ndarray) -> np.ndarray:
@@ -190,10 +176,8 @@ def main(argv: list[str] | None = None) -> int:
     out.add_argument("--spawn", action="store_true", help="open the desktop viewer (needs a display)")
     args = parser.parse_args(argv)
     console = Console()
-    root = storage_root(args.storage)
     try:
-        if not (root / "catalog.duckdb").exists():
-            raise BadInputError(f"no catalog under {root}: run python -m platform.index first", where="--storage")
+        root = indexed_root(args.storage)
         if args.spawn and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             raise BadInputError("--spawn needs a display (neither DISPLAY nor WAYLAND_DISPLAY is set); use --save or --web")
         laps = find_laps(root, args.laps, args.sql)

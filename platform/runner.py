@@ -77,6 +77,8 @@ def start_ray(settings: RunSettings) -> dict[str, Any]:
                    "env_vars": {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_CHDIR_TO_TRIAL_DIR": "0",
                                 **settings.extra_env}}
     address = settings.address or os.environ.get("RAY_ADDRESS")
+    # inside a Ray job (--detach) the job's runtime env ships platform/: ours, which excludes it, wins
+    os.environ.setdefault("RAY_OVERRIDE_JOB_RUNTIME_ENV", "1")
     if address:
         os.environ.setdefault("RAY_AUTH_MODE", "token")  # clusters run with token authentication
         try:

@@ -21,7 +21,6 @@ if os.environ.get("RAY_ADDRESS") or any(arg == "--address" or arg.startswith("--
 
 import argparse  # noqa: E402
 import logging  # noqa: E402
-import shutil  # noqa: E402
 import statistics  # noqa: E402
 from datetime import UTC, datetime
 from pathlib import Path
@@ -33,7 +32,7 @@ from rich.table import Table
 
 from platform.plan import describe, load_plan, make_plan, save_plan
 from platform.runner import Progress as RunProgress
-from platform.runner import RunSettings, check_storage, done_summaries, experiment_dir, run_plan, start_ray
+from platform.runner import SHIP_EXCLUDES, RunSettings, check_storage, done_summaries, experiment_dir, run_plan, start_ray
 from platform.spec import FlightJob, Spec, TrainJob, load_spec, validate
 from platform.storage import storage_root
 from sim.errors import BadInputError, RacingError
@@ -90,22 +89,34 @@ def _summary_table(spec: Spec, summaries: dict[str, dict[str, Any]]) -> Table | 
     return table
 
 
-def _detach(args: argparse.Namespace, console: Console, experiment_id: str) -> int:
+def _store(plan, root: Path, experiment_id: str) -> None:  # noqa: ANN001
+    """The plan and the resolved spec (overrides applied) under ``experiments/<id>/``."""
+    import yaml
+
+    directory = experiment_dir(root, experiment_id)
+    save_plan(plan, directory)
+    (directory / "spec.yaml").write_text(yaml.safe_dump(plan.spec, sort_keys=False))
+
+
+def _detach(args: argparse.Namespace, console: Console, root: Path, experiment_id: str) -> int:
+    """Submit ``platform.submit --resume ID`` as a Ray job: it runs on the cluster, not in this terminal."""
     from ray.job_submission import JobSubmissionClient
 
     address = args.address or os.environ.get("RAY_ADDRESS")
-    if not address:
-        raise BadInputError("--detach needs --address (or RAY_ADDRESS): the dashboard URL of a cluster", where="--detach")
-    os.environ.setdefault("RAY_AUTH_MODE", "token")
+    if not address or not address.startswith(("http://", "https://")):
+        raise BadInputError("--detach needs --address http://HEAD:DASHBOARD_PORT (the Jobs API of a cluster)",
+                            where="--address")
+    storage = root.resolve()  # the job's working directory is a temporary copy: pass absolute paths
+    spec_file = experiment_dir(storage, experiment_id) / "spec.yaml"
+    entry = ["python", "-m", "platform.submit", str(spec_file), "--address", "auto", "--storage", str(storage),
+             "--resume", experiment_id]
     client = JobSubmissionClient(address)
-    entry = ["python", "-m", "platform.submit", str(args.spec), "--address", "auto", "--resume", experiment_id]
-    if args.storage:
-        entry += ["--storage", args.storage]
     job = client.submit_job(entrypoint=" ".join(entry), submission_id=experiment_id,
                             runtime_env={"working_dir": str(Path(__file__).resolve().parents[1]),
-                                         "excludes": ["/.venv/", "/.git/", "/runs/", "*.mcap", "*.parquet"]},
+                                         "excludes": [e for e in SHIP_EXCLUDES if e != "/platform/"]},
                             metadata={"experiment_id": experiment_id})
-    console.print(f"submitted {job}; follow it with: ray job logs --follow {job}", highlight=False)
+    console.print(f"submitted job {job} to {address}; follow it with: ray job logs --address {address} --follow {job}",
+                  highlight=False)
     return 0
 
 
@@ -136,9 +147,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.detach:
         try:
-            save_plan(plan, experiment_dir(root, experiment_id))
-            shutil.copyfile(args.spec, experiment_dir(root, experiment_id) / "spec.yaml")
-            return _detach(args, console, experiment_id)
+            _store(plan, root, experiment_id)
+            return _detach(args, console, root, experiment_id)
         except BadInputError as exc:
             console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
             return 2
@@ -150,9 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         resources = start_ray(RunSettings(root=root, address=args.address, num_cpus=args.num_cpus, dashboard=args.dashboard))
         check_storage(root, args.address or os.environ.get("RAY_ADDRESS"))
-        save_plan(plan, experiment_dir(root, experiment_id))
         if not args.resume:
-            shutil.copyfile(args.spec, experiment_dir(root, experiment_id) / "spec.yaml")
+            _store(plan, root, experiment_id)
         console.print(f"experiment {experiment_id} on Ray ({resources.get('CPU', 0):g} CPUs, "
                       f"arena {resources.get('arena', 0):g})", highlight=False)
         results = _run_with_progress(console, plan, spec, root)

@@ -28,3 +28,16 @@ def logged_storage(tmp_path_factory):
         "crash": fly_logged(root, "exp-a", "drop", n=2, pilot="drop", max_time_s=5.0),
     }
     return root, summaries
+
+
+@pytest.fixture(scope="session")
+def indexed_storage(logged_storage, tmp_path_factory):
+    """A copy of ``logged_storage`` with its index and catalog built (read by replay and report tests)."""
+    import shutil
+
+    from datasets.indexer import index
+
+    root = tmp_path_factory.mktemp("indexed")
+    shutil.copytree(logged_storage[0] / "logs", root / "logs")
+    index(root)
+    return root

@@ -97,6 +97,8 @@ class PPOConfig(_Strict):
     value_coef: Annotated[float, Field(ge=0)] = 0.5
     max_grad_norm: Annotated[float, Field(gt=0)] = 1.0
     normalize_advantage: bool = True
+    compile_env: bool = False
+    """torch.compile the training env's step (20-50 s of warm-up, then ~5x faster collection)."""
     critic_warmup_iterations: Annotated[int, Field(ge=0)] = 2
     """First iterations train the critic only: advantages from an untrained critic are noise that
     knocks the hover-initialised policy out of balance."""

@@ -109,7 +109,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
     n, horizon = ppo.num_envs, ppo.rollout_steps
 
     # -- environment and objective ------------------------------------------------------------------
-    env = RacingEnv(config.env, num_envs=n, seed=config.seed)
+    env = RacingEnv(config.env, num_envs=n, seed=config.seed, compile=ppo.compile_env)
     objective = make_reward(config.objective, env)
     obs = env.reset()
     objective.reset(None, env)

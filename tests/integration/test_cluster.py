@@ -35,7 +35,7 @@ jobs:
 """
 
 
-@pytest.fixture()
+@pytest.fixture(scope="module")
 def cluster():
     env = {**os.environ, "RAY_PORT": str(PORT), "RAY_DASHBOARD_PORT": "8267", "RAY": str(Path(sys.executable).parent / "ray")}
     script = REPO_ROOT / "deploy" / "local-cluster.sh"
@@ -75,3 +75,25 @@ def test_flights_hold_the_arena_and_evaluations_spread(cluster, tmp_path):
     assert {f["node_id"] for f in flights} == arena
     assert flights[0]["ended_unix_s"] <= flights[1]["started_unix_s"]  # never two at once
     assert {e["node_id"] for e in evaluations} == nodes  # both nodes did evaluation work
+
+
+def test_detach_submits_through_the_jobs_api(cluster, tmp_path):
+    spec = tmp_path / "detached.yaml"
+    spec.write_text(SPEC.format(name="detached").split("  - kind: flight")[0].replace("count: 8", "count: 2"))
+    storage = tmp_path / "storage"
+    submitted = subprocess.run([sys.executable, "-m", "platform.submit", str(spec), "--address", "http://127.0.0.1:8267",
+                                "--storage", str(storage), "--detach", "--set", "jobs.mc.laps=1"],
+                               cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    assert submitted.returncode == 0, submitted.stdout + submitted.stderr
+    (exp,) = [p.name for p in (storage / "experiments").iterdir()]
+    assert f"submitted job {exp}" in submitted.stdout
+    wait = ("import sys, time\nfrom ray.job_submission import JobSubmissionClient, JobStatus\n"
+            "c = JobSubmissionClient('http://127.0.0.1:8267')\n"
+            f"for _ in range(600):\n    s = c.get_job_status({exp!r})\n"
+            "    if s in (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.STOPPED): break\n    time.sleep(0.5)\n"
+            f"print(s); print(c.get_job_logs({exp!r})[-3000:])\n")
+    status = subprocess.run([sys.executable, "-c", wait], env={**os.environ, "RAY_AUTH_MODE": "token"}, cwd=tmp_path,
+                            capture_output=True, text=True, timeout=400)
+    assert status.stdout.startswith("SUCCEEDED"), status.stdout + status.stderr
+    done = sorted(p.stem for p in (storage / "experiments" / exp / "done").glob("*.json"))
+    assert done == ["mc-baseline-nominal-000", "mc-baseline-nominal-001"]

@@ -8,16 +8,12 @@ import numpy as np
 import pytest
 
 from datasets.catalog import connect, run_query
-from datasets.indexer import index
 from platform import replay
 
 
-@pytest.fixture(scope="module")
-def storage(logged_storage, tmp_path_factory):
-    root = tmp_path_factory.mktemp("replay")
-    shutil.copytree(logged_storage[0] / "logs", root / "logs")
-    index(root)
-    return root
+@pytest.fixture()
+def storage(indexed_storage):
+    return indexed_storage
 
 
 def read_rrd(path):

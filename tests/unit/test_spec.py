@@ -142,10 +142,15 @@ def test_set_overrides_fields_and_jobs(tmp_path, capsys):
     assert "no job named 'nope'" in capsys.readouterr().out
 
 
-def test_examples_are_valid_specs():
+def test_examples_are_valid_specs(monkeypatch):
+    monkeypatch.chdir(REPO_ROOT)
     for path in sorted((REPO_ROOT / "examples").glob("*.yaml")):
         spec, _ = load_spec(path)
-        plan = make_plan(spec, "x")
+        try:
+            plan = make_plan(spec, "x")
+        except BadInputError as exc:  # evaluate.yaml flies the benchmark's policy, absent until it has run
+            assert "split_s_race_4s.pt does not exist" in str(exc) and path.name == "evaluate.yaml"
+            continue
         json.loads(plan.to_json())
 
 

@@ -1,0 +1,45 @@
+"""platform.report: the figures exist, are non-trivial PNGs, and the pages hold the tables."""
+
+from __future__ import annotations
+
+
+import numpy as np
+import pytest
+
+from platform import report
+
+
+@pytest.fixture()
+def storage(indexed_storage):
+    return indexed_storage
+
+
+def test_report_writes_figures_and_pages(storage, tmp_path, capsys):
+    out = tmp_path / "rep"
+    assert report.main(["exp-a", "--storage", str(storage), "--out", str(out)]) == 0
+    from matplotlib import image
+
+    for name in ("trajectories.png", "signals.png"):
+        pixels = image.imread(out / name)
+        assert pixels.shape[0] > 400 and pixels.shape[1] > 600
+        assert pixels[..., :3].std() > 0.05  # not a blank canvas
+        assert (out / name).stat().st_size > 30_000
+    md = (out / "report.md").read_text()
+    assert "| baseline | nominal | 100% |" in md and "| drop | nominal | 0% |" in md
+    assert "![Trajectories](trajectories.png)" in md
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == 2
+    assert "wrote 2 figures" in capsys.readouterr().out
+
+
+def test_unknown_experiment_exits_2(storage, tmp_path, capsys):
+    assert report.main(["nope", "--storage", str(storage), "--out", str(tmp_path / "r")]) == 2
+    assert "no rollouts of experiment 'nope'" in capsys.readouterr().out
+    assert not (tmp_path / "r").exists()
+
+
+def test_speed_colours_run_blue_to_red():
+    from platform.replay import speed_colours
+
+    c = speed_colours(np.array([0.0, 5.0, 10.0]))
+    assert tuple(c[0]) == (0, 0, 255) and tuple(c[-1]) == (255, 0, 0)
