@@ -82,7 +82,7 @@ def tune_costs(trials: int) -> dict:
         for k in (1, trials):
             spec = Spec.model_validate({"experiment": f"tune{k}", "track": TINY, "jobs": [{
                 "kind": "train", "name": "t", "total_steps": 16 * 4, "seeds": list(range(k)),
-                "config": {"ppo": {"num_envs": 16, "rollout_steps": 4, "minibatches": 1},
+                "config": {"ppo": {"num_envs": 16, "rollout_steps": 4, "minibatches": 1, "compile_env": False},
                            "eval": {"every_iterations": 1000, "num_starts": 1, "max_time_s": 0.1},
                            "logging": {"blocks": "none"}},
                 "resources": {"cpus": 2}}]})  # 2 CPUs: trials run one at a time

@@ -18,6 +18,7 @@ import argparse
 import json
 import math
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -101,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         "final_success_rate": final.eval.success_rate if final and final.eval else None,
         "final_mean_lap_time_s": _clean(final.eval.mean_lap_time_s) if final and final.eval else None,
         "env_steps": final.env_steps if final else 0, "wall_s": round(wall_s, 1),
-        "inference_us": round(inference_us(result.model, obs_dim, keep.with_suffix(".ts")), 1),
+        "inference_us": round(inference_us(result.model, obs_dim, Path(tempfile.mkdtemp()) / "policy.ts"), 1),
         "checkpoint": str(keep) if kept else None,
     }
     print(json.dumps(summary), flush=True)

@@ -24,8 +24,7 @@ from mcap.records import Attachment, Channel, Chunk, Message, Metadata
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from datasets import schemas
-from datasets.training_log import TRAIN_TOPICS
-from datasets.writer import INTEGER_COLUMNS, RUN_METADATA, TOPICS
+from datasets.contract import INTEGER_COLUMNS, RUN_METADATA, TOPICS, TRAIN_TOPICS
 
 
 @dataclass

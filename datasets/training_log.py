@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from datasets import schemas
 from datasets.writer import RUN_METADATA, RolloutInfo, write_options
 
-TRAIN_TOPICS = {"block": "/train/block", "episodes": "/train/episodes"}
+from datasets.contract import TRAIN_TOPICS  # noqa: E402 - re-exported
 
 
 class TrainingLogPolicy(BaseModel):

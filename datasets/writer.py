@@ -37,22 +37,7 @@ from sim.race import StepInfo
 from sim.task import CrashReason
 from sim.track import TrackSpec
 
-TOPICS = {
-    "tf": "/tf",
-    "pose": "/drone/pose",
-    "gates": "/track/gates",
-    "telemetry": "/drone/telemetry",
-    "block": "/drone/telemetry_block",
-    "events": "/race/events",
-}
-RUN_METADATA = "run"
-# one float64 matrix row per rollout and step holds every telemetry value, in this order
-BLOCK_COLUMNS = (
-    "t_ns", "step", "px", "py", "pz", "vx", "vy", "vz", "qx", "qy", "qz", "qw", "wx", "wy", "wz",
-    "collective_cmd", "wcmdx", "wcmdy", "wcmdz", "f0", "f1", "f2", "f3", "u0", "u1", "u2", "u3",
-    "voltage_v", "current_a", "reward", "target_gate", "lap_index", "speed_mps",
-)  # fmt: skip
-INTEGER_COLUMNS = frozenset({"t_ns", "step", "target_gate", "lap_index"})
+from datasets.contract import BLOCK_COLUMNS, INTEGER_COLUMNS, RUN_METADATA, TOPICS  # noqa: E402, F401 - re-exported
 # the three per-step messages side by side in one row: one vectorised encoding per step
 _STEP_MESSAGES = Layout(FRAME_TRANSFORM.segments, POSE_IN_FRAME.segments, TELEMETRY.segments)
 _TF_END = FRAME_TRANSFORM.length

@@ -28,10 +28,10 @@ from rich.console import Console
 
 from datasets.catalog import QueryRefusedError, connect, run_query
 from datasets.reader import decode_block, iter_raw, read_track
-from datasets.writer import TOPICS
+from datasets.contract import TOPICS
 from platform.storage import indexed_root
 from sim.errors import BadInputError
-from sim.track import TrackGeometry, TrackSpec
+from sim.track import TrackSpec
 
 SERIES = {  # entity under the lap -> telemetry block columns
     "speed_mps": ("speed_mps",),
@@ -133,11 +133,10 @@ def log_laps(rec, laps: list[Lap], track: TrackSpec | None) -> dict[str, int]:  
 
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     if track is not None:
-        geometry = TrackGeometry.from_spec(track)
         half = track.gate.opening_m / 2 + track.gate.frame_width_m
         yaws = [math.radians(g.heading_deg) for g in track.gates]
         rec.log("world/gates", rr.Boxes3D(
-            centers=geometry.center_world_m.numpy(),
+            centers=np.array([g.center_m for g in track.gates]),
             half_sizes=[[0.05, half, half]] * len(track.gates),
             quaternions=[rr.Quaternion(xyzw=[0.0, 0.0, math.sin(y / 2), math.cos(y / 2)]) for y in yaws],
             labels=[g.name for g in track.gates]), static=True)

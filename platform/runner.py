@@ -147,7 +147,8 @@ def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress:
                                     for t in trials))
             scheduler = ASHAScheduler(metric=metric.name, mode="max" if metric.goal == "maximize" else "min",
                                       grace_period=sweep.early_stop.grace_iterations,
-                                      reduction_factor=sweep.early_stop.reduction_factor, max_t=iterations)
+                                      reduction_factor=sweep.early_stop.reduction_factor,
+                                      max_t=iterations + 1)  # past the end: a trial that runs its budget finishes itself
         os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "1")
         by_id = {p["trial_id"]: p for p in todo}
         _PROGRESS["current"] = progress

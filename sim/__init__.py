@@ -8,17 +8,9 @@ Importing ``sim`` registers the gymnasium id ``DroneRacing-v0``:
 
 from __future__ import annotations
 
-import gymnasium as _gym
+import importlib
 
-from sim.config import RacingConfig
-from sim.drone import DRONES, DroneSpec, load_drone
-from sim.env import RacingEnv, StepResult
-from sim.race import RaceState, StepInfo, race_step
-from sim.errors import BadInputError, InvalidActionError, RacingError, UnknownNameError
-from sim.models import MODELS
-from sim.quadrotor import QuadParams, QuadState, make_params, step
-from sim.task import CrashReason
-from sim.track import TRACKS, TrackGeometry, TrackSpec, load_track
+import gymnasium as _gym
 
 ENV_ID = "DroneRacing-v0"
 
@@ -28,6 +20,25 @@ if ENV_ID not in _gym.registry:
         entry_point="sim.envs.gym_env:DroneRacingEnv",
         vector_entry_point="sim.envs.gym_vector:DroneRacingVectorEnv",
     )
+
+# the names below are imported on first use: `import sim.errors` or `sim.track` need no torch
+_EXPORTS = {
+    "RacingConfig": "sim.config", "DRONES": "sim.drone", "DroneSpec": "sim.drone", "load_drone": "sim.drone",
+    "RacingEnv": "sim.env", "StepResult": "sim.env", "RaceState": "sim.race", "StepInfo": "sim.race",
+    "race_step": "sim.race", "BadInputError": "sim.errors", "InvalidActionError": "sim.errors",
+    "RacingError": "sim.errors", "UnknownNameError": "sim.errors", "MODELS": "sim.models",
+    "QuadParams": "sim.quadrotor", "QuadState": "sim.quadrotor", "make_params": "sim.quadrotor", "step": "sim.quadrotor",
+    "CrashReason": "sim.task", "TRACKS": "sim.track", "TrackGeometry": "sim.track", "TrackSpec": "sim.track",
+    "load_track": "sim.track",
+}
+
+
+def __getattr__(name: str) -> object:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'sim' has no attribute {name!r}")
+    return getattr(importlib.import_module(module), name)
+
 
 __all__ = [
     "DRONES",

@@ -7,7 +7,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
-import torch
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # torch is imported when a geometry is built, so track files load without it
+    import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from sim.registry import FileRegistry
@@ -101,7 +104,11 @@ class TrackGeometry:
         return self.center_world_m.shape[0]
 
     @staticmethod
-    def from_spec(spec: TrackSpec, *, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> TrackGeometry:
+    def from_spec(spec: TrackSpec, *, device: torch.device | str = "cpu", dtype: torch.dtype | None = None) -> TrackGeometry:
+        import torch
+
+        dtype = dtype or torch.float32
+
         def t(values: object) -> torch.Tensor:
             return torch.tensor(values, device=device, dtype=dtype)
 

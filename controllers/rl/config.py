@@ -97,8 +97,9 @@ class PPOConfig(_Strict):
     value_coef: Annotated[float, Field(ge=0)] = 0.5
     max_grad_norm: Annotated[float, Field(gt=0)] = 1.0
     normalize_advantage: bool = True
-    compile_env: bool = False
-    """torch.compile the training env's step (20-50 s of warm-up, then ~5x faster collection)."""
+    compile_env: bool = True
+    """torch.compile the training env's step: ~55 s of compiling once (40 s, then 15 s when the
+    gate-pass buffer starts), then collection 0.13 s instead of 0.33 s per 65,536 steps."""
     critic_warmup_iterations: Annotated[int, Field(ge=0)] = 2
     """First iterations train the critic only: advantages from an untrained critic are noise that
     knocks the hover-initialised policy out of balance."""

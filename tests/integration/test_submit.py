@@ -24,7 +24,7 @@ jobs:
     name: ppo
     total_steps: {steps}
     config:
-      ppo: {{num_envs: 64, rollout_steps: 16, minibatches: 2}}
+      ppo: {{num_envs: 64, rollout_steps: 16, minibatches: 2, compile_env: false}}
       eval: {{every_iterations: 2, num_starts: 4, max_time_s: 2.0}}
       env: {{max_time_s: 0.5}}
     checkpoint_every: 1
@@ -160,3 +160,23 @@ def test_a_killed_driver_resumes_without_losing_or_repeating_trials(tmp_path):
     for trial in interrupted:
         resumed_logs = sorted((storage / "logs" / exp / trial).glob("train-*.mcap"))
         assert resumed_logs, f"{trial} did not resume from its checkpoint"
+
+
+def test_asha_stops_the_worse_trials_early(tmp_path):
+    spec = tmp_path / "asha.yaml"
+    spec.write_text(SPEC.format(steps=64 * 16 * 8, count=1, max_time=5).split("  - kind: evaluate")[0]
+                    .replace("values: [0.005, 0.01]", "values: [0.0, 0.01, 0.1, 1.0]")
+                    .replace("metric: {name: eval_mean_gates_passed}",
+                             "metric: {name: reward_per_step, goal: maximize}\n"
+                             "      early_stop: {kind: asha, grace_iterations: 1, reduction_factor: 2}")
+                    .replace("eval: {every_iterations: 2,", "eval: {every_iterations: 100,"))
+    storage = tmp_path / "storage"
+    done = submit([str(spec), "--storage", str(storage)])
+    assert done.returncode == 0, done.stdout + done.stderr
+    exp = experiment_id(storage)
+    results = [json.loads(p.read_text()) for p in (storage / "experiments" / exp / "done").glob("*.json")]
+    assert len(results) == 4
+    stopped = [r for r in results if r.get("stopped")]
+    finished = [r for r in results if not r.get("stopped")]
+    assert stopped and finished  # some trials cut at a rung, at least one ran its whole budget
+    assert all(r["metrics"]["env_steps"] < 64 * 16 * 8 for r in stopped)

@@ -23,7 +23,7 @@ def tiny_config(**update) -> TrainConfig:
     base = {
         "env": {"track": str(TINY_TRACK), "max_time_s": 3.0, "physics": {"delay_s": 0.0},
                 "initial_state": {"race_start_weight": 0.0, "segment_weight": 1.0}},
-        "ppo": {"num_envs": 64, "rollout_steps": 8, "minibatches": 2, "epochs": 1},
+        "ppo": {"num_envs": 64, "rollout_steps": 8, "minibatches": 2, "epochs": 1, "compile_env": False},
         "eval": {"every_iterations": 1000, "num_starts": 4, "max_time_s": 1.0},
         "total_env_steps": 64 * 8 * 3,
         "threads": 1,
