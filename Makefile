@@ -28,6 +28,7 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.sim_throughput --json
 	$(PY) -m benchmarks.logging --json
 	$(PY) -m benchmarks.scheduling --json
+	$(PY) -m benchmarks.replay_report --json
 
 bench-train: $(STAMP)
 	$(PY) -m benchmarks.train_to_lap --track split_s --json
