@@ -100,6 +100,9 @@ class PPOConfig(_Strict):
     compile_env: bool = True
     """torch.compile the training env's step: ~55 s of compiling once (40 s, then 15 s when the
     gate-pass buffer starts), then collection 0.13 s instead of 0.33 s per 65,536 steps."""
+    stall_truncate_s: Annotated[float, Field(gt=0)] | None = None
+    """Truncate (bootstrap, no penalty) a training episode that passes no gate for this long, so
+    hovering envs restart from fresh starts instead of filling batches; None: never."""
     critic_warmup_iterations: Annotated[int, Field(ge=0)] = 2
     """First iterations train the critic only: advantages from an untrained critic are noise that
     knocks the hover-initialised policy out of balance."""

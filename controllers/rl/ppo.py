@@ -143,6 +143,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
     episode_return = torch.zeros(n)
     episode_max_speed = torch.zeros(n)
     episode_laps = torch.full((n, config.env.laps), float("nan"))  # timed lap times of the running episodes
+    last_gate_s = torch.zeros(n)  # env time of the last gate passage (for stall truncation)
     iteration, env_steps, elapsed_before_s = 0, 0, 0.0
     if resume is not None:
         state = ckpt.load(resume) if not isinstance(resume, dict) else resume
@@ -150,7 +151,8 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         iteration, env_steps, elapsed_before_s = state["iteration"], state["env_steps"], state["elapsed_s"]
-        episode_return, episode_max_speed, episode_laps = (state["episode"][k] for k in ("return", "max_speed", "laps"))
+        episode_return, episode_max_speed, episode_laps, last_gate_s = (
+            state["episode"][k] for k in ("return", "max_speed", "laps", "last_gate_s"))
         obs = ckpt.restore_env(env, state["env"])
         objective.load_state(state["objective"])
         torch.set_rng_state(state["torch_rng"])
@@ -185,7 +187,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
             "env_steps": env_steps,
             "elapsed_s": elapsed_before_s + time.perf_counter() - started,
             "episode": {"return": episode_return.clone(), "max_speed": episode_max_speed.clone(),
-                        "laps": episode_laps.clone()},
+                        "laps": episode_laps.clone(), "last_gate_s": last_gate_s.clone()},
             "env": ckpt.env_state(env, obs),
             "objective": objective.state(),
             "torch_rng": torch.get_rng_state(),
@@ -218,6 +220,9 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                 step = env.step(action)
                 reward = objective(step, before, env)
                 done = step.terminated | step.truncated
+                if ppo.stall_truncate_s is not None:  # a truncation: GAE bootstraps from the critic
+                    last_gate_s = torch.where(step.info.gate_passed, step.info.t_s, last_gate_s)
+                    done = done | (step.info.t_s - last_gate_s >= ppo.stall_truncate_s - 1e-6)
                 obs_buf[t], next_obs_buf[t], action_buf[t] = obs, step.observation, action
                 logp_buf[t], reward_buf[t] = acted["action_log_prob"], reward
                 terminated_buf[t], done_buf[t] = step.terminated, done
@@ -250,6 +255,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                     episode_return[done] = 0.0
                     episode_max_speed[done] = 0.0
                     episode_laps[done] = float("nan")
+                    last_gate_s[done] = 0.0
                     obs = env.reset(done)
                     objective.reset(done, env)
                 else:

@@ -185,3 +185,15 @@ def test_trajectory_tracking_reward_prefers_the_reference(tmp_path):
 
     result = train(config)  # the whole loop runs on the tracking objective
     assert result.final.env_steps == config.total_env_steps
+
+
+def test_stalled_episodes_are_truncated():
+    from controllers.rl.ppo import Hooks, train
+
+    seen = []
+    config = tiny_config(**{"ppo.stall_truncate_s": 0.05, "total_env_steps": 64 * 8})  # 5 steps without a gate
+    train(config, hooks=Hooks(on_episodes=lambda iteration, eps: seen.append(eps)))
+    assert seen and seen[0]["return"].numel() >= 64  # every env restarted at least once in 8 steps
+    stalled = seen[0]["crash_reason"] == 0
+    assert bool(stalled.any()) and not bool(seen[0]["success"].any())
+    assert (seen[0]["length_steps"][stalled] <= 5).all()
