@@ -28,6 +28,7 @@ from controllers.rl import checkpoint as ckpt
 from controllers.rl.config import EvalConfig, PPOConfig, TrainConfig, training_env
 from controllers.rl.export import to_torchscript
 from controllers.rl.ppo import Hooks, IterationReport, train
+from sim.config import RacingConfig
 
 
 def _clean(value: object) -> object:
@@ -59,8 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="JSON lines (the default output)")
     args = parser.parse_args(argv)
 
-    env = training_env().model_copy(update={"track": args.track, "drone": args.drone})
-    env = type(env).model_validate(env.model_dump())  # validate the track and drone names
+    env = RacingConfig.model_validate({**training_env().model_dump(), "track": args.track, "drone": args.drone})
     config = TrainConfig(env=env, ppo=PPOConfig(), eval=EvalConfig(every_iterations=args.eval_every),
                          total_env_steps=args.max_steps, seed=args.seed, threads=args.threads)
     first_lap_s: float | None = None

@@ -164,12 +164,15 @@ def _train_config(spec: Spec, job: TrainJob, point: dict[str, Any], seed: int, w
     tree["seed"] = seed
     for key, value in point.items():
         _set_path(tree, config_path(key), value)
+    return _validated(TrainConfig, _merge(TrainConfig().model_dump(mode="json"), tree), "the training config", where)
+
+
+def _validated(model: type[pydantic.BaseModel], tree: dict[str, Any], what: str, where: str) -> Any:
     try:
-        base = TrainConfig().model_dump(mode="json")
-        return TrainConfig.model_validate(_merge(base, tree))
+        return model.model_validate(tree)
     except pydantic.ValidationError as exc:
         problems = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors(include_url=False))
-        raise BadInputError(f"the training config is invalid: {problems}", where=where) from None
+        raise BadInputError(f"{what} is invalid: {problems}", where=where) from None
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
@@ -182,11 +185,7 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 def _env_config(spec: Spec, job: EvaluateJob | FlightJob, **fields: Any) -> RacingConfig:
     tree = json.loads(json.dumps(getattr(job, "env", {}) or {}))
     tree.update({"track": spec.track, "drone": spec.drone, **fields})
-    try:
-        return RacingConfig.model_validate(tree)
-    except pydantic.ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors(include_url=False))
-        raise BadInputError(f"the environment is invalid: {problems}", where=f"job {job.name}: env") from None
+    return _validated(RacingConfig, tree, "the environment", f"job {job.name}: env")
 
 
 def make_plan(spec: Spec, experiment_id: str, *, data: Any = None, source: str = "spec") -> Plan:

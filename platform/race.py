@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import subprocess
 import sys
 import time
 from datetime import UTC, datetime
@@ -21,12 +20,12 @@ from rich.table import Table
 
 from controllers.baseline import BaselinePilot
 from datasets.indexer import index
-from datasets.writer import RolloutInfo, RolloutLogger, rollout_path
+from datasets.writer import RolloutLogger
 from platform.storage import storage_root
 from sim.config import RacingConfig
 from sim.env import RacingEnv
 from sim.errors import BadInputError
-from sim.track import TRACKS
+from workers.evaluate import rollout_logger
 from workers.race import fly_races
 
 
@@ -55,31 +54,14 @@ def _python() -> str:
         return "python"
 
 
-def _git_sha() -> str:
-    done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False,
-                          cwd=Path(__file__).resolve().parents[1])
-    return done.stdout.strip() if done.returncode == 0 else ""
-
-
-def _logger(args: argparse.Namespace, config: RacingConfig, env: RacingEnv) -> tuple[RolloutLogger, Path, str]:
+def _logger(args: argparse.Namespace, config: RacingConfig, env: RacingEnv, pilot: BaselinePilot
+            ) -> tuple[RolloutLogger, Path, str]:
     root = storage_root(args.storage)
     experiment = args.experiment or datetime.now(UTC).strftime("race-%Y%m%d-%H%M%S")
-    track = env.track.spec
-    run_id = f"baseline-{track.name}"
-    sha = _git_sha()
-    infos = [
-        RolloutInfo(experiment, run_id, f"race{i:03d}", kind="evaluate", controller="baseline", pilot="baseline",
-                    pilot_kind="scripted", model=config.model, track=track.name, drone=env.drone.name,
-                    seed=args.seed, git_sha=sha)
-        for i in range(env.num_envs)
-    ]
-    track_file = Path(config.track) if config.track.endswith((".yaml", ".yml")) else TRACKS.directory / f"{config.track}.yaml"
-    logger = RolloutLogger(
-        [rollout_path(root, experiment, run_id, info.rollout_id) for info in infos], infos, track,
-        control_dt_s=env.control_dt_s,
-        attachments={"spec.json": ("application/json", config.model_dump_json(indent=2).encode()),
-                     "track.yaml": ("text/yaml", track_file.read_bytes())},
-    )
+    logger = rollout_logger(root, experiment, f"baseline-{env.track.spec.name}",
+                            [f"race{i:03d}" for i in range(env.num_envs)], env, pilot, kind="evaluate",
+                            controller_type="baseline", seeds=[args.seed] * env.num_envs,
+                            attachments_json=config.model_dump_json(indent=2))
     return logger, root, experiment
 
 
@@ -104,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         console.print(f"[red]error:[/red] {exc}", highlight=False)
         return 2
     pilot = BaselinePilot(env.track, env.drone)
-    logger, root, experiment = (None, None, None) if args.no_log else _logger(args, config, env)
+    logger, root, experiment = (None, None, None) if args.no_log else _logger(args, config, env, pilot)
     started = time.perf_counter()
     summaries = fly_races(env, pilot, seed=args.seed, logger=logger)
     wall_s = time.perf_counter() - started

@@ -209,15 +209,14 @@ def value_figure(report: Report, root: Path, exp: str, gate_index: int) -> None:
     from controllers.rl import checkpoint as ckpt
     from sim.env import RacingEnv
     from sim.quadrotor import hover_state, quat_from_yaw
+    from sim.track import TrackGeometry, load_track
 
     plt = _plt()
     fig, axes = plt.subplots(1, min(len(checkpoints), 3) + 1, figsize=(5.2 * (min(len(checkpoints), 3) + 1), 4.6),
                              squeeze=False)
     for ax, path in zip(axes[0], checkpoints[:3], strict=False):
         model, config = ckpt.load_policy(path)
-        env = RacingEnv(config.env, num_envs=1)
-        env.reset()
-        track = env.track
+        track = TrackGeometry.from_spec(load_track(config.env.track))
         gate = gate_index % track.num_gates
         c = track.center_world_m[gate]
         forward = track.world_from_gate[gate][:, 0]

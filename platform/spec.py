@@ -14,11 +14,9 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from sim.config import DroneName, ModelName, TrackName
 from sim.config_io import parse_yaml, read_yaml, validate
-from sim.drone import DRONES
 from sim.errors import BadInputError
-from sim.models import MODELS
-from sim.track import TRACKS
 
 NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 Name = Annotated[str, Field(pattern=NAME)]
@@ -197,7 +195,7 @@ class EvaluateJob(_Strict):
     kind: Literal["evaluate"]
     name: Name
     controllers: list[ControllerSpec] = Field(min_length=1)
-    models: list[str] = Field(default_factory=lambda: ["nominal"], min_length=1)
+    models: list[ModelName] = Field(default_factory=lambda: ["nominal"], min_length=1)
     initial_states: InitialStates = InitialStates()
     delay_s: Annotated[float, Field(ge=0, le=0.5)] | list[Annotated[float, Field(ge=0, le=0.5)]] = 0.04
     """One delay, or a list: an axis of the evaluation."""
@@ -208,13 +206,6 @@ class EvaluateJob(_Strict):
     rollouts_per_task: Annotated[int, Field(ge=1)] = 50
     """Rollouts flown together by one Ray task (one batched env, one index fragment)."""
     log_telemetry: bool = True
-
-    @field_validator("models")
-    @classmethod
-    def _known_models(cls, value: list[str]) -> list[str]:
-        for name in value:
-            MODELS.get(name)
-        return value
 
     @model_validator(mode="after")
     def _unique_controllers(self) -> EvaluateJob:
@@ -263,22 +254,10 @@ Job = Annotated[TrainJob | EvaluateJob | FlightJob, Field(discriminator="kind")]
 class Spec(_Strict):
     experiment: Name
     """Name of the experiment; each submission gets an id ``<experiment>-<UTC time>``."""
-    track: str = "split_s"
-    drone: str = "race_4s"
+    track: TrackName = "split_s"
+    drone: DroneName = "race_4s"
     description: str = ""
     jobs: list[Job] = Field(min_length=1)
-
-    @field_validator("track")
-    @classmethod
-    def _track(cls, value: str) -> str:
-        TRACKS.load(value)
-        return value
-
-    @field_validator("drone")
-    @classmethod
-    def _drone(cls, value: str) -> str:
-        DRONES.load(value)
-        return value
 
     @model_validator(mode="after")
     def _references(self) -> Spec:

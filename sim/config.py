@@ -8,12 +8,35 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from sim.drone import DRONES
 from sim.track import TRACKS
 
 NonNegative = Annotated[float, Field(ge=0)]
+
+
+def _registered(load):  # noqa: ANN001, ANN202 - a registry lookup that raises with the known names
+    def check(value: str) -> str:
+        load(value)
+        return value
+
+    return AfterValidator(check)
+
+
+def _known_model(value: str) -> str:
+    from sim.models import MODELS  # late: models import the physics
+
+    MODELS.get(value)
+    return value
+
+
+TrackName = Annotated[str, _registered(TRACKS.load)]
+"""A registered track name or the path of a track YAML file."""
+DroneName = Annotated[str, _registered(DRONES.load)]
+"""A registered drone name or the path of a drone YAML file."""
+ModelName = Annotated[str, AfterValidator(_known_model)]
+"""A dynamics model of the sim.models registry."""
 
 
 class _Strict(BaseModel):
@@ -130,11 +153,11 @@ class ObservationConfig(_Strict):
 class RacingConfig(_Strict):
     """A drone-racing environment: track, drone, dynamics model, task, randomisation."""
 
-    track: str = "split_s"
+    track: TrackName = "split_s"
     """Registered track name or path of a track YAML file."""
-    drone: str = "race_4s"
+    drone: DroneName = "race_4s"
     """Registered drone name or path of a drone YAML file."""
-    model: str = "nominal"
+    model: ModelName = "nominal"
     """Dynamics model (sim.models registry)."""
     laps: Annotated[int, Field(ge=1, le=100)] = 2
     """The race is finished (success) after this many laps' worth of gates."""
@@ -145,26 +168,6 @@ class RacingConfig(_Strict):
     randomize: RandomizationConfig = RandomizationConfig()
     initial_state: InitialStateConfig = InitialStateConfig()
     observation: ObservationConfig = ObservationConfig()
-
-    @field_validator("track")
-    @classmethod
-    def _known_track(cls, value: str) -> str:
-        TRACKS.load(value)
-        return value
-
-    @field_validator("drone")
-    @classmethod
-    def _known_drone(cls, value: str) -> str:
-        DRONES.load(value)
-        return value
-
-    @field_validator("model")
-    @classmethod
-    def _known_model(cls, value: str) -> str:
-        from sim.models import MODELS  # late: models import the physics
-
-        MODELS.get(value)
-        return value
 
     @property
     def max_delay_s(self) -> float:

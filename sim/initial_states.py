@@ -78,6 +78,16 @@ class GatePassBuffer:
             self._cursor = int((self._cursor + chunk.shape[0]) % self.capacity)
             self.size = min(self.capacity, self.size + chunk.shape[0])
 
+    def state(self) -> dict[str, object]:
+        """Contents and position of the ring (for checkpoints)."""
+        return {"states": self.states.clone(), "next_gate": self.next_gate.clone(), "size": self.size,
+                "cursor": self._cursor}
+
+    def load_state(self, state: dict[str, object]) -> None:
+        self.states.copy_(state["states"])
+        self.next_gate.copy_(state["next_gate"])
+        self.size, self._cursor = int(state["size"]), int(state["cursor"])
+
     def sample(self, params: QuadParams, *, history: int, generator: torch.Generator) -> StartStates:
         n = params.num_envs
         index = torch.randint(0, self.size, (n,), generator=generator, device=self.states.device)

@@ -11,7 +11,9 @@ index exactly once.
 
 from __future__ import annotations
 
+import json
 import subprocess
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -66,37 +68,32 @@ def git_sha() -> str:
     return done.stdout.strip() if done.returncode == 0 else ""
 
 
-def make_controller(spec: dict[str, Any], env_config: RacingConfig, policies: dict[str, str]) -> tuple[Controller, RacingConfig]:
-    """The controller of a plan entry and the env config it must fly (an rl policy's observation)."""
-    kind = spec.get("type") or ("rl" if spec.get("policy") else "baseline")
+ControllerFactory = Callable[[RacingEnv], Controller]
+
+
+def make_controller(spec: dict[str, Any], env_config: RacingConfig,
+                    policies: dict[str, str]) -> tuple[ControllerFactory, RacingConfig]:
+    """How to build the controller of a plan entry for an env, and the env config it must fly
+    (an rl policy's observation)."""
+    kind = controller_type(spec)
     if kind == "rl":
         path = policies.get(spec["name"])
         if path is None:
             raise BadInputError(f"no policy checkpoint resolved for controller {spec['name']!r}")
         controller = RLController.from_checkpoint(path, name=spec["name"])
-        return controller, env_config.model_copy(update={"observation": controller.observation})
+        return (lambda env: controller), env_config.model_copy(update={"observation": controller.observation})
     if kind == "baseline":
-        return _Baseline(spec["name"]), env_config
+        def baseline(env: RacingEnv) -> Controller:
+            pilot = BaselinePilot(env.track, env.drone)
+            pilot.name = spec["name"]
+            return pilot
+
+        return baseline, env_config
     raise BadInputError(f"controller type {kind!r} is not available yet")
 
 
-class _Baseline:
-    """The scripted pilot, built lazily for the env it flies (it needs the track and drone)."""
-
-    def __init__(self, name: str) -> None:
-        self.name = name
-        self.pilot: BaselinePilot | None = None
-
-    def bind(self, env: RacingEnv) -> None:
-        self.pilot = BaselinePilot(env.track, env.drone)
-
-    def reset(self, mask: torch.Tensor | None = None) -> None:
-        if self.pilot is not None:
-            self.pilot.reset(mask)
-
-    def act(self, inputs: Any) -> torch.Tensor:
-        assert self.pilot is not None
-        return self.pilot.act(inputs)
+def controller_type(spec: dict[str, Any]) -> str:
+    return spec.get("type") or ("rl" if spec.get("policy") else "baseline")
 
 
 def track_file(config: RacingConfig) -> Path:
@@ -129,19 +126,18 @@ def run_eval_task(task: dict[str, Any], storage_root: str, experiment_id: str, p
     torch.set_num_threads(threads)
     root = Path(storage_root)
     env_config = RacingConfig.model_validate(task["env"])
-    controller, env_config = make_controller(task["controller"], env_config, policies)
+    build, env_config = make_controller(task["controller"], env_config, policies)
     # the chunk's initial states depend only on the start seed and the chunk, so every controller
     # and model of the job flies the same starts
     env = RacingEnv(env_config, num_envs=task["count"], seed=task["start_seed"] * 1_000_003 + task["first_start"])
-    if isinstance(controller, _Baseline):
-        controller.bind(env)
-    kind = task["controller"].get("type") or ("rl" if task["controller"].get("policy") else "baseline")
+    controller = build(env)
+    kind = controller_type(task["controller"])
     starts = range(task["first_start"], task["first_start"] + task["count"])
     logger = None
     if task.get("log_telemetry", True):
         logger = rollout_logger(root, experiment_id, task["task_id"], [f"r{k:04d}" for k in starts], env, controller,
                                 kind="evaluate", controller_type=kind, seeds=list(starts),
-                                attachments_json=_json(task))
+                                attachments_json=json.dumps(task, indent=1))
     summaries = fly_races(env, controller, seed=task["start_seed"] * 1_000_003 + task["first_start"], logger=logger)
     rows = index_run(root, experiment_id, task["task_id"]).telemetry_rows if logger is not None else 0
     crash: dict[str, int] = {}
@@ -152,9 +148,3 @@ def run_eval_task(task: dict[str, Any], storage_root: str, experiment_id: str, p
     return TaskSummary(task["task_id"], task["job"], controller.name, env_config.model, env_config.physics.delay_s,
                        len(summaries), sum(s.success for s in summaries),
                        [t for s in summaries for t in s.lap_times_s], crash, rows, node_id()).as_dict()
-
-
-def _json(task: dict[str, Any]) -> str:
-    import json
-
-    return json.dumps(task, indent=1)

@@ -11,6 +11,7 @@ and never retried.
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -22,20 +23,19 @@ from datasets.indexer import index_run
 from sim.config import RacingConfig
 from sim.env import RacingEnv
 from sim.task import CrashReason
-from workers.evaluate import _Baseline, _json, make_controller, node_id, rollout_logger
+from workers.evaluate import controller_type, make_controller, node_id, rollout_logger
 
 
 def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, policies: dict[str, str]) -> dict[str, Any]:
     torch.set_num_threads(1)
     root = Path(storage_root)
     env_config = RacingConfig.model_validate(flight["env"])
-    controller, env_config = make_controller(flight["controller"], env_config, policies)
+    build, env_config = make_controller(flight["controller"], env_config, policies)
     env = RacingEnv(env_config, num_envs=1, seed=flight["seed"])
-    if isinstance(controller, _Baseline):
-        controller.bind(env)
-    kind = flight["controller"].get("type") or ("rl" if flight["controller"].get("policy") else "baseline")
+    controller = build(env)
     logger = rollout_logger(root, experiment_id, flight["task_id"], ["session"], env, controller, kind="flight",
-                            controller_type=kind, seeds=[flight["seed"]], attachments_json=_json(flight))
+                            controller_type=controller_type(flight["controller"]), seeds=[flight["seed"]],
+                            attachments_json=json.dumps(flight, indent=1))
     period_s = 1.0 / flight["rate_hz"]
     obs = env.reset(seed=flight["seed"])
     controller.reset()

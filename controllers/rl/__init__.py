@@ -1,6 +1,5 @@
-"""PPO for drone racing: config, policy, training loop, evaluation, checkpoints and export."""
+"""PPO for drone racing: config, policy, training loop, evaluation, checkpoints and export.
 
-from controllers.rl.config import TrainConfig
-from controllers.rl.evaluate import evaluate, summarize
-
-__all__ = ["TrainConfig", "evaluate", "summarize"]
+Import the submodules (``controllers.rl.config``, ``.ppo``, ...): this package imports nothing, so
+reading a training config does not pull in torchrl.
+"""

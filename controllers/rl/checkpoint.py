@@ -87,17 +87,13 @@ def load_policy(path: str | Path) -> tuple[ActorCritic, TrainConfig]:
 
 
 def env_state(env: RacingEnv, observation: Tensor) -> dict[str, Any]:
-    buffer = env.buffer
     return {
         "params": [t.clone() for t in env.params],
         "quad": [t.clone() for t in env.state],
         "race": [t.clone() for t in env.race],
         "observation": observation.clone(),
         "generator": env.generator.get_state(),
-        "buffer": None if buffer is None else {
-            "states": buffer.states.clone(), "next_gate": buffer.next_gate.clone(),
-            "size": buffer.size, "cursor": buffer._cursor,  # noqa: SLF001 - the buffer's own layout
-        },
+        "buffer": None if env.buffer is None else env.buffer.state(),
     }
 
 
@@ -106,9 +102,6 @@ def restore_env(env: RacingEnv, state: dict[str, Any]) -> Tensor:
     env.state = QuadState(*state["quad"])
     env.race = RaceState(*state["race"])
     env.generator.set_state(state["generator"])
-    saved = state["buffer"]
-    if env.buffer is not None and saved is not None:
-        env.buffer.states.copy_(saved["states"])
-        env.buffer.next_gate.copy_(saved["next_gate"])
-        env.buffer.size, env.buffer._cursor = int(saved["size"]), int(saved["cursor"])  # noqa: SLF001
+    if env.buffer is not None and state["buffer"] is not None:
+        env.buffer.load_state(state["buffer"])
     return state["observation"].clone()

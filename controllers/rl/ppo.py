@@ -36,6 +36,7 @@ from controllers.rl.policy import ActorCritic, autocast
 from controllers.rl.rewards import make_reward
 from sim import task
 from sim.env import RacingEnv
+from sim.quadrotor import hover_state
 from sim.task import CrashReason
 
 
@@ -113,7 +114,9 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
     objective = make_reward(config.objective, env)
     obs = env.reset()
     objective.reset(None, env)
-    hover = task.command_to_action(env.nominal_params, hover_command(env))[0]
+    zeros = torch.zeros(n, 3)
+    hover = hover_state(env.nominal_params, zeros, zeros[:, 0], history=1).command_history[:, 0]
+    hover = task.command_to_action(env.nominal_params, hover)[0]  # the action that holds the drone
 
     # -- networks, loss, advantage, optimiser, buffer ------------------------------------------------
     model = ActorCritic(env.observation_dim, config.policy, initial_action=hover)
@@ -324,13 +327,6 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         if hooks.on_iteration is not None and hooks.on_iteration(report, snapshot):
             break
     return result
-
-
-def hover_command(env: RacingEnv) -> Tensor:
-    """[N, 4] the command that holds the nominal drone in hover (collective g, no rates)."""
-    command = torch.zeros(env.num_envs, 4)
-    command[:, 0] = 9.81 * env.nominal_params.mass_kg / (env.nominal_params.thrust_scale * env.nominal_params.model_mass_kg)
-    return command
 
 
 def _concat(finished: list[dict[str, Tensor]]) -> dict[str, Tensor]:
