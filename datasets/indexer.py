@@ -26,6 +26,7 @@ import pyarrow.parquet as pq
 
 from datasets.compaction import compacted_runs, manifest_path, remove_compacted_run
 from datasets.reader import RolloutData, read_rollout
+from datasets.storage import Storage
 from datasets.tables import SCHEMAS, TABLES, TELEMETRY_RENAMES
 from datasets.training_log import TRAIN_TOPICS
 
@@ -260,6 +261,22 @@ def fragment_path(index_dir: Path, table: str, experiment_id: str, run_id: str) 
     return index_dir / table / f"experiment_id={experiment_id}" / f"run-{run_id}.parquet"
 
 
+def publish_run(store: Storage, experiment_id: str, run_id: str) -> None:
+    """Upload one run's logs, then its index fragments, to an object store (nothing for a local root);
+    a table the run has no rows in loses any fragment an earlier attempt published."""
+    if not store.remote:
+        return
+    store.push(f"logs/{experiment_id}/{run_id}")
+    for table in TABLES:
+        if table == "experiments":  # one file per experiment, written by the driver
+            continue
+        relative = fragment_path(Path("index"), table, experiment_id, run_id).as_posix()
+        if (store.local / relative).is_file():
+            store.push(relative)
+        else:
+            store.remove(relative)
+
+
 def index_run(root: Path, experiment_id: str, run_id: str, *, index_dir: Path | None = None) -> IndexReport:
     """(Re)build every table's fragment of one run from its MCAP files."""
     root = Path(root)
@@ -309,11 +326,13 @@ def _read_run(run_dir: Path, experiment_id: str, run_id: str, rows: dict[str, li
     return report
 
 
-def _write_experiment(root: Path, index_dir: Path, experiment_id: str) -> None:
+def write_experiment(root: Path, index_dir: Path, experiment_id: str, log_times_s: list[float] | None = None) -> None:
+    """The experiment's row from its runs' fragments; ``log_times_s``: its log files' modification
+    times (by default those of the files under ``root/logs``)."""
     runs_dir = index_dir / "runs" / f"experiment_id={experiment_id}"
     runs = pq.read_table(sorted(runs_dir.glob("*.parquet"))) if runs_dir.exists() and any(runs_dir.glob("*.parquet")) else None
-    logs = sorted((root / "logs" / experiment_id).glob("*/*.mcap"))
-    times = [p.stat().st_mtime for p in logs]
+    times = log_times_s if log_times_s is not None else [
+        p.stat().st_mtime for p in sorted((root / "logs" / experiment_id).glob("*/*.mcap"))]
     row = {
         "n_runs": 0 if runs is None else runs.num_rows,
         "n_rollouts": 0 if runs is None else int(pc.sum(runs["n_rollouts"]).as_py() or 0),
@@ -395,7 +414,7 @@ def index(root: str | Path, *, experiments: Iterable[str] | None = None, rebuild
             for name in ("runs", "rollouts", "telemetry_rows", "errors"):
                 setattr(total, name, getattr(total, name) + getattr(report, name))
         if touched or rebuild:
-            _write_experiment(root, target, exp_dir.name)
+            write_experiment(root, target, exp_dir.name)
     if swap:
         old = root / f"index.old{os.getpid()}"
         if index_dir.exists():
@@ -409,4 +428,4 @@ def index(root: str | Path, *, experiments: Iterable[str] | None = None, rebuild
     return total
 
 
-__all__ = ["TABLES", "IndexReport", "index", "index_run", "rollout_tables"]
+__all__ = ["TABLES", "IndexReport", "index", "index_run", "publish_run", "rollout_tables"]

@@ -17,7 +17,8 @@ from rich.console import Console
 from datasets.catalog import build_catalog
 from datasets.compaction import compact
 from datasets.indexer import index
-from platform.storage import storage_root
+from platform.storage import open_storage
+from sim.errors import BadInputError
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -29,10 +30,18 @@ def main(argv: list[str] | None = None) -> int:
                         help="after indexing, compact this experiment's fragments (repeatable)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
-    root = storage_root(args.storage)
     console = Console()
+    try:
+        store = open_storage(args.storage)
+    except BadInputError as exc:
+        Console(stderr=True).print(f"[red]error:[/red] {exc}", highlight=False)
+        return 2
+    root = store.local
+    if store.remote:  # index in the mirror: the logs (of the chosen experiments) and the index they update
+        store.pull(*([f"logs/{e}" for e in args.experiment] if args.experiment else ["logs"]))
+        store.pull("index", delete=True)
     if not (root / "logs").is_dir():
-        Console(stderr=True).print(f"[red]error:[/red] no logs under {root}/logs", highlight=False)
+        Console(stderr=True).print(f"[red]error:[/red] no logs under {store.uri_of('logs')}", highlight=False)
         return 2
     unknown = [e for e in args.compact or [] if not (root / "logs" / e).is_dir()]
     if unknown:  # refused before anything is indexed
@@ -46,6 +55,8 @@ def main(argv: list[str] | None = None) -> int:
         console.print(f"compacted {experiment}: {files} fragment(s) merged into one file per table", highlight=False)
     if args.compact:
         build_catalog(root)
+    if store.remote:  # publish the index; the catalog stays in the mirror
+        store.push("index", delete=True)
     console.print(
         f"indexed {report.runs} run(s), {report.rollouts} rollout(s), {report.telemetry_rows} telemetry rows"
         f" in {time.perf_counter() - started:.1f} s; {report.errors} file(s) in index_errors; catalog {root / 'catalog.duckdb'}",

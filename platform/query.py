@@ -21,7 +21,7 @@ from rich.console import Console
 from rich.table import Table
 
 from datasets.catalog import connect, run_query
-from platform.storage import storage_root
+from platform.storage import open_storage, sync_index
 from sim.errors import BadInputError
 
 
@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
             sql = args.sql
         if args.format == "parquet" and args.out is None:
             raise BadInputError("--format parquet needs --out FILE")
-        con = connect(storage_root(args.storage))
+        con = connect(sync_index(open_storage(args.storage)))
         result = run_query(con, sql, timeout_s=args.timeout_s)
     except BadInputError as exc:
         errors.print(f"[red]error:[/red] {exc}", highlight=False, markup=True)

@@ -19,9 +19,9 @@ from rich.console import Console
 from rich.table import Table
 
 from controllers.baseline import BaselinePilot
-from datasets.indexer import index
+from datasets.indexer import index, publish_run
 from datasets.writer import RolloutLogger
-from platform.storage import storage_root
+from platform.storage import finalize_experiment, open_storage
 from sim.config import RacingConfig
 from sim.env import RacingEnv
 from sim.errors import BadInputError
@@ -56,7 +56,7 @@ def _python() -> str:
 
 def _logger(args: argparse.Namespace, config: RacingConfig, env: RacingEnv, pilot: BaselinePilot
             ) -> tuple[RolloutLogger, Path, str]:
-    root = storage_root(args.storage)
+    root = open_storage(args.storage).local
     experiment = args.experiment or datetime.now(UTC).strftime("race-%Y%m%d-%H%M%S")
     logger = rollout_logger(root, experiment, f"baseline-{env.track.spec.name}",
                             [f"race{i:03d}" for i in range(env.num_envs)], env, pilot, kind="evaluate",
@@ -115,9 +115,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     if root is not None:
         report = index(root, experiments=[experiment])
+        store = open_storage(args.storage)
+        if store.remote:  # publish the run and its index
+            publish_run(store, experiment, f"baseline-{env.track.spec.name}")
+            finalize_experiment(store, experiment)
         console.print(
-            f"logged {len(summaries)} rollouts to {root / 'logs' / experiment} ({report.telemetry_rows} telemetry rows"
-            f" indexed); query them:\n  {_python()} -m platform.query --storage {root} "
+            f"logged {len(summaries)} rollouts to {store.uri_of(f'logs/{experiment}')} ({report.telemetry_rows} telemetry rows"
+            f" indexed); query them:\n  {_python()} -m platform.query --storage {args.storage or store.uri} "
             f"\"SELECT rollout_id, lap_time_s, max_speed_kmh FROM lap_times WHERE experiment_id = '{experiment}'\"",
             highlight=False,
         )

@@ -27,9 +27,10 @@ import numpy as np
 from rich.console import Console
 
 from datasets.catalog import QueryRefusedError, connect, run_query
-from datasets.reader import decode_block, iter_raw, read_track
 from datasets.contract import TOPICS
-from platform.storage import indexed_root
+from datasets.reader import decode_block, iter_raw, read_track
+from datasets.storage import Storage
+from platform.storage import indexed_root, log_file, open_storage
 from sim.errors import BadInputError
 from sim.track import TrackSpec
 
@@ -65,7 +66,7 @@ def entity_name(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text or "unknown")
 
 
-def find_laps(root: Path, lap_ids: list[str] | None, sql: str | None) -> list[Lap]:
+def find_laps(root: Path, lap_ids: list[str] | None, sql: str | None, store: Storage | None = None) -> list[Lap]:
     con = connect(root)
     if sql is not None:
         try:
@@ -82,7 +83,7 @@ def find_laps(root: Path, lap_ids: list[str] | None, sql: str | None) -> list[La
     assert lap_ids is not None
     quoted = ", ".join("'" + i.replace("'", "''") + "'" for i in lap_ids)
     rows = run_query(con, f"""
-        SELECT l.lap_id, l.rollout_id, l.lap_index, l.t_start_ns, l.t_end_ns, l.controller, l.pilot, l.lap_time_s,
+        SELECT l.lap_id, l.experiment_id, l.run_id, l.rollout_id, l.lap_index, l.t_start_ns, l.t_end_ns, l.controller, l.pilot, l.lap_time_s,
                r.path, l.track
         FROM laps l JOIN rollouts r USING (experiment_id, run_id, rollout_id)
         WHERE l.lap_id IN ({quoted})""").to_pylist()
@@ -93,7 +94,7 @@ def find_laps(root: Path, lap_ids: list[str] | None, sql: str | None) -> list[La
     laps = []
     for lap_id in dict.fromkeys(lap_ids):
         r = found[lap_id]
-        path = Path(r["path"])
+        path = log_file(store or Storage.open(root), r["experiment_id"], r["run_id"], r["path"])
         if not path.is_file():
             raise BadInputError(f"the MCAP file of lap {lap_id} is missing: {path}", where=str(path))
         laps.append(Lap(lap_id, r["rollout_id"], int(r["lap_index"]), int(r["t_start_ns"]), int(r["t_end_ns"]),
@@ -179,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         root = indexed_root(args.storage)
         if args.spawn and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             raise BadInputError("--spawn needs a display (neither DISPLAY nor WAYLAND_DISPLAY is set); use --save or --web")
-        laps = find_laps(root, args.laps, args.sql)
+        laps = find_laps(root, args.laps, args.sql, open_storage(args.storage))
         track = track_of(laps)
     except BadInputError as exc:
         console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)

@@ -30,7 +30,7 @@ from rich.console import Console
 
 from datasets.catalog import connect, run_query
 from datasets.reader import read_track
-from platform.storage import indexed_root
+from platform.storage import indexed_root, log_file, open_storage
 from sim.errors import BadInputError
 from sim.track import TrackSpec
 
@@ -318,8 +318,12 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     args.out.mkdir(parents=True, exist_ok=True)
     report = Report(args.out)
-    first = run_query(con, f"SELECT path, track FROM rollouts WHERE experiment_id = {_q(args.experiment)} LIMIT 1").to_pylist()[0]
-    track = read_track(first["path"], first["track"]) if Path(first["path"]).is_file() else None
+    store = open_storage(args.storage)
+    first = run_query(con, "SELECT run_id, path, track FROM rollouts WHERE experiment_id = "
+                           f"{_q(args.experiment)} LIMIT 1").to_pylist()[0]
+    track_log = log_file(store, args.experiment, first["run_id"], first["path"])
+    track = read_track(track_log, first["track"]) if track_log.is_file() else None
+    store.pull(f"checkpoints/{args.experiment}")  # the trained policies of the value sweep (object stores)
     comparison_table(report, con, args.experiment)
     pilot_table(report, con, args.experiment)
     trajectories(report, con, args.experiment, track, max(1, args.stride))

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from datasets.storage import Storage, is_remote
 from platform.plan import EvalTaskPlan, FlightPlan, Plan, TrialPlan
 from platform.spec import EvaluateJob, FlightJob, Spec, TrainJob
 from sim.errors import BadInputError, InfrastructureError
@@ -34,16 +35,20 @@ def done_dir(root: Path, experiment_id: str) -> Path:
     return experiment_dir(root, experiment_id) / "done"
 
 
-def mark_done(root: Path, experiment_id: str, task_id: str, summary: dict[str, Any]) -> None:
-    directory = done_dir(root, experiment_id)
+def mark_done(root: Storage | Path, experiment_id: str, task_id: str, summary: dict[str, Any]) -> None:
+    store = Storage.of(root)
+    directory = done_dir(store.local, experiment_id)
     directory.mkdir(parents=True, exist_ok=True)
     tmp = directory / f".{task_id}.json.tmp"
     tmp.write_text(json.dumps(summary))
     tmp.replace(directory / f"{task_id}.json")
+    store.push(f"experiments/{experiment_id}/done/{task_id}.json")
 
 
-def done_summaries(root: Path, experiment_id: str) -> dict[str, dict[str, Any]]:
-    directory = done_dir(root, experiment_id)
+def done_summaries(root: Storage | Path, experiment_id: str) -> dict[str, dict[str, Any]]:
+    store = Storage.of(root)
+    store.pull(f"experiments/{experiment_id}/done", delete=True)
+    directory = done_dir(store.local, experiment_id)
     if not directory.is_dir():
         return {}
     return {p.stem: json.loads(p.read_text()) for p in sorted(directory.glob("*.json"))}
@@ -60,13 +65,22 @@ class Progress:
 
 @dataclass
 class RunSettings:
-    root: Path
+    root: Storage | Path | str
+    """The storage root: a local folder or an object store (normalised to a Storage)."""
     address: str | None = None
     num_cpus: int | None = None
     max_in_flight: int = 0  # evaluation tasks in flight (0: CPUs of the cluster + 1)
     dashboard: bool = False  # the embedded Ray's dashboard (always bound to 127.0.0.1)
     tune_quiet: bool = True
     extra_env: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.root = Storage.of(self.root)
+
+    @property
+    def store(self) -> Storage:
+        assert isinstance(self.root, Storage)
+        return self.root
 
 
 def start_ray(settings: RunSettings) -> dict[str, Any]:
@@ -92,12 +106,14 @@ def start_ray(settings: RunSettings) -> dict[str, Any]:
     return ray.cluster_resources()
 
 
-def check_storage(root: Path, address: str | None) -> None:
+def check_storage(root: Storage | Path, address: str | None) -> None:
     """Refuse a node-local storage root for a cluster whose nodes live on other machines."""
     import ray
 
-    if not address:
+    store = Storage.of(root)
+    if not address or store.remote:  # an object store is seen by every node
         return
+    root = store.local
     alive = [n for n in ray.nodes() if n.get("Alive")]
     hosts = {n.get("NodeManagerAddress") for n in alive}
     if len(hosts) <= 1:
@@ -131,9 +147,9 @@ def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress:
 
     from workers.tune_trial import finished_result, train_trial
 
-    root = settings.root
+    store = settings.store
     trials = plan.trials_of(job.name)
-    payloads = [_trial_payload(plan, job, t, root) for t in trials]
+    payloads = [_trial_payload(plan, job, t, store) for t in trials]
     results = {p["trial_id"]: r for p in payloads if (r := finished_result(p)) is not None}
     todo = [p for p in payloads if p["trial_id"] not in results]
     if todo:
@@ -152,6 +168,7 @@ def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress:
         os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "1")
         by_id = {p["trial_id"]: p for p in todo}
         _PROGRESS["current"] = progress
+        tune_path, tune_filesystem = store.tune_storage("tune")
 
         tuner = tune.Tuner(
             tune.with_resources(train_trial, {"cpu": job.resources.cpus}),
@@ -163,8 +180,8 @@ def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress:
                 trial_dirname_creator=lambda t: t.config["trial"]["trial_id"],
                 trial_name_creator=lambda t: t.config["trial"]["trial_id"],
             ),
-            run_config=tune.RunConfig(name=f"{plan.experiment_id}-{job.name}", storage_path=str((root / "tune").resolve()),
-                                      verbose=0, callbacks=[_progress_callback()],
+            run_config=tune.RunConfig(name=f"{plan.experiment_id}-{job.name}", storage_path=tune_path,
+                                      storage_filesystem=tune_filesystem, verbose=0, callbacks=[_progress_callback()],
                                       failure_config=tune.FailureConfig(max_failures=2)),
         )
         grid = tuner.fit()
@@ -179,10 +196,10 @@ def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress:
                 last = next((res.metrics for res in grid if res.metrics and res.metrics.get("trial") == p["trial_id"]), None)
                 if last is not None:  # stopped early by the scheduler or the budget: its last checkpoint counts
                     results[p["trial_id"]] = {"trial_id": p["trial_id"], "stopped": True,
-                                              "checkpoint": str(root / "checkpoints" / plan.experiment_id / p["trial_id"] / "checkpoint.pt"),
+                                              "checkpoint": store.uri_of(f"checkpoints/{plan.experiment_id}/{p['trial_id']}/checkpoint.pt"),
                                               "metrics": {k: v for k, v in last.items() if isinstance(v, int | float)}}
     for trial_id, result in results.items():
-        mark_done(root, plan.experiment_id, trial_id, {"kind": "train", "job": job.name, **result})
+        mark_done(store, plan.experiment_id, trial_id, {"kind": "train", "job": job.name, **result})
     return results
 
 
@@ -204,17 +221,18 @@ def _progress_callback():  # noqa: ANN202 - a ray.tune.Callback, built where ray
     return globals()["_ProgressCallback"]()
 
 
-def _trial_payload(plan: Plan, job: TrainJob, trial: TrialPlan, root: Path) -> dict[str, Any]:
-    return {"trial_id": trial.trial_id, "config": trial.config, "storage_root": str(root.resolve()),
+def _trial_payload(plan: Plan, job: TrainJob, trial: TrialPlan, store: Storage) -> dict[str, Any]:
+    return {"trial_id": trial.trial_id, "config": trial.config, "storage_root": store.uri,
             "experiment_id": plan.experiment_id, "checkpoint_every": job.checkpoint_every, "cpus": job.resources.cpus}
 
 
-def select_policy(plan: Plan, spec: Spec, job_name: str, select: str, root: Path) -> str:
+def select_policy(plan: Plan, spec: Spec, job_name: str, select: str, root: Storage | Path) -> str:
     """The checkpoint of a training job's best (or last) trial."""
     job = spec.job(job_name)
     assert isinstance(job, TrainJob)
-    done = done_summaries(root, plan.experiment_id)
-    trials = [t for t in plan.trials_of(job_name) if t.trial_id in done and Path(done[t.trial_id]["checkpoint"]).is_file()]
+    store = Storage.of(root)
+    done = done_summaries(store, plan.experiment_id)
+    trials = [t for t in plan.trials_of(job_name) if t.trial_id in done and store.exists(done[t.trial_id]["checkpoint"])]
     if not trials:
         raise InfrastructureError(f"training job {job_name!r} left no checkpoint")
     if select == "last":
@@ -227,14 +245,15 @@ def select_policy(plan: Plan, spec: Spec, job_name: str, select: str, root: Path
     return done[max(trials, key=score).trial_id]["checkpoint"]
 
 
-def resolve_policies(plan: Plan, spec: Spec, controllers: list[dict[str, Any]], root: Path) -> dict[str, str]:
+def resolve_policies(plan: Plan, spec: Spec, controllers: list[dict[str, Any]], root: Storage | Path) -> dict[str, str]:
     policies = {}
     for c in controllers:
         ref = c.get("policy")
         if not ref:
             continue
         if ref.get("checkpoint"):
-            policies[c["name"]] = str(Path(ref["checkpoint"]).resolve())
+            given = ref["checkpoint"]
+            policies[c["name"]] = given if is_remote(given) else str(Path(given).resolve())
         else:
             policies[c["name"]] = select_policy(plan, spec, ref["from_job"], ref.get("select", "best"), root)
     return policies
@@ -248,10 +267,10 @@ def run_evaluation_job(plan: Plan, spec: Spec, job: EvaluateJob, settings: RunSe
 
     from workers.evaluate import run_eval_task
 
-    root = settings.root
+    store = settings.store
     tasks = plan.tasks_of(job.name)
-    done = done_summaries(root, plan.experiment_id)
-    policies = resolve_policies(plan, spec, [c.model_dump(mode="json") for c in job.controllers], root)
+    done = done_summaries(store, plan.experiment_id)
+    policies = resolve_policies(plan, spec, [c.model_dump(mode="json") for c in job.controllers], store)
     summaries = [done[t.task_id] for t in tasks if t.task_id in done]
     todo = [t for t in tasks if t.task_id not in done]
     total = sum(t.count for t in tasks)
@@ -261,7 +280,7 @@ def run_evaluation_job(plan: Plan, spec: Spec, job: EvaluateJob, settings: RunSe
     limit = settings.max_in_flight or int(ray.cluster_resources().get("CPU", 1)) + 1
     pending: dict[Any, EvalTaskPlan] = {}
     queue = list(todo)
-    root_s = str(root.resolve())
+    root_s = store.uri
     while queue or pending:
         while queue and len(pending) < limit:
             task = queue.pop(0)
@@ -271,7 +290,7 @@ def run_evaluation_job(plan: Plan, spec: Spec, job: EvaluateJob, settings: RunSe
         for ref in ready:
             task = pending.pop(ref)
             summary = ray.get(ref)
-            mark_done(root, plan.experiment_id, task.task_id, {"kind": "evaluate", **summary})
+            mark_done(store, plan.experiment_id, task.task_id, {"kind": "evaluate", **summary})
             summaries.append(summary)
             finished += summary["n"]
             progress.on_rollouts(job.name, finished, total)
@@ -287,10 +306,10 @@ def run_flight_job(plan: Plan, spec: Spec, job: FlightJob, settings: RunSettings
 
     from workers.flight import run_flight
 
-    root = settings.root
-    done = done_summaries(root, plan.experiment_id)
+    store = settings.store
+    done = done_summaries(store, plan.experiment_id)
     out = []
-    policies = resolve_policies(plan, spec, [job.controller.model_dump(mode="json")], root)
+    policies = resolve_policies(plan, spec, [job.controller.model_dump(mode="json")], store)
     # flights hold the arena (one at a time, only on the node that owns it) and are never retried
     remote = ray.remote(num_cpus=1, resources={"arena": 1}, max_retries=0)(run_flight)
     for flight in plan.flights_of(job.name):
@@ -298,8 +317,8 @@ def run_flight_job(plan: Plan, spec: Spec, job: FlightJob, settings: RunSettings
             out.append(done[flight.task_id])
             continue
         progress.on_job(job.name, "flying")
-        summary = ray.get(remote.remote(_task_dict(flight), str(root.resolve()), plan.experiment_id, policies))
-        mark_done(root, plan.experiment_id, flight.task_id, {"kind": "flight", **summary})
+        summary = ray.get(remote.remote(_task_dict(flight), store.uri, plan.experiment_id, policies))
+        mark_done(store, plan.experiment_id, flight.task_id, {"kind": "flight", **summary})
         out.append(summary)
     return out
 

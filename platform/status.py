@@ -15,7 +15,7 @@ from rich.table import Table
 from datasets.catalog import connect, run_query
 from platform.plan import load_plan
 from platform.runner import done_summaries, experiment_dir
-from platform.storage import storage_root
+from platform.storage import open_storage, sync_index
 from sim.errors import BadInputError
 
 
@@ -25,11 +25,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--storage", help="storage root (default $RACING_STORAGE or ./runs)")
     args = parser.parse_args(argv)
     console = Console()
-    root = storage_root(args.storage)
     try:
+        store = open_storage(args.storage)
+        if store.remote:  # plans, done markers and the index, into the mirror
+            store.pull("experiments")
+            sync_index(store)
+        root = store.local
         if args.experiment is None:
-            return _list(console, root)
-        return _one(console, root, args.experiment)
+            return _list(console, root, store.uri)
+        return _one(console, root, args.experiment, store.uri)
     except BadInputError as exc:
         console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
         return 2
@@ -44,14 +48,14 @@ def _indexed(root, experiment_id: str | None = None) -> dict[str, dict]:  # noqa
     return {row["experiment_id"]: row for row in table.to_pylist()}
 
 
-def _list(console: Console, root) -> int:  # noqa: ANN001
+def _list(console: Console, root, name: str) -> int:  # noqa: ANN001
     indexed = _indexed(root)
     planned = sorted(p.name for p in (root / "experiments").iterdir()) if (root / "experiments").is_dir() else []
     names = sorted(set(indexed) | set(planned))
     if not names:
-        console.print(f"no experiments under {root}", highlight=False)
+        console.print(f"no experiments under {name}", highlight=False)
         return 0
-    table = Table(title=f"experiments in {root}")
+    table = Table(title=f"experiments in {name}")
     for column in ("experiment", "runs", "rollouts", "kinds", "planned work done"):
         table.add_column(column)
     for name in names:
@@ -66,11 +70,11 @@ def _list(console: Console, root) -> int:  # noqa: ANN001
     return 0
 
 
-def _one(console: Console, root, experiment_id: str) -> int:  # noqa: ANN001
+def _one(console: Console, root, experiment_id: str, name: str) -> int:  # noqa: ANN001
     directory = experiment_dir(root, experiment_id)
     indexed = _indexed(root, experiment_id)
     if not directory.is_dir() and not indexed:
-        raise BadInputError(f"no experiment {experiment_id!r} under {root}", where="EXPERIMENT_ID")
+        raise BadInputError(f"no experiment {experiment_id!r} under {name}", where="EXPERIMENT_ID")
     done = done_summaries(root, experiment_id)
     table = Table(title=f"experiment {experiment_id}")
     for column in ("job", "kind", "done", "result so far"):

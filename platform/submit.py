@@ -30,17 +30,26 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from datasets.storage import Storage, is_remote
 from platform.plan import describe, load_plan, make_plan, save_plan
+from platform.runner import (
+    SHIP_EXCLUDES,
+    RunSettings,
+    check_storage,
+    done_summaries,
+    experiment_dir,
+    run_plan,
+    start_ray,
+)
 from platform.runner import Progress as RunProgress
-from platform.runner import SHIP_EXCLUDES, RunSettings, check_storage, done_summaries, experiment_dir, run_plan, start_ray
 from platform.spec import FlightJob, Spec, TrainJob, load_spec, validate
-from platform.storage import storage_root
+from platform.storage import finalize_experiment, open_storage
 from sim.errors import BadInputError, RacingError
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m platform.submit", description=__doc__.splitlines()[0])
-    parser.add_argument("spec", type=Path, help="experiment spec (YAML)")
+    parser.add_argument("spec", help="experiment spec (YAML; with an object-store --storage, also its URI there)")
     parser.add_argument("--address", help="Ray cluster address (default $RAY_ADDRESS, else an embedded local Ray)")
     parser.add_argument("--storage", help="storage root (default $RACING_STORAGE or ./runs)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -89,16 +98,19 @@ def _summary_table(spec: Spec, summaries: dict[str, dict[str, Any]]) -> Table | 
     return table
 
 
-def _store(plan, root: Path, experiment_id: str) -> None:  # noqa: ANN001
+def _store(plan, store: Storage, experiment_id: str) -> None:  # noqa: ANN001
     """The plan and the resolved spec (overrides applied) under ``experiments/<id>/``."""
     import yaml
+
+    root = store.local
 
     directory = experiment_dir(root, experiment_id)
     save_plan(plan, directory)
     (directory / "spec.yaml").write_text(yaml.safe_dump(plan.spec, sort_keys=False))
+    store.push(f"experiments/{experiment_id}")
 
 
-def _detach(args: argparse.Namespace, console: Console, root: Path, experiment_id: str) -> int:
+def _detach(args: argparse.Namespace, console: Console, store: Storage, experiment_id: str) -> int:
     """Submit ``platform.submit --resume ID`` as a Ray job: it runs on the cluster, not in this terminal."""
     from ray.job_submission import JobSubmissionClient
 
@@ -106,9 +118,9 @@ def _detach(args: argparse.Namespace, console: Console, root: Path, experiment_i
     if not address or not address.startswith(("http://", "https://")):
         raise BadInputError("--detach needs --address http://HEAD:DASHBOARD_PORT (the Jobs API of a cluster)",
                             where="--address")
-    storage = root.resolve()  # the job's working directory is a temporary copy: pass absolute paths
-    spec_file = experiment_dir(storage, experiment_id) / "spec.yaml"
-    entry = ["python", "-m", "platform.submit", str(spec_file), "--address", "auto", "--storage", str(storage),
+    # the job's working directory is a temporary copy: pass absolute paths (or the object store's URIs)
+    spec_file = store.uri_of(f"experiments/{experiment_id}/spec.yaml")
+    entry = ["python", "-m", "platform.submit", spec_file, "--address", "auto", "--storage", store.uri,
              "--resume", experiment_id]
     client = JobSubmissionClient(address)
     job = client.submit_job(entrypoint=" ".join(entry), submission_id=experiment_id,
@@ -123,13 +135,15 @@ def _detach(args: argparse.Namespace, console: Console, root: Path, experiment_i
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     console = Console(stderr=False, width=None if sys.stdout.isatty() else 160)
-    root = storage_root(args.storage)
     try:
-        if str(args.storage or "").startswith(("s3:", "gs:")) or "://" in str(root):
-            raise BadInputError("object-store storage (s3://, gs://) is not supported yet: use a path that every "
-                                "node sees (NFS)", where="--storage")
-        spec, data = load_spec(args.spec, overrides=args.overrides)
+        store = open_storage(args.storage)
+        root = store.local
+        spec_path = Path(args.spec)
+        if is_remote(args.spec):  # a spec kept in the object store (a detached job's)
+            spec_path = store.fetch(args.spec)
+        spec, data = load_spec(spec_path, overrides=args.overrides)
         if args.resume:
+            store.pull(f"experiments/{args.resume}")
             plan = load_plan(experiment_dir(root, args.resume))
             stored = validate(Spec, plan.spec, source=str(experiment_dir(root, args.resume) / "plan.json"))
             if stored != spec:
@@ -147,8 +161,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.detach:
         try:
-            _store(plan, root, experiment_id)
-            return _detach(args, console, root, experiment_id)
+            _store(plan, store, experiment_id)
+            return _detach(args, console, store, experiment_id)
         except BadInputError as exc:
             console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
             return 2
@@ -158,13 +172,13 @@ def main(argv: list[str] | None = None) -> int:
     import ray
 
     try:
-        resources = start_ray(RunSettings(root=root, address=args.address, num_cpus=args.num_cpus, dashboard=args.dashboard))
-        check_storage(root, args.address or os.environ.get("RAY_ADDRESS"))
+        resources = start_ray(RunSettings(root=store, address=args.address, num_cpus=args.num_cpus, dashboard=args.dashboard))
+        check_storage(store, args.address or os.environ.get("RAY_ADDRESS"))
         if not args.resume:
-            _store(plan, root, experiment_id)
+            _store(plan, store, experiment_id)
         console.print(f"experiment {experiment_id} on Ray ({resources.get('CPU', 0):g} CPUs, "
                       f"arena {resources.get('arena', 0):g})", highlight=False)
-        results = _run_with_progress(console, plan, spec, root)
+        results = _run_with_progress(console, plan, spec, store)
     except BadInputError as exc:
         console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
         return 2
@@ -177,11 +191,11 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if ray.is_initialized():
             ray.shutdown()
-    _finish(console, root, spec, experiment_id, results)
+    _finish(console, store, spec, experiment_id, results)
     return 0
 
 
-def _run_with_progress(console: Console, plan, spec: Spec, root: Path) -> dict[str, Any]:  # noqa: ANN001
+def _run_with_progress(console: Console, plan, spec: Spec, store: Storage) -> dict[str, Any]:  # noqa: ANN001
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                TimeElapsedColumn())
     with Progress(*columns, console=console, transient=False, disable=not console.is_terminal) as bars:
@@ -209,18 +223,12 @@ def _run_with_progress(console: Console, plan, spec: Spec, root: Path) -> dict[s
             if not console.is_terminal:
                 console.print(f"job {job}: {state}", highlight=False)
 
-        return run_plan(plan, spec, RunSettings(root=root), RunProgress(on_trial, on_rollouts, on_job))
+        return run_plan(plan, spec, RunSettings(root=store), RunProgress(on_trial, on_rollouts, on_job))
 
 
-def _finish(console: Console, root: Path, spec: Spec, experiment_id: str, results: dict[str, Any]) -> None:
-    from datasets.catalog import build_catalog
-    from datasets.compaction import compact
-    from datasets.indexer import index
-
-    index(root, experiments=[experiment_id])  # the training logs; evaluation tasks indexed their own runs
-    compact(root, experiment_id)
-    catalog = build_catalog(root)
-    summaries = done_summaries(root, experiment_id)
+def _finish(console: Console, store: Storage, spec: Spec, experiment_id: str, results: dict[str, Any]) -> None:
+    catalog = finalize_experiment(store, experiment_id)
+    summaries = done_summaries(store, experiment_id)
     for job in spec.jobs:
         if isinstance(job, TrainJob):
             table = Table(title=f"training {job.name}")
@@ -241,8 +249,8 @@ def _finish(console: Console, root: Path, spec: Spec, experiment_id: str, result
     if table is not None:
         console.print(table)
     console.print(f"experiment {experiment_id} done in {results.get('_wall_s', 0):.0f} s\n"
-                  f"  logs:    {root / 'logs' / experiment_id}\n  catalog: {catalog}\n"
-                  f"  query:   python -m platform.query --storage {root} "
+                  f"  logs:    {store.uri_of(f'logs/{experiment_id}')}\n  catalog: {catalog}\n"
+                  f"  query:   python -m platform.query --storage {store.uri} "
                   f"\"SELECT * FROM lap_times WHERE experiment_id = '{experiment_id}'\"", highlight=False)
 
 

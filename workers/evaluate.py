@@ -23,7 +23,8 @@ import torch
 from controllers.base import Controller
 from controllers.baseline import BaselinePilot
 from controllers.rl.controller import RLController
-from datasets.indexer import index_run
+from datasets.indexer import index_run, publish_run
+from datasets.storage import Storage
 from datasets.writer import RolloutInfo, RolloutLogger, rollout_path
 from sim.config import RacingConfig
 from sim.env import RacingEnv
@@ -92,6 +93,11 @@ def make_controller(spec: dict[str, Any], env_config: RacingConfig,
     raise BadInputError(f"controller type {kind!r} is not available yet")
 
 
+def local_policies(store: Storage, policies: dict[str, str]) -> dict[str, str]:
+    """The policies' checkpoints as local files (downloaded from an object store if they live there)."""
+    return {name: str(store.fetch(path)) for name, path in policies.items()}
+
+
 def controller_type(spec: dict[str, Any]) -> str:
     return spec.get("type") or ("rl" if spec.get("policy") else "baseline")
 
@@ -124,9 +130,10 @@ def run_eval_task(task: dict[str, Any], storage_root: str, experiment_id: str, p
                   *, threads: int = 1) -> dict[str, Any]:
     """Fly one evaluation task, log and index it; returns its :class:`TaskSummary` as a dict."""
     torch.set_num_threads(threads)
-    root = Path(storage_root)
+    store = Storage.open(storage_root)
+    root = store.local
     env_config = RacingConfig.model_validate(task["env"])
-    build, env_config = make_controller(task["controller"], env_config, policies)
+    build, env_config = make_controller(task["controller"], env_config, local_policies(store, policies))
     # the chunk's initial states depend only on the start seed and the chunk, so every controller
     # and model of the job flies the same starts
     env = RacingEnv(env_config, num_envs=task["count"], seed=task["start_seed"] * 1_000_003 + task["first_start"])
@@ -139,7 +146,10 @@ def run_eval_task(task: dict[str, Any], storage_root: str, experiment_id: str, p
                                 kind="evaluate", controller_type=kind, seeds=list(starts),
                                 attachments_json=json.dumps(task, indent=1))
     summaries = fly_races(env, controller, seed=task["start_seed"] * 1_000_003 + task["first_start"], logger=logger)
-    rows = index_run(root, experiment_id, task["task_id"]).telemetry_rows if logger is not None else 0
+    rows = 0
+    if logger is not None:
+        rows = index_run(root, experiment_id, task["task_id"]).telemetry_rows
+        publish_run(store, experiment_id, task["task_id"])
     crash: dict[str, int] = {}
     for s in summaries:
         if not s.success:

@@ -13,24 +13,25 @@ from __future__ import annotations
 
 import json
 import time
-from pathlib import Path
 from typing import Any
 
 import torch
 
 from controllers.base import ControllerInput
-from datasets.indexer import index_run
+from datasets.indexer import index_run, publish_run
+from datasets.storage import Storage
 from sim.config import RacingConfig
 from sim.env import RacingEnv
 from sim.task import CrashReason
-from workers.evaluate import controller_type, make_controller, node_id, rollout_logger
+from workers.evaluate import controller_type, local_policies, make_controller, node_id, rollout_logger
 
 
 def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, policies: dict[str, str]) -> dict[str, Any]:
     torch.set_num_threads(1)
-    root = Path(storage_root)
+    store = Storage.open(storage_root)
+    root = store.local
     env_config = RacingConfig.model_validate(flight["env"])
-    build, env_config = make_controller(flight["controller"], env_config, policies)
+    build, env_config = make_controller(flight["controller"], env_config, local_policies(store, policies))
     env = RacingEnv(env_config, num_envs=1, seed=flight["seed"])
     controller = build(env)
     logger = rollout_logger(root, experiment_id, flight["task_id"], ["session"], env, controller, kind="flight",
@@ -77,6 +78,7 @@ def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, po
         logger.end([0], outcome=["" if outcome.startswith(("finished", "crash")) else "timeout"])
         logger.close()
     rows = index_run(root, experiment_id, flight["task_id"]).telemetry_rows
+    publish_run(store, experiment_id, flight["task_id"])
     return {
         "task_id": flight["task_id"], "job": flight["job"], "controller": controller.name, "outcome": outcome,
         "laps_s": laps, "steps": steps, "wall_s": time.monotonic() - started, "deadline_misses": misses,

@@ -3,7 +3,10 @@
 Tune gets the metrics of every iteration through ``ray.tune.report``; checkpoints live in the
 platform's own deterministic per-trial directory (``<root>/checkpoints/<exp>/<trial_id>/``), so
 a restarted or resumed trial continues from its latest checkpoint whatever Tune's experiment
-state says. A finished trial leaves ``result.json`` next to its checkpoint.
+state says. A finished trial leaves ``result.json`` next to its checkpoint and has indexed its
+own training log (as evaluation tasks do). With an object-store root the trial works in its
+node's mirror and uploads its checkpoint and log at every checkpoint (so a trial stopped by the
+scheduler or moved to another node loses nothing it checkpointed), and again at the end.
 """
 
 from __future__ import annotations
@@ -14,19 +17,30 @@ import os
 from pathlib import Path
 from typing import Any
 
+from controllers.rl import checkpoint as ckpt
 from controllers.rl.config import TrainConfig
+from datasets.indexer import index_run, publish_run
+from datasets.storage import Storage
 from workers.train import TrainOutputs, run_training
 
 RESULT_FILE = "result.json"
 
 
-def trial_outputs(trial: dict[str, Any]) -> TrainOutputs:
-    return TrainOutputs(Path(trial["storage_root"]), trial["experiment_id"], trial["trial_id"],
+def trial_outputs(trial: dict[str, Any], store: Storage | None = None) -> TrainOutputs:
+    store = store or Storage.open(trial["storage_root"])
+    return TrainOutputs(store.local, trial["experiment_id"], trial["trial_id"],
                         checkpoint_every=trial.get("checkpoint_every", 10))
 
 
+def _relative(outputs: TrainOutputs, path: Path) -> str:
+    return path.relative_to(outputs.storage_root).as_posix()
+
+
 def finished_result(trial: dict[str, Any]) -> dict[str, Any] | None:
-    path = trial_outputs(trial).checkpoint_dir / RESULT_FILE
+    store = Storage.open(trial["storage_root"])
+    outputs = trial_outputs(trial, store)
+    path = outputs.checkpoint_dir / RESULT_FILE
+    store.pull(_relative(outputs, path))
     return json.loads(path.read_text()) if path.is_file() else None
 
 
@@ -38,7 +52,11 @@ def train_trial(param: dict[str, Any]) -> None:
     config = TrainConfig.model_validate(trial["config"])
     if not config.threads:
         config = config.model_copy(update={"threads": max(1, int(trial.get("cpus", 1)))})
-    outputs = trial_outputs(trial)
+    store = Storage.open(trial["storage_root"])
+    outputs = trial_outputs(trial, store)
+    checkpoints = _relative(outputs, outputs.checkpoint_dir)
+    logs = _relative(outputs, outputs.log_path.parent)
+    store.pull(checkpoints)  # a trial restarted on another node resumes from its last checkpoint
     carried: dict[str, float] = {}
 
     def report(metrics: dict[str, Any], checkpoint: Path | None) -> None:
@@ -46,15 +64,20 @@ def train_trial(param: dict[str, Any]) -> None:
                  if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)}
         for key in [k for k in clean if k.startswith("eval_")]:
             carried[key] = clean[key]
+        if checkpoint is not None:
+            store.push(checkpoints, logs)
         # schedulers need the metric in every result: carry the latest evaluation forward
         tune.report({**carried, **clean, "trial": trial["trial_id"]})
 
     result = run_training(config, outputs, report=report)
+    index_run(outputs.storage_root, outputs.experiment_id, outputs.run_id)
+    publish_run(store, outputs.experiment_id, outputs.run_id)
     final = result.final.metrics() if result.final else {}
-    summary = {"trial_id": trial["trial_id"], "checkpoint": str(outputs.checkpoint_dir / "checkpoint.pt"),
+    summary = {"trial_id": trial["trial_id"], "checkpoint": store.uri_of(f"{checkpoints}/{ckpt.FILE_NAME}"),
                "metrics": {k: v for k, v in {**carried, **final}.items()
                            if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)}}
     path = outputs.checkpoint_dir / RESULT_FILE
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_text(json.dumps(summary, indent=1))
     tmp.replace(path)
+    store.push(checkpoints)

@@ -175,3 +175,10 @@ def test_line_numbers_follow_the_job(tmp_path):
         load_spec(write(tmp_path, text))
     line = text.splitlines().index("    laps: 0") + 1
     assert f"spec.yaml:{line}: jobs.2.laps" in str(err.value)
+
+
+@pytest.mark.parametrize("storage", ["ftp://host/runs", "s3://"])
+def test_an_unusable_storage_root_exits_2_before_anything_runs(tmp_path, capsys, storage):
+    code = submit.main([str(write(tmp_path, GOOD)), "--storage", storage])
+    out = capsys.readouterr().out
+    assert code == 2 and "--storage" in out and storage in out, out

@@ -1,0 +1,227 @@
+"""Storage roots: a local folder, or an object store (``s3://``, ``gs://``) through a local mirror.
+
+    store = Storage.open("s3://bucket/racing")        # or "runs", or a Path
+    path = store.local / "logs" / exp / run / "r0000.mcap"   # write here, as under a local root
+    store.push(f"logs/{exp}/{run}")                   # then publish what this process wrote
+    store.pull("index", delete=True)                  # and fetch what the others published
+
+Every process reads and writes files under ``store.local`` with the storage layout's relative
+names. For a local root that folder *is* the root and ``push``/``pull`` do nothing. For an
+object-store root it is a mirror (``$RACING_CACHE/<scheme>/<bucket>/<prefix>``, default
+``~/.cache/racing``): a process uploads what it wrote and downloads what it needs. Objects are
+written whole, so no reader sees half a file, and the layout's deterministic names make a
+retried upload replace the first one. The filesystem comes from pyarrow (credentials and
+endpoint from the usual environment: ``AWS_ENDPOINT_URL``, ``AWS_ACCESS_KEY_ID``, ... for S3 and
+S3-compatible stores such as MinIO; Google's default credentials for GCS).
+
+DuckDB reads the mirror's copy of the index (its httpfs extension cannot be installed offline),
+so the catalog is always a local file.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sim.errors import BadInputError
+
+REMOTE_SCHEMES = ("s3", "gs")
+DEFAULT_CACHE = Path("~/.cache/racing")
+
+
+def is_remote(location: str | Path) -> bool:
+    return "://" in str(location)
+
+
+@dataclass(frozen=True)
+class RemoteFile:
+    relative: str  # path under the storage root, with /
+    size: int
+    mtime_s: float
+
+
+@dataclass(frozen=True)
+class Storage:
+    """A storage root (see the module's docstring); picklable as its URI."""
+
+    uri: str
+    """What to hand to another process: the object-store URI, or the local root's absolute path."""
+    local: Path
+    """Where this process reads and writes (the root itself, or its mirror)."""
+    _fs: Any = field(default=None, compare=False, repr=False)
+    _base: str = ""
+
+    @classmethod
+    def open(cls, location: str | Path, *, cache: str | Path | None = None) -> Storage:
+        text = str(location)
+        if not is_remote(text):
+            path = Path(text).expanduser().resolve()
+            return cls(str(path), path)
+        scheme, _, rest = text.partition("://")
+        if scheme not in REMOTE_SCHEMES:
+            raise BadInputError(f"storage {text!r}: only local paths and {', '.join(s + '://' for s in REMOTE_SCHEMES)} "
+                                "URIs are supported", where="--storage")
+        rest = rest.strip("/")
+        if not rest:
+            raise BadInputError(f"storage {text!r} names no bucket", where="--storage")
+        import pyarrow.fs as pafs
+
+        try:
+            filesystem, base = pafs.FileSystem.from_uri(f"{scheme}://{rest}")
+        except (OSError, ValueError) as exc:
+            raise BadInputError(f"storage {text!r}: {exc}", where="--storage") from exc
+        mirror = Path(cache or os.environ.get("RACING_CACHE") or DEFAULT_CACHE).expanduser().resolve() / scheme / rest
+        return cls(f"{scheme}://{rest}", mirror, filesystem, base.rstrip("/"))
+
+    @classmethod
+    def of(cls, root: Storage | str | Path) -> Storage:
+        return root if isinstance(root, Storage) else cls.open(root)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (Storage.open, (self.uri,))
+
+    @property
+    def remote(self) -> bool:
+        return self._fs is not None
+
+    def uri_of(self, relative: str) -> str:
+        """The name another process resolves with :meth:`fetch`: a URI, or a local absolute path."""
+        return f"{self.uri}/{relative}" if self.remote else str(self.local / relative)
+
+    def relative(self, name: str | Path) -> str | None:
+        """``name`` (a URI of this store, a path under its root or mirror, or a relative path) relative
+        to the root; None if it lies elsewhere."""
+        text = str(name)
+        if text.startswith(self.uri + "/"):
+            return text[len(self.uri) + 1:]
+        if is_remote(text):
+            return None
+        path = Path(text)
+        if not path.is_absolute():
+            return path.as_posix()
+        try:
+            return path.resolve().relative_to(self.local).as_posix()
+        except ValueError:
+            return None
+
+    # -- object-store side -------------------------------------------------------------------------
+
+    def _key(self, relative: str) -> str:
+        return f"{self._base}/{relative.strip('/')}" if relative.strip("/") else self._base
+
+    def list(self, relative: str) -> list[RemoteFile]:
+        """Every file under ``relative`` (a folder or one file) in the store itself."""
+        if not self.remote:
+            base = self.local / relative
+            files = [base] if base.is_file() else sorted(p for p in base.rglob("*") if p.is_file()) if base.is_dir() else []
+            return [RemoteFile(p.relative_to(self.local).as_posix(), p.stat().st_size, p.stat().st_mtime) for p in files]
+        import pyarrow.fs as pafs
+
+        key = self._key(relative)
+        info = self._fs.get_file_info(key)
+        if info.type == pafs.FileType.File:
+            infos = [info]
+        elif info.type == pafs.FileType.Directory:
+            infos = [i for i in self._fs.get_file_info(pafs.FileSelector(key, recursive=True, allow_not_found=True))
+                     if i.type == pafs.FileType.File]
+        else:
+            infos = []
+        start = len(self._base) + 1
+        return [RemoteFile(i.path[start:], int(i.size or 0), i.mtime.timestamp() if i.mtime else 0.0)
+                for i in sorted(infos, key=lambda i: i.path)]
+
+    def exists(self, name: str | Path) -> bool:
+        """Whether a file (a URI of this store or a local path) exists where it is kept."""
+        relative = self.relative(name)
+        if relative is None:
+            return Path(str(name)).is_file()
+        return (self.local / relative).is_file() if not self.remote else bool(self.list(relative))
+
+    def push(self, *relatives: str, delete: bool = False) -> int:
+        """Upload local files or folders (replacing what the store holds under the same names);
+        ``delete`` also removes the store's files under those folders that the mirror lacks.
+        Returns the number of files uploaded."""
+        if not self.remote:
+            return 0
+        sent = 0
+        for relative in relatives:
+            source = self.local / relative
+            files = [source] if source.is_file() else sorted(p for p in source.rglob("*") if p.is_file()) if source.is_dir() else []
+            keep = set()
+            for path in files:
+                if path.name.startswith("."):  # a temporary file of a writer in progress
+                    continue
+                name = path.relative_to(self.local).as_posix()
+                keep.add(name)
+                with path.open("rb") as src, self._fs.open_output_stream(self._key(name)) as dst:
+                    while chunk := src.read(8 << 20):
+                        dst.write(chunk)
+                sent += 1
+            if delete:
+                for stored in self.list(relative):
+                    if stored.relative not in keep:
+                        self._fs.delete_file(self._key(stored.relative))
+        return sent
+
+    def remove(self, relative: str) -> None:
+        """Delete one file from the store (and the mirror) if it is there."""
+        (self.local / relative).unlink(missing_ok=True)
+        if self.remote and self.list(relative):
+            self._fs.delete_file(self._key(relative))
+
+    def pull(self, *relatives: str, delete: bool = False) -> int:
+        """Download files or folders the mirror lacks or holds in another version (size or time);
+        ``delete`` also removes the mirror's files under those folders that the store lacks.
+        Files land under a temporary name and are renamed into place. Returns the number fetched."""
+        if not self.remote:
+            return 0
+        fetched = 0
+        for relative in relatives:
+            stored = self.list(relative)
+            names = set()
+            touched: dict[Path, float] = {}
+            for item in stored:
+                names.add(item.relative)
+                target = self.local / item.relative
+                if target.is_file():
+                    st = target.stat()
+                    if st.st_size == item.size and abs(st.st_mtime - item.mtime_s) < 1e-3:
+                        continue
+                target.parent.mkdir(parents=True, exist_ok=True)
+                tmp = target.with_name(f".{target.name}.pull{os.getpid()}")
+                with self._fs.open_input_stream(self._key(item.relative)) as src, tmp.open("wb") as dst:
+                    while chunk := src.read(8 << 20):
+                        dst.write(chunk)
+                os.utime(tmp, (item.mtime_s, item.mtime_s))  # the store's time: a later pull sees it unchanged
+                os.replace(tmp, target)
+                touched[target.parent] = max(touched.get(target.parent, 0.0), item.mtime_s)
+                fetched += 1
+            if delete:
+                base = self.local / relative
+                for path in sorted(base.rglob("*")) if base.is_dir() else []:
+                    if path.is_file() and path.relative_to(self.local).as_posix() not in names:
+                        path.unlink()
+            for folder, mtime in touched.items():  # folders as old as their newest file (the indexer compares times)
+                os.utime(folder, (mtime, mtime))
+        return fetched
+
+    def fetch(self, name: str | Path) -> Path:
+        """A local path for a file named by its URI or path: downloaded into the mirror if needed."""
+        relative = self.relative(name)
+        if relative is None:
+            path = Path(str(name))
+            if is_remote(name):
+                raise BadInputError(f"{name} is not under the storage {self.uri}")
+            return path
+        if self.remote and not self.pull(relative) and not (self.local / relative).is_file():
+            raise BadInputError(f"{self.uri_of(relative)} does not exist")
+        return self.local / relative
+
+    def tune_storage(self, relative: str) -> tuple[str, Any]:
+        """``(storage_path, storage_filesystem)`` for Ray Tune's RunConfig."""
+        if not self.remote:
+            return str(self.local / relative), None
+        return self._key(relative), self._fs
+

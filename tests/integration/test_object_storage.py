@@ -1,0 +1,140 @@
+"""An object-store storage root (s3://) served by a real S3-compatible server (moto's, on 127.0.0.1).
+
+The store round trip (push, pull, deletions, unchanged files not fetched again), then a whole
+small experiment submitted with ``--storage s3://...``: the workers publish logs, index fragments
+and checkpoints; a reader with an empty cache queries, lists and replays from the store alone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from datasets.storage import Storage
+from tests.conftest import REPO_ROOT
+from tests.integration.test_submit import SPEC
+
+BUCKET = "racing-test"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def s3_endpoint():
+    """A moto S3 server with one bucket; yields the environment that points pyarrow (and Ray workers) at it."""
+    pytest.importorskip("moto")
+    port = _free_port()
+    server = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    env = {"AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}", "AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test",
+           "AWS_DEFAULT_REGION": "us-east-1", "AWS_EC2_METADATA_DISABLED": "true"}
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+                break
+            except OSError:
+                if time.monotonic() > deadline or server.poll() is not None:
+                    raise RuntimeError("the moto S3 server did not start") from None
+                time.sleep(0.2)
+        import pyarrow.fs as pafs
+
+        pafs.S3FileSystem(endpoint_override=env["AWS_ENDPOINT_URL"], access_key="test", secret_key="test",
+                          allow_bucket_creation=True).create_dir(BUCKET)
+        saved = {k: os.environ.get(k) for k in env}
+        os.environ.update(env)
+        yield env
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+
+
+def test_push_and_pull_mirror_the_store(s3_endpoint, tmp_path):
+    uri = f"s3://{BUCKET}/roundtrip"
+    a = Storage.open(uri, cache=tmp_path / "a")
+    b = Storage.open(uri, cache=tmp_path / "b")
+    assert a.remote and a.local != b.local and a.local.is_relative_to(tmp_path / "a")
+    for name, data in {"logs/e/r1/x.mcap": b"x" * 1000, "logs/e/r1/y.mcap": b"y", "index/t/p.parquet": b"p"}.items():
+        (a.local / name).parent.mkdir(parents=True, exist_ok=True)
+        (a.local / name).write_bytes(data)
+    (a.local / "logs/e/r1/.z.mcap.tmp").write_bytes(b"half")  # a writer's temporary file is never published
+    assert a.push("logs", "index") == 3
+    assert sorted(f.relative for f in b.list("")) == ["index/t/p.parquet", "logs/e/r1/x.mcap", "logs/e/r1/y.mcap"]
+    assert b.pull("logs") == 2 and (b.local / "logs/e/r1/x.mcap").read_bytes() == b"x" * 1000
+    assert b.pull("logs") == 0  # unchanged: nothing fetched again
+    assert not (b.local / "index").exists()
+    (a.local / "logs/e/r1/y.mcap").unlink()
+    a.push("logs/e", delete=True)
+    assert [f.relative for f in a.list("logs")] == ["logs/e/r1/x.mcap"]
+    b.pull("logs", delete=True)
+    assert not (b.local / "logs/e/r1/y.mcap").exists()
+    assert b.fetch(b.uri_of("index/t/p.parquet")).read_bytes() == b"p"
+    assert b.exists(f"{uri}/logs/e/r1/x.mcap") and not b.exists(f"{uri}/logs/e/r1/y.mcap")
+    # what travels to another process is the URI, and it reopens the same store
+    import pickle
+
+    assert pickle.loads(pickle.dumps(a)).uri == uri
+
+
+@pytest.mark.ray
+@pytest.mark.slow
+def test_an_experiment_on_object_storage(s3_endpoint, tmp_path):
+    uri = f"s3://{BUCKET}/lab"
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(SPEC.format(steps=2048, count=6, max_time=12))
+    env = {**os.environ, **s3_endpoint}
+
+    def cli(module: str, *args: str, cache: str, timeout: int = 600) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", module, *args], cwd=REPO_ROOT, capture_output=True, text=True,
+                              timeout=timeout, env={**env, "RACING_CACHE": str(tmp_path / cache)})
+
+    done = cli("platform.submit", str(spec), "--storage", uri, cache="driver")
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "evaluation: success rate and lap time" in done.stdout and f"{uri}/logs/" in done.stdout
+    store = Storage.open(uri, cache=tmp_path / "probe")
+    (exp,) = {f.relative.split("/")[1] for f in store.list("experiments")}
+    stored = {f.relative for f in store.list("")}
+    for trial in ("ppo-000", "ppo-001"):
+        assert f"checkpoints/{exp}/{trial}/checkpoint.pt" in stored
+        assert f"logs/{exp}/{trial}/train.mcap" in stored
+    assert any(name.startswith(f"index/telemetry/experiment_id={exp}/") for name in stored)
+    hidden = [n for n in stored if not n.startswith("tune/") and (".tmp" in n or "/." in n)]
+    assert not hidden, hidden  # no temporary file of ours is ever published
+
+    # another machine: a reader with an empty cache sees every rollout exactly once, from the store alone
+    shutil.rmtree(tmp_path / "driver")
+    sql = (f"SELECT r.kind, r.run_id, count(o.rollout_id) AS n, count(DISTINCT o.rollout_id) AS ids FROM runs r "
+           f"LEFT JOIN rollouts o USING (experiment_id, run_id) WHERE experiment_id = '{exp}' GROUP BY ALL ORDER BY ALL")
+    out = cli("platform.query", "--storage", uri, "--format", "json", sql, cache="reader", timeout=120)
+    assert out.returncode == 0, out.stderr
+    by = {r["run_id"]: (r["kind"], r["n"], r["ids"]) for r in map(json.loads, out.stdout.splitlines())}
+    assert {"ppo-000", "ppo-001", "session-000"} <= set(by)  # the trials indexed their own training logs
+    evaluated = [v for k, v in by.items() if k.startswith("table-")]
+    assert len(evaluated) == 4 and sum(n for _, n, _ in evaluated) == 12 and all(n == ids for _, n, ids in evaluated)
+    assert by["session-000"] == ("flight", 1, 1)
+    status = cli("platform.status", "--storage", uri, exp, cache="reader", timeout=120)
+    assert status.returncode == 0 and "2/2" in status.stdout and "4/4" in status.stdout, status.stdout + status.stderr
+    rrd = tmp_path / "lap.rrd"
+    replay = cli("platform.replay", "--storage", uri, "--save", str(rrd), "--sql",
+                 f"SELECT lap_id FROM laps WHERE experiment_id = '{exp}' AND controller = 'baseline' "
+                 "AND complete ORDER BY lap_id LIMIT 1", cache="reader", timeout=120)
+    assert replay.returncode == 0, replay.stdout + replay.stderr
+    assert rrd.stat().st_size > 0
+    assert list((tmp_path / "reader").rglob("*.mcap"))  # the lap's file was fetched from the store
