@@ -15,7 +15,8 @@ TOPICS = {
 }
 TRAIN_TOPICS = {"block": "/train/block", "episodes": "/train/episodes"}
 RUN_METADATA = "run"
-# one float64 matrix row per rollout and step holds every telemetry value, in this order
+# one matrix row per rollout and step holds every telemetry value, in this order (the writer keeps
+# float64; telemetry blocks store t_ns as int64 and the other columns as float32)
 BLOCK_COLUMNS = (
     "t_ns", "step", "px", "py", "pz", "vx", "vy", "vz", "qx", "qy", "qz", "qw", "wx", "wy", "wz",
     "collective_cmd", "wcmdx", "wcmdy", "wcmdz", "f0", "f1", "f2", "f3", "u0", "u1", "u2", "u3",

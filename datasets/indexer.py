@@ -97,10 +97,14 @@ def rollout_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict
         accel_g = _filtered_accel_g(tel["t_ns"], np.stack([tel["vx"], tel["vy"], tel["vz"]], axis=1))
         saturated = np.stack([tel[f"u{m}"] for m in range(4)], axis=1).max(axis=1) >= SATURATED_THROTTLE
         voltage = tel["voltage_v"]
-        for k in np.unique(lap_index):
+        if np.all(lap_index[1:] >= lap_index[:-1]):  # laps in time order: each lap is a slice of the rows
+            starts = np.concatenate([[0], np.flatnonzero(np.diff(lap_index)) + 1, [n]])
+            lap_rows = [(lap_index[a], slice(a, b)) for a, b in zip(starts[:-1].tolist(), starts[1:].tolist(), strict=True)]
+        else:
+            lap_rows = [(k, lap_index == k) for k in np.unique(lap_index)]
+        for k, rows in lap_rows:
             if outcome == "finished" and k >= len(lap_events):
                 continue  # the step that finished the race: no lap after the last one
-            rows = lap_index == k
             lap_id = f"{experiment_id}/{key['run_id']}/{key['rollout_id']}/{int(k)}"
             lap_ids[int(k)] = lap_id
             event = lap_events.get(int(k))
@@ -117,12 +121,13 @@ def rollout_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict
                 "min_voltage_v": _nan_to_none(finite_v.min()) if finite_v.size else None,
                 "voltage_drop_v": _nan_to_none(finite_v.max() - finite_v.min()) if finite_v.size else None,
                 "min_gate_margin_m": min((e["margin_m"] for e in lap_gates), default=None),
-                "n_telemetry_rows": int(rows.sum()),
+                "n_telemetry_rows": int(len(speed[rows])),
             })
     for e in gate_events:
         passes.append({**key, "lap_id": lap_ids.get(e["lap_index"]), "lap_index": e["lap_index"], "gate_index": e["gate_index"],
                        "t_ns": e["t_ns"], "speed_mps": e["speed_mps"], "margin_m": e["margin_m"]})
-    telemetry = (key, [TELEMETRY_RENAMES.get(name, name) for name in data.telemetry_names], data.telemetry_matrix) if n else None
+    telemetry = (key, [TELEMETRY_RENAMES.get(name, name) for name in data.telemetry_names], data.telemetry_t_ns,
+                 data.telemetry_matrix) if n else None
     return {"rollouts": [rollout], "laps": laps, "gate_passes": passes, "telemetry": telemetry}
 
 
@@ -137,24 +142,32 @@ def _telemetry_write_schema() -> pa.Schema:
 TELEMETRY_WRITE_SCHEMA = _telemetry_write_schema()
 
 
-def telemetry_table(parts: list[tuple[dict[str, str], list[str], np.ndarray]]) -> pa.Table:
-    """One Arrow table from the telemetry matrices of many rollouts (one array per column)."""
+TelemetryPart = tuple[dict[str, str], list[str], np.ndarray, np.ndarray]
+"""One rollout's telemetry: its key columns, the column names but t_ns, t_ns [rows] and the float32 matrix."""
+
+
+def telemetry_table(parts: list[TelemetryPart]) -> pa.Table:
+    """One Arrow table from the telemetry matrices of many rollouts: one chunk per rollout and
+    column, each a zero-copy view of the rollout's matrix row (no concatenated copy)."""
     names = parts[0][1]
     if any(p[1] != names for p in parts):
         raise ValueError("telemetry blocks of one run have different columns")
     where = {name: k for k, name in enumerate(names)}
-    matrix = np.concatenate([m for _, _, m in parts], axis=1) if len(parts) > 1 else parts[0][2]  # [columns, rows]
-    rollout = np.repeat(np.arange(len(parts), dtype=np.int32), [m.shape[1] for _, _, m in parts])
     columns = []
     for field in TELEMETRY_WRITE_SCHEMA:
         if pa.types.is_dictionary(field.type):  # rollout-level columns: one dictionary entry per distinct value
-            values, inverse = np.unique(np.array([key[field.name] for key, _, _ in parts], dtype=object), return_inverse=True)
-            indices = pa.array(inverse.astype(np.int32)[rollout])
-            columns.append(pa.DictionaryArray.from_arrays(indices, pa.array(values.tolist(), pa.string())))
+            values, inverse = np.unique(np.array([p[0][field.name] for p in parts], dtype=object), return_inverse=True)
+            dictionary = pa.array(values.tolist(), pa.string())
+            chunks = [pa.DictionaryArray.from_arrays(pa.array(np.full(p[2].shape[0], code, dtype=np.int32)), dictionary)
+                      for p, code in zip(parts, inverse.tolist(), strict=True)]
+        elif field.name == "t_ns":
+            chunks = [pa.array(p[2]) for p in parts]
         elif pa.types.is_integer(field.type):
-            columns.append(pa.array(matrix[where[field.name]].astype(np.int64)))
-        else:
-            columns.append(pa.array(matrix[where[field.name]].astype(np.float32), from_pandas=True))  # NaN -> NULL
+            chunks = [pa.array(p[3][where[field.name]].astype(np.int64)) for p in parts]
+        else:  # float32 already; NaN -> NULL (the slower conversion only where there are NaNs)
+            rows = [p[3][where[field.name]] for p in parts]
+            chunks = [pa.array(r, from_pandas=True) if np.isnan(r).any() else pa.array(r) for r in rows]
+        columns.append(pa.chunked_array(chunks, type=field.type))
     return pa.Table.from_arrays(columns, schema=TELEMETRY_WRITE_SCHEMA)
 
 
@@ -208,15 +221,15 @@ class _TelemetryFragment:
         self.path = path
         self.tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
         self.rows_per_group = TELEMETRY_GROUP_ROWS
-        self._parts: list[tuple[dict[str, str], list[str], np.ndarray]] = []
+        self._parts: list[TelemetryPart] = []
         self._rows = 0
         self._writer: pq.ParquetWriter | None = None
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="parquet")
         self._pending: list[Future] = []
 
-    def add(self, part: tuple[dict[str, str], list[str], np.ndarray]) -> None:
+    def add(self, part: TelemetryPart) -> None:
         self._parts.append(part)
-        self._rows += part[2].shape[1]
+        self._rows += part[2].shape[0]
         if self._rows >= self.rows_per_group:
             self._flush()
 
@@ -321,7 +334,7 @@ def _read_run(run_dir: Path, experiment_id: str, run_id: str, rows: dict[str, li
             rows[name].extend(tables[name])
         if tables["telemetry"] is not None:
             telemetry.add(tables["telemetry"])
-            report.telemetry_rows += tables["telemetry"][2].shape[1]
+            report.telemetry_rows += tables["telemetry"][2].shape[0]
         report.rollouts += len(tables["rollouts"])
     return report
 

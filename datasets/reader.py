@@ -8,6 +8,7 @@ marked ``complete = False``.
 
 from __future__ import annotations
 
+import functools
 import io
 import struct
 import zlib
@@ -43,8 +44,9 @@ class RolloutData:
     metadata: dict[str, str] = field(default_factory=dict)
     attachments: dict[str, bytes] = field(default_factory=dict)
     telemetry: dict[str, np.ndarray] = field(default_factory=dict)
-    telemetry_matrix: np.ndarray | None = None  # [columns, rows] float64, the columns of telemetry_names
-    telemetry_names: list[str] = field(default_factory=list)
+    telemetry_matrix: np.ndarray | None = None  # [columns, rows] float32, the columns of telemetry_names
+    telemetry_names: list[str] = field(default_factory=list)  # every telemetry column but t_ns
+    telemetry_t_ns: np.ndarray | None = None  # [rows] int64
     events: list[dict] = field(default_factory=list)
     episodes: list[dict] = field(default_factory=list)  # training files: one summary per episode
     topics: set[str] = field(default_factory=set)
@@ -72,7 +74,8 @@ def _chunk_messages(handle: BinaryIO, offset: int, length: int, uncompressed: in
     at += compression_len
     (records_len,) = struct.unpack_from("<Q", record, at)
     data = _DECOMPRESS[compression](record[at + 8 : at + 8 + records_len], uncompressed)
-    if expected_crc and zlib.crc32(data) != expected_crc:
+    # lz4 frames carry their own content checksum, which decompress verifies: the CRC would check twice
+    if expected_crc and compression != "lz4" and zlib.crc32(data) != expected_crc:
         raise ValueError(f"chunk at byte {offset} fails its CRC")
     pos, end = 0, len(data)
     while pos < end:
@@ -97,6 +100,11 @@ class _Summary:
 def _string(buf: bytes, at: int) -> tuple[str, int]:
     (n,) = struct.unpack_from("<I", buf, at)
     return buf[at + 4 : at + 4 + n].decode(), at + 4 + n
+
+
+@functools.cache
+def _index_format(entries: int) -> str:
+    return "<" + "HQ" * entries
 
 
 def _read_summary(handle: BinaryIO) -> _Summary | None:
@@ -124,7 +132,8 @@ def _read_summary(handle: BinaryIO) -> _Summary | None:
             out.channels[channel_id], _ = _string(buf, body + 4)
         elif opcode == 0x08:  # ChunkIndex
             start_ns, end_ns, offset, chunk_length, map_len = struct.unpack_from("<QQQQI", buf, body)
-            ids = frozenset(struct.unpack_from("<H", buf, body + 36 + 10 * k)[0] for k in range(map_len // 10))
+            # message_index_offsets: map_len / 10 pairs of channel id u16, offset u64
+            ids = frozenset(struct.unpack_from(_index_format(map_len // 10), buf, body + 36)[::2])
             at = body + 36 + map_len + 8  # skip message_index_length
             _, at = _string(buf, at)  # compression
             _, uncompressed = struct.unpack_from("<QQ", buf, at)
@@ -210,10 +219,16 @@ def salvage(path: Path, topics: Iterable[str] | None = None) -> tuple[list[RawMe
     return messages, metadata, attachments, set(channels.values()), error
 
 
-def decode_block(data: bytes) -> tuple[list[str], np.ndarray]:
-    """Column names and the [columns, rows] float64 matrix of one telemetry block."""
+def decode_block(data: bytes) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """One telemetry block: the column names other than t_ns, t_ns (int64, [rows]) and the
+    [columns, rows] float32 matrix of those columns (float64 blocks of older files are converted)."""
     block = schemas.TelemetryBlock.FromString(data)
-    return list(block.column_names), np.frombuffer(block.values, dtype="<f8").reshape(len(block.column_names), block.rows)
+    names = list(block.column_names)
+    if block.values_f4 or not block.values:
+        return names, np.frombuffer(block.t_ns, dtype="<i8"), np.frombuffer(block.values_f4, dtype="<f4").reshape(len(names), block.rows)
+    matrix = np.frombuffer(block.values, dtype="<f8").reshape(len(names), block.rows)
+    at = names.index("t_ns")
+    return names[:at] + names[at + 1:], matrix[at].astype(np.int64), np.delete(matrix, at, axis=0).astype(np.float32)
 
 
 def _as_dict(message: object) -> dict:
@@ -248,13 +263,16 @@ def read_rollout(path: str | Path, *, telemetry: bool = True) -> RolloutData:
     blocks = [decode_block(m.data) for m in messages if m.topic == TOPICS["block"]]
     if blocks:
         names = blocks[0][0]
-        matrix = np.concatenate([values for _, values in blocks], axis=1)  # [columns, rows]
-        t_ns = matrix[names.index("t_ns")]
+        if any(b[0] != names for b in blocks):
+            raise ValueError(f"{path}: telemetry blocks with different columns")
+        t_ns = np.concatenate([t for _, t, _ in blocks]) if len(blocks) > 1 else blocks[0][1]
+        matrix = np.concatenate([values for _, _, values in blocks], axis=1) if len(blocks) > 1 else blocks[0][2]
         if np.any(t_ns[1:] < t_ns[:-1]):
-            matrix = matrix[:, np.argsort(t_ns, kind="stable")]
-        data.telemetry_matrix, data.telemetry_names = matrix, names
-        data.telemetry = {name: matrix[k].astype(np.int64) if name in INTEGER_COLUMNS else matrix[k]
-                          for k, name in enumerate(names)}
+            order = np.argsort(t_ns, kind="stable")
+            t_ns, matrix = t_ns[order], matrix[:, order]
+        data.telemetry_t_ns, data.telemetry_matrix, data.telemetry_names = t_ns, matrix, names
+        data.telemetry = {"t_ns": t_ns, **{name: matrix[k].astype(np.int64) if name in INTEGER_COLUMNS else matrix[k]
+                                           for k, name in enumerate(names)}}
     data.episodes = [decode_episode(m.data) for m in messages if m.topic == TRAIN_TOPICS["episodes"]]
     data.events = sorted((decode_event(m.data) for m in messages if m.topic == TOPICS["events"]), key=lambda e: (e["t_ns"], e["step"]))
     return data

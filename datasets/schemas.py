@@ -48,12 +48,17 @@ _MESSAGES: dict[str, list[tuple[str, int, int, str]]] = {
         ("shape", FDP.TYPE_INT64, FDP.LABEL_REPEATED, ""),
         ("data", FDP.TYPE_BYTES, FDP.LABEL_OPTIONAL, ""),
     ],
-    "TelemetryBlock": [  # values: float64 little-endian, column-major [len(column_names), rows]
+    "TelemetryBlock": [
         ("t_ns_first", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
         ("t_ns_last", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
         ("rows", FDP.TYPE_INT64, FDP.LABEL_OPTIONAL, ""),
         ("column_names", FDP.TYPE_STRING, FDP.LABEL_REPEATED, ""),
+        # files before 2026-12-12 (session 4): float64 little-endian, column-major [len(column_names), rows]
         ("values", FDP.TYPE_BYTES, FDP.LABEL_OPTIONAL, ""),
+        # since: t_ns (int64 little-endian, [rows]) and the other columns' values as float32
+        # little-endian, column-major [len(column_names), rows]; column_names then omits t_ns
+        ("t_ns", FDP.TYPE_BYTES, FDP.LABEL_OPTIONAL, ""),
+        ("values_f4", FDP.TYPE_BYTES, FDP.LABEL_OPTIONAL, ""),
     ],
     "ArrayBlock": [
         ("step", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),

@@ -199,9 +199,10 @@ class _Sink:
             rows = live[:, i]
             if rows.any():
                 values = self._block[: self._block_len][rows, i]
-                block = schemas.TelemetryBlock(t_ns_first=int(values[0, 0]), t_ns_last=int(values[-1, 0]),
-                                               rows=values.shape[0], column_names=BLOCK_COLUMNS,
-                                               values=np.ascontiguousarray(values.T, dtype="<f8").tobytes())
+                t_ns = values[:, 0].astype("<i8")  # exact; every other signal as float32 (far below any noise)
+                block = schemas.TelemetryBlock(t_ns_first=int(t_ns[0]), t_ns_last=int(t_ns[-1]), rows=values.shape[0],
+                                               column_names=BLOCK_COLUMNS[1:], t_ns=t_ns.tobytes(),
+                                               values_f4=np.ascontiguousarray(values[:, 1:].T, dtype="<f4").tobytes())
                 rollout.block.log(block.SerializeToString(), log_time=block.t_ns_last)
             if flush:
                 rollout.writer.flush()  # events and block in a chunk of their own

@@ -105,15 +105,15 @@ def find_laps(root: Path, lap_ids: list[str] | None, sql: str | None, store: Sto
 def lap_telemetry(lap: Lap) -> dict[str, np.ndarray]:
     """The telemetry columns of one lap, read from the chunks that overlap it."""
     messages, _, attachments, _ = iter_raw(lap.path, [TOPICS["block"]], time_range_ns=(lap.t_start_ns, lap.t_end_ns))
-    parts, names = [], None
+    parts, times, names = [], [], None
     for message in messages:
-        names, matrix = decode_block(message.data)
+        names, t_ns, matrix = decode_block(message.data)
         parts.append(matrix)
+        times.append(t_ns)
     if not parts or names is None:
         raise BadInputError(f"lap {lap.lap_id} has no telemetry in {lap.path}", where=str(lap.path))
-    matrix = np.concatenate(parts, axis=1)
-    columns = dict(zip(names, matrix, strict=True))
-    t = columns["t_ns"]
+    columns = dict(zip(names, np.concatenate(parts, axis=1).astype(np.float64), strict=True))
+    t = columns["t_ns"] = np.concatenate(times)
     keep = (t >= lap.t_start_ns) & (t <= lap.t_end_ns)
     return {k: v[keep] for k, v in columns.items()}
 

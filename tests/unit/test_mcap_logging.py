@@ -102,3 +102,23 @@ def test_a_truncated_file_keeps_every_complete_chunk(logged_storage, tmp_path, f
     # about the share of the file that is left (blocks are flushed every second)
     assert rows >= (fraction - 0.1) * len(full.telemetry["step"]) - 100
 
+
+
+def test_telemetry_blocks_keep_exact_times_and_older_float64_blocks_still_decode():
+    from datasets import schemas
+    from datasets.contract import BLOCK_COLUMNS
+    from datasets.reader import decode_block
+
+    rng = np.random.default_rng(0)
+    values = rng.normal(size=(len(BLOCK_COLUMNS), 100))
+    values[0] = 1_700_000_000_000_000_000 + np.arange(100) * 10_000_000  # t_ns beyond float32's reach
+    old = schemas.TelemetryBlock(t_ns_first=int(values[0, 0]), t_ns_last=int(values[0, -1]), rows=100,
+                                 column_names=BLOCK_COLUMNS, values=values.astype("<f8").tobytes())
+    names, t_ns, matrix = decode_block(old.SerializeToString())
+    assert names == list(BLOCK_COLUMNS[1:]) and t_ns.dtype == np.int64 and matrix.dtype == np.float32
+    assert np.array_equal(t_ns, values[0].astype(np.int64))
+    assert np.allclose(matrix, values[1:], rtol=1e-6, atol=1e-6)
+    new = schemas.TelemetryBlock(t_ns_first=int(t_ns[0]), t_ns_last=int(t_ns[-1]), rows=100, column_names=names,
+                                 t_ns=t_ns.tobytes(), values_f4=matrix.tobytes())
+    names2, t_ns2, matrix2 = decode_block(new.SerializeToString())
+    assert names2 == names and np.array_equal(t_ns2, t_ns) and np.array_equal(matrix2, matrix)
