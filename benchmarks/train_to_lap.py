@@ -47,6 +47,31 @@ def inference_us(model: torch.nn.Module, obs_dim: int, path: Path) -> float:
     return (time.perf_counter() - t0) / 2000 * 1e6
 
 
+def with_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
+    """``config`` with ``key.path=value`` overrides (values parsed as YAML), validated again."""
+    import yaml
+    from pydantic import ValidationError
+
+    data = config.model_dump(mode="json")
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        *parents, leaf = key.split(".")
+        node = data
+        for part in parents:
+            if not isinstance(node.get(part), dict):
+                raise ValueError(f"--set {key}: {part!r} is not a section of the training config")
+            node = node[part]
+        if leaf not in node:
+            raise ValueError(f"--set {key}: no field {leaf!r} (known: {', '.join(sorted(node))})")
+        node[leaf] = yaml.safe_load(text)
+    try:
+        return TrainConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ValueError(str(exc)) from None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--track", default="split_s")
@@ -57,12 +82,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--keep", type=Path, default=None, help="policy checkpoint to write")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a TrainConfig field by its dotted path, the value read as YAML "
+                             "(e.g. ppo.num_envs=2048, env.physics.control_hz=50); repeatable")
     parser.add_argument("--json", action="store_true", help="JSON lines (the default output)")
     args = parser.parse_args(argv)
 
     env = RacingConfig.model_validate({**training_env().model_dump(), "track": args.track, "drone": args.drone})
-    config = TrainConfig(env=env, ppo=PPOConfig(), eval=EvalConfig(every_iterations=args.eval_every),
-                         total_env_steps=args.max_steps, seed=args.seed, threads=args.threads)
+    base = TrainConfig(env=env, ppo=PPOConfig(), eval=EvalConfig(every_iterations=args.eval_every),
+                       total_env_steps=args.max_steps, seed=args.seed, threads=args.threads)
+    try:
+        config = with_overrides(base, args.overrides)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     first_lap_s: float | None = None
     first_95_s: float | None = None
     kept: dict = {}
@@ -97,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
         ckpt.save(keep, ckpt.policy_only(kept))
     obs_dim = result.model.obs_dim
     summary = {
-        "track": args.track, "drone": args.drone, "delay_s": env.physics.delay_s, "seed": args.seed,
+        "track": args.track, "drone": args.drone, "delay_s": config.env.physics.delay_s, "seed": args.seed,
+        "overrides": args.overrides,
         "time_to_first_lap_s": first_lap_s, "time_to_95pct_s": first_95_s,
         "final_success_rate": final.eval.success_rate if final and final.eval else None,
         "final_mean_lap_time_s": _clean(final.eval.mean_lap_time_s) if final and final.eval else None,
