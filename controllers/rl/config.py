@@ -91,9 +91,15 @@ class PPOConfig(_Strict):
     epochs: Annotated[int, Field(ge=1)] = 2
     minibatches: Annotated[int, Field(ge=1)] = 16
     learning_rate: Annotated[float, Field(gt=0)] = 1e-3
-    lr_schedule: Literal["constant", "linear"] = "linear"
-    """linear: decays to lr_final_fraction x learning_rate over total_env_steps."""
+    lr_schedule: Literal["constant", "linear", "adaptive"] = "linear"
+    """linear: decays to lr_final_fraction x learning_rate over total_env_steps; adaptive: divided
+    by 1.5 after a minibatch whose KL exceeds 2 x target_kl, multiplied by 1.5 (up to
+    learning_rate) after one below target_kl / 2 (rsl_rl's rule)."""
     lr_final_fraction: Annotated[float, Field(ge=0, le=1)] = 0.2
+    target_kl: Annotated[float, Field(gt=0)] | None = None
+    """Stop an iteration's remaining minibatches once the approximate KL to the collecting policy
+    exceeds 1.5 x target_kl (Stable-Baselines3's rule); also the adaptive schedule's target (0.01
+    when that schedule is chosen without one). None: never stop early."""
     gamma: Annotated[float, Field(gt=0, le=1)] = 0.99
     gae_lambda: Annotated[float, Field(ge=0, le=1)] = 0.95
     clip_epsilon: Annotated[float, Field(gt=0)] = 0.2

@@ -174,7 +174,11 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         }
     )
 
+    target_kl = ppo.target_kl if ppo.target_kl is not None else (0.01 if ppo.lr_schedule == "adaptive" else None)
+
     def learning_rate(steps: int) -> float:
+        if ppo.lr_schedule == "adaptive":  # carried by the optimiser (and its checkpoint) from step to step
+            return optimizer.param_groups[0]["lr"] if steps else ppo.learning_rate
         if ppo.lr_schedule == "constant":
             return ppo.learning_rate
         frac = min(1.0, steps / config.total_env_steps)
@@ -288,12 +292,23 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         # 3. clipped-PPO epochs over minibatches drawn without replacement
         sums: dict[str, float] = {}
         updates = ppo.epochs * max(1, (n * horizon) // config.minibatch_size)
+        done_updates = 0
         for _ in range(updates):
             minibatch = buffer.sample()
             with autocast(ppo.precision):
                 losses = loss_module(minibatch)
             loss = losses["loss_critic"]
-            if iteration >= ppo.critic_warmup_iterations:
+            training_actor = iteration >= ppo.critic_warmup_iterations
+            if training_actor and target_kl is not None:
+                kl = float(losses["kl_approx"].detach().mean())
+                if kl > 1.5 * target_kl:  # the policy moved far enough from the one that collected
+                    break
+                if ppo.lr_schedule == "adaptive":
+                    lr = max(1e-5, lr / 1.5) if kl > 2 * target_kl else min(ppo.learning_rate, lr * 1.5) if kl < target_kl / 2 else lr
+                    for group in optimizer.param_groups:
+                        group["lr"] = lr
+            done_updates += 1
+            if training_actor:
                 loss = loss + losses["loss_objective"]
                 if "loss_entropy" in losses.keys():
                     loss = loss + losses["loss_entropy"]
@@ -321,8 +336,9 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                                          seed=config.eval.seed, stall_timeout_s=config.eval.stall_timeout_s,
                                          compile=config.eval.compile))
         report = _report(iteration, env_steps, elapsed_before_s + time.perf_counter() - started,
-                         n * horizon / iter_s, collected - iter_start, updated - collected, lr, float(reward_buf.mean()), eps, lap_times, {k: v / updates for k, v in sums.items()}, summary)
-        report.action_std = float(model.actor_net.log_std.exp().mean())
+                         n * horizon / iter_s, collected - iter_start, updated - collected, lr, float(reward_buf.mean()), eps, lap_times, {**{k: v / max(1, done_updates) for k, v in sums.items()}, "updates_done_fraction": done_updates / updates},
+                         summary)
+        report.action_std = float(model.actor_net.log_std.detach().exp().mean())
         result.reports.append(report)
         if hooks.on_iteration is not None and hooks.on_iteration(report, snapshot):
             break

@@ -217,3 +217,30 @@ def test_normal_policy_with_a_tanh_mean_acts_its_mean_and_samples_past_the_bound
     assert torch.isfinite(out["action_log_prob"]).all()
     with pytest.raises(ValidationError):
         PolicyConfig(distribution="beta")
+
+
+def test_kl_early_stop_and_the_adaptive_learning_rate():
+    """A tiny target KL stops iterations early and drives the adaptive rate down; a huge one
+    lets every minibatch run and the rate sit at its cap. Both resume from the optimiser's rate."""
+    from controllers.rl.ppo import Hooks, train
+
+    common = {"ppo.critic_warmup_iterations": 0, "ppo.epochs": 4, "ppo.minibatches": 4, "ppo.learning_rate": 3e-3,
+              "policy.init_log_std": -1.0, "total_env_steps": 64 * 8 * 4}
+    strict = train(tiny_config(**common, **{"ppo.lr_schedule": "adaptive", "ppo.target_kl": 1e-7}))
+    assert all(r.losses["updates_done_fraction"] < 1.0 for r in strict.reports)
+    loose = train(tiny_config(**common, **{"ppo.lr_schedule": "adaptive", "ppo.target_kl": 10.0}))
+    assert all(r.losses["updates_done_fraction"] == 1.0 for r in loose.reports)
+    assert all(r.learning_rate == 3e-3 for r in loose.reports)  # small KL: the rate stays at its cap
+    saved = {}
+
+    def stop_after_two(report, state):
+        if report.iteration == 2:
+            saved.update(state())
+            return True
+        return False
+
+    config = tiny_config(**common, **{"ppo.lr_schedule": "adaptive", "ppo.target_kl": 2e-3})
+    straight = train(config)
+    train(config, hooks=Hooks(on_iteration=stop_after_two))
+    resumed = train(config, resume=saved)
+    assert [r.learning_rate for r in resumed.reports] == [r.learning_rate for r in straight.reports[2:]]
