@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
 import tempfile
@@ -77,7 +78,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--track", default="split_s")
     parser.add_argument("--drone", default="race_4s")
     parser.add_argument("--budget-s", type=float, default=600.0, help="stop after this much wall clock")
-    parser.add_argument("--max-steps", type=int, default=200_000_000)
+    parser.add_argument("--max-steps", type=int, default=40_000_000,
+                        help="the config's total_env_steps, over which the learning rate decays linearly "
+                             "(40 M: about what 10 minutes collect on the 2-core machine)")
     parser.add_argument("--eval-every", type=int, default=10, help="iterations between evaluations")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
@@ -96,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines go to stdout, among the JSON
     first_lap_s: float | None = None
     first_95_s: float | None = None
     kept: dict = {}

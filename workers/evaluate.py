@@ -75,14 +75,14 @@ ControllerFactory = Callable[[RacingEnv], Controller]
 def make_controller(spec: dict[str, Any], env_config: RacingConfig,
                     policies: dict[str, str]) -> tuple[ControllerFactory, RacingConfig]:
     """How to build the controller of a plan entry for an env, and the env config it must fly
-    (an rl policy's observation)."""
+    (an rl policy's observation and command rate)."""
     kind = controller_type(spec)
     if kind == "rl":
         path = policies.get(spec["name"])
         if path is None:
             raise BadInputError(f"no policy checkpoint resolved for controller {spec['name']!r}")
         controller = RLController.from_checkpoint(path, name=spec["name"])
-        return (lambda env: controller), env_config.model_copy(update={"observation": controller.observation})
+        return (lambda env: controller), controller.fly_config(env_config)
     if kind == "baseline":
         def baseline(env: RacingEnv) -> Controller:
             pilot = BaselinePilot(env.track, env.drone)

@@ -37,7 +37,7 @@ def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, po
     logger = rollout_logger(root, experiment_id, flight["task_id"], ["session"], env, controller, kind="flight",
                             controller_type=controller_type(flight["controller"]), seeds=[flight["seed"]],
                             attachments_json=json.dumps(flight, indent=1))
-    period_s = 1.0 / flight["rate_hz"]
+    period_s = env.control_dt_s  # the flight's rate_hz, or the rate a trained policy flies at
     obs = env.reset(seed=flight["seed"])
     controller.reset()
     logger.log_reset(env.state, env.params)

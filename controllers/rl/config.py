@@ -12,7 +12,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from sim.config import InitialStateConfig, ObservationConfig, RacingConfig
+from sim.config import InitialStateConfig, ObservationConfig, PhysicsConfig, RacingConfig, Range
 
 
 class _Strict(BaseModel):
@@ -20,17 +20,24 @@ class _Strict(BaseModel):
 
 
 def training_env() -> RacingConfig:
-    """The study's training set-up: hover starts near segment centres, then gate-pass buffer starts.
+    """The training set-up that learns split_s in minutes on two cores (BENCHMARKS.md, PPO).
 
-    Also observes body rates and the previous action: with 40 ms of actuation delay the command
-    in flight is otherwise invisible to the policy.
+    The study's ingredients — starts spread over the path segments, then the gate-pass buffer —
+    with three changes measured to matter: commands at 50 Hz (Flightmare's step; the 400 Hz inner
+    loop is kept with 8 substeps), so a sample covers twice the flight and the body-rate penalty
+    weighs per second as in the study; segment starts 80-95 % of the way to their gate, moving
+    towards it at 1-3 m/s, the buffer used after 200 passes; the observation in the next gate's
+    frame (what is learnt at one gate transfers to the others). It also observes body rates and
+    the previous action: with 40 ms of actuation delay the command in flight is otherwise invisible.
     """
     return RacingConfig(
         max_time_s=20.0,
+        physics=PhysicsConfig(control_hz=50.0, substeps=8),
         initial_state=InitialStateConfig(
-            race_start_weight=0.2, segment_weight=1.0, buffer_weight=1.0, segment_noise_m=1.0, buffer_min_size=1000
+            race_start_weight=0.2, segment_weight=1.0, buffer_weight=1.0, segment_noise_m=1.0, buffer_min_size=200,
+            segment_fraction=Range(low=0.8, high=0.95), segment_speed_mps=Range(low=1.0, high=3.0),
         ),
-        observation=ObservationConfig(extras=("body_rates", "last_action")),
+        observation=ObservationConfig(frame="gate", extras=("body_rates", "last_action")),
     )
 
 
@@ -75,7 +82,7 @@ class PolicyConfig(_Strict):
     """tanh_normal: a Gaussian squashed by tanh (the mean action is not tanh(loc)); normal_tanh_mean:
     a Gaussian around tanh(loc), the env clips the samples (Flightmare/SB3 style): the deterministic
     action tanh(loc) is then the distribution's mean away from the bounds."""
-    init_log_std: float = -2.0
+    init_log_std: float = -1.0
     """Initial log standard deviation of the action noise (pre-tanh for tanh_normal)."""
     obs_clip: Annotated[float, Field(gt=0)] = 10.0
     """Normalised observations are clipped to +-obs_clip."""
@@ -96,21 +103,24 @@ class PPOConfig(_Strict):
     by 1.5 after a minibatch whose KL exceeds 2 x target_kl, multiplied by 1.5 (up to
     learning_rate) after one below target_kl / 2 (rsl_rl's rule)."""
     lr_final_fraction: Annotated[float, Field(ge=0, le=1)] = 0.2
-    target_kl: Annotated[float, Field(gt=0)] | None = None
+    target_kl: Annotated[float, Field(gt=0)] | None = 0.05
     """Stop an iteration's remaining minibatches once the approximate KL to the collecting policy
     exceeds 1.5 x target_kl (Stable-Baselines3's rule); also the adaptive schedule's target (0.01
-    when that schedule is chosen without one). None: never stop early."""
+    when that schedule is chosen with target_kl null). The default 0.05 only guards against
+    collapses: typical iterations stay at KL 0.01-0.02, while a run without it was wrecked by one
+    iteration at KL 3-84. None: never stop early."""
     gamma: Annotated[float, Field(gt=0, le=1)] = 0.99
     gae_lambda: Annotated[float, Field(ge=0, le=1)] = 0.95
     clip_epsilon: Annotated[float, Field(gt=0)] = 0.2
     entropy_coef: Annotated[float, Field(ge=0)] = 0.0
     value_coef: Annotated[float, Field(ge=0)] = 0.5
-    max_grad_norm: Annotated[float, Field(gt=0)] = 1.0
+    max_grad_norm: Annotated[float, Field(gt=0)] = 5.0
     normalize_advantage: bool = True
     compile_env: bool = True
-    """torch.compile the training env's step: ~55 s of compiling once (40 s, then 15 s when the
-    gate-pass buffer starts), then collection 0.13 s instead of 0.33 s per 65,536 steps."""
-    stall_truncate_s: Annotated[float, Field(gt=0)] | None = None
+    """torch.compile the training env's step: compiling costs ~55 s at 4 substeps and ~130 s at
+    the default 8 once per machine (Inductor caches the kernels under /tmp), then collection costs
+    about a third of the eager env's."""
+    stall_truncate_s: Annotated[float, Field(gt=0)] | None = 3.0
     """Truncate (bootstrap, no penalty) a training episode that passes no gate for this long, so
     hovering envs restart from fresh starts instead of filling batches; None: never."""
     critic_warmup_iterations: Annotated[int, Field(ge=0)] = 2

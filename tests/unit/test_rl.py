@@ -37,6 +37,22 @@ def tiny_config(**update) -> TrainConfig:
     return TrainConfig.model_validate(base)
 
 
+def state_after_two(config: TrainConfig) -> dict:
+    """The training state (a checkpoint's contents) after two iterations of ``config``."""
+    from controllers.rl.ppo import Hooks, train
+
+    saved = {}
+
+    def stop_after_two(report, state):
+        if report.iteration == 2:
+            saved.update(state())
+            return True
+        return False
+
+    train(config, hooks=Hooks(on_iteration=stop_after_two))
+    return saved
+
+
 def test_config_rejects_unknown_keys_and_missing_reference():
     with pytest.raises(ValidationError, match="lerning_rate"):
         TrainConfig.model_validate({"ppo": {"lerning_rate": 1e-3}})
@@ -109,18 +125,10 @@ def test_checkpoint_refuses_foreign_files(tmp_path):
 
 def test_resume_continues_the_same_curve(tmp_path):
     """Three iterations straight equal two, a checkpoint, a new process state, and one more."""
-    from controllers.rl.ppo import Hooks, train
+    from controllers.rl.ppo import train
 
     straight = train(tiny_config())
-    saved = {}
-
-    def stop_after_two(report, state):
-        if report.iteration == 2:
-            saved.update(state())
-            return True
-        return False
-
-    train(tiny_config(), hooks=Hooks(on_iteration=stop_after_two))
+    saved = state_after_two(tiny_config())
     path = ckpt.save(tmp_path / "c.pt", saved)
     torch.manual_seed(999)  # the resumed run must not depend on the caller's generator
     resumed = train(tiny_config(), resume=path)
@@ -220,27 +228,37 @@ def test_normal_policy_with_a_tanh_mean_acts_its_mean_and_samples_past_the_bound
 
 
 def test_kl_early_stop_and_the_adaptive_learning_rate():
-    """A tiny target KL stops iterations early and drives the adaptive rate down; a huge one
-    lets every minibatch run and the rate sit at its cap. Both resume from the optimiser's rate."""
-    from controllers.rl.ppo import Hooks, train
+    """A tiny target KL stops iterations early; a huge one lets every minibatch run and the
+    adaptive rate sit at its cap; a resumed run continues from the optimiser's rate."""
+    from controllers.rl.ppo import train
 
     common = {"ppo.critic_warmup_iterations": 0, "ppo.epochs": 4, "ppo.minibatches": 4, "ppo.learning_rate": 3e-3,
+              "ppo.max_grad_norm": 1.0,
               "policy.init_log_std": -1.0, "total_env_steps": 64 * 8 * 4}
     strict = train(tiny_config(**common, **{"ppo.lr_schedule": "adaptive", "ppo.target_kl": 1e-7}))
     assert all(r.losses["updates_done_fraction"] < 1.0 for r in strict.reports)
     loose = train(tiny_config(**common, **{"ppo.lr_schedule": "adaptive", "ppo.target_kl": 10.0}))
     assert all(r.losses["updates_done_fraction"] == 1.0 for r in loose.reports)
     assert all(r.learning_rate == 3e-3 for r in loose.reports)  # small KL: the rate stays at its cap
-    saved = {}
-
-    def stop_after_two(report, state):
-        if report.iteration == 2:
-            saved.update(state())
-            return True
-        return False
-
     config = tiny_config(**common, **{"ppo.lr_schedule": "adaptive", "ppo.target_kl": 2e-3})
     straight = train(config)
-    train(config, hooks=Hooks(on_iteration=stop_after_two))
-    resumed = train(config, resume=saved)
+    resumed = train(config, resume=state_after_two(config))
     assert [r.learning_rate for r in resumed.reports] == [r.learning_rate for r in straight.reports[2:]]
+
+
+def test_a_policy_flies_envs_at_the_rate_and_observation_it_was_trained_with(tmp_path):
+    from controllers.rl.controller import RLController
+    from controllers.rl.ppo import Hooks, train
+    from workers.evaluate import make_controller
+
+    config = tiny_config(**{"env.physics.control_hz": 50.0, "env.physics.substeps": 8, "env.observation.frame": "gate",
+                            "total_env_steps": 64 * 8})
+    saved = {}
+    train(config, hooks=Hooks(on_iteration=lambda report, state: saved.update(state()) or False))
+    path = ckpt.save(tmp_path / "policy.pt", ckpt.policy_only(saved))
+    job_env = RacingConfig(track=str(TINY_TRACK), physics={"delay_s": 0.02})  # a job's env: 100 Hz, world frame
+    flown = RLController.from_checkpoint(path).fly_config(job_env)
+    assert (flown.physics.control_hz, flown.physics.substeps, flown.physics.delay_s) == (50.0, 8, 0.02)
+    assert flown.observation.frame == "gate"
+    _, evaluated = make_controller({"name": "p", "type": "rl"}, job_env, {"p": str(path)})
+    assert evaluated == flown
