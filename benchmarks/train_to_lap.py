@@ -129,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     result = train(config, hooks=Hooks(on_iteration=on_iteration))
     wall_s = time.perf_counter() - started
     final = result.final
+    last_eval = next((r.eval for r in reversed(result.reports) if r.eval is not None), None)
     keep = args.keep or Path("examples/policies") / f"{args.track}_{args.drone}.pt"
     if kept:
         ckpt.save(keep, ckpt.policy_only(kept))
@@ -137,8 +138,8 @@ def main(argv: list[str] | None = None) -> int:
         "track": args.track, "drone": args.drone, "delay_s": config.env.physics.delay_s, "seed": args.seed,
         "overrides": args.overrides,
         "time_to_first_lap_s": first_lap_s, "time_to_95pct_s": first_95_s,
-        "final_success_rate": final.eval.success_rate if final and final.eval else None,
-        "final_mean_lap_time_s": _clean(final.eval.mean_lap_time_s) if final and final.eval else None,
+        "final_success_rate": last_eval.success_rate if last_eval else None,  # of the last evaluation
+        "final_mean_lap_time_s": _clean(last_eval.mean_lap_time_s) if last_eval else None,
         "env_steps": final.env_steps if final else 0, "wall_s": round(wall_s, 1),
         "inference_us": round(inference_us(result.model, obs_dim, Path(tempfile.mkdtemp()) / "policy.ts"), 1),
         "checkpoint": str(keep) if kept else None,
