@@ -126,7 +126,7 @@ def rollout_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict
     for e in gate_events:
         passes.append({**key, "lap_id": lap_ids.get(e["lap_index"]), "lap_index": e["lap_index"], "gate_index": e["gate_index"],
                        "t_ns": e["t_ns"], "speed_mps": e["speed_mps"], "margin_m": e["margin_m"]})
-    telemetry = (key, [TELEMETRY_RENAMES.get(name, name) for name in data.telemetry_names], data.telemetry_t_ns,
+    telemetry = (key, [TELEMETRY_RENAMES.get(name, name) for name in data.telemetry_names], tel["t_ns"],
                  data.telemetry_matrix) if n else None
     return {"rollouts": [rollout], "laps": laps, "gate_passes": passes, "telemetry": telemetry}
 

@@ -45,8 +45,7 @@ class RolloutData:
     attachments: dict[str, bytes] = field(default_factory=dict)
     telemetry: dict[str, np.ndarray] = field(default_factory=dict)
     telemetry_matrix: np.ndarray | None = None  # [columns, rows] float32, the columns of telemetry_names
-    telemetry_names: list[str] = field(default_factory=list)  # every telemetry column but t_ns
-    telemetry_t_ns: np.ndarray | None = None  # [rows] int64
+    telemetry_names: list[str] = field(default_factory=list)  # every column but t_ns (in telemetry["t_ns"])
     events: list[dict] = field(default_factory=list)
     episodes: list[dict] = field(default_factory=list)  # training files: one summary per episode
     topics: set[str] = field(default_factory=set)
@@ -270,7 +269,7 @@ def read_rollout(path: str | Path, *, telemetry: bool = True) -> RolloutData:
         if np.any(t_ns[1:] < t_ns[:-1]):
             order = np.argsort(t_ns, kind="stable")
             t_ns, matrix = t_ns[order], matrix[:, order]
-        data.telemetry_t_ns, data.telemetry_matrix, data.telemetry_names = t_ns, matrix, names
+        data.telemetry_matrix, data.telemetry_names = matrix, names
         data.telemetry = {"t_ns": t_ns, **{name: matrix[k].astype(np.int64) if name in INTEGER_COLUMNS else matrix[k]
                                            for k, name in enumerate(names)}}
     data.episodes = [decode_episode(m.data) for m in messages if m.topic == TRAIN_TOPICS["episodes"]]

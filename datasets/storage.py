@@ -20,6 +20,7 @@ so the catalog is always a local file.
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +34,15 @@ DEFAULT_CACHE = Path("~/.cache/racing")
 
 def is_remote(location: str | Path) -> bool:
     return "://" in str(location)
+
+
+@functools.lru_cache(maxsize=8)
+def _filesystem(uri: str) -> tuple[Any, str]:
+    """pyarrow's filesystem of an object-store URI, made once per process (opening one may ask the
+    store for the bucket's region: done once, not at every Storage.open of the same root)."""
+    import pyarrow.fs as pafs
+
+    return pafs.FileSystem.from_uri(uri)
 
 
 @dataclass(frozen=True)
@@ -66,10 +76,8 @@ class Storage:
         rest = rest.strip("/")
         if not rest:
             raise BadInputError(f"storage {text!r} names no bucket", where="--storage")
-        import pyarrow.fs as pafs
-
         try:
-            filesystem, base = pafs.FileSystem.from_uri(f"{scheme}://{rest}")
+            filesystem, base = _filesystem(f"{scheme}://{rest}")
         except (OSError, ValueError) as exc:
             raise BadInputError(f"storage {text!r}: {exc}", where="--storage") from exc
         mirror = Path(cache or os.environ.get("RACING_CACHE") or DEFAULT_CACHE).expanduser().resolve() / scheme / rest
