@@ -6,7 +6,10 @@ starts. One JSON object per evaluation: ``elapsed_s`` (wall clock since the star
 evaluations included), ``env_steps``, ``success_rate``, ``mean_lap_time_s``, ``best_lap_time_s``,
 ``gates_passed``; then a final object with ``time_to_first_lap_s`` (first evaluation with a
 completed lap), ``time_to_95pct_s`` (first evaluation with >= 95 % success; null if never) and
-``inference_us`` (one observation through the exported TorchScript policy).
+``inference_us`` (one observation through the exported TorchScript policy), and the kept policy
+flown again from ``--holdout-starts`` fresh race starts it was never selected on (``holdout_*``:
+the evaluations during training always fly the same 50 seeded starts, and the benchmark keeps the
+first policy that passes 95 % on them).
 
 The trained policy is kept as a policy-only checkpoint (``--keep``, default
 examples/policies/<track>_<drone>.pt) that examples and evaluations can load.
@@ -27,6 +30,7 @@ import torch
 
 from controllers.rl import checkpoint as ckpt
 from controllers.rl.config import EvalConfig, PPOConfig, TrainConfig, training_env
+from controllers.rl.evaluate import evaluate, summarize
 from controllers.rl.export import to_torchscript
 from controllers.rl.ppo import Hooks, IterationReport, train
 from sim.config import RacingConfig
@@ -88,6 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a TrainConfig field by its dotted path, the value read as YAML "
                              "(e.g. ppo.num_envs=2048, env.physics.control_hz=50); repeatable")
+    parser.add_argument("--holdout-starts", type=int, default=200,
+                        help="fresh race starts (another seed) the kept policy is flown from at the end; 0: none")
     parser.add_argument("--json", action="store_true", help="JSON lines (the default output)")
     args = parser.parse_args(argv)
 
@@ -134,6 +140,11 @@ def main(argv: list[str] | None = None) -> int:
     if kept:
         ckpt.save(keep, ckpt.policy_only(kept))
     obs_dim = result.model.obs_dim
+    holdout = None
+    if kept and args.holdout_starts > 0:
+        holdout = summarize(evaluate(ckpt.load_policy(keep)[0].deterministic(), config.evaluation_env(),
+                                     num_starts=args.holdout_starts, seed=config.eval.seed + 1,
+                                     stall_timeout_s=config.eval.stall_timeout_s))
     summary = {
         "track": args.track, "drone": args.drone, "delay_s": config.env.physics.delay_s, "seed": args.seed,
         "overrides": args.overrides,
@@ -143,6 +154,10 @@ def main(argv: list[str] | None = None) -> int:
         "env_steps": final.env_steps if final else 0, "wall_s": round(wall_s, 1),
         "inference_us": round(inference_us(result.model, obs_dim, Path(tempfile.mkdtemp()) / "policy.ts"), 1),
         "checkpoint": str(keep) if kept else None,
+        "holdout_starts": holdout.n if holdout else 0,
+        "holdout_success_rate": holdout.success_rate if holdout else None,
+        "holdout_mean_lap_time_s": _clean(holdout.mean_lap_time_s) if holdout else None,
+        "holdout_crash_rate": holdout.crash_rate if holdout else None,
     }
     print(json.dumps(summary), flush=True)
     return 0

@@ -95,8 +95,8 @@ class RacingEnv:
             example=example,
         )
         step_fn = functools.partial(race_step, self.rules, physics_step)
+        self._physics_step = physics_step  # eager or AOT; under jit it is compiled fused into the race step
         self._race_step = torch.compile(step_fn, dynamic=False) if mode == "jit" else step_fn
-        self._physics_step = torch.compile(physics_step, dynamic=False) if mode == "jit" else physics_step
         init = self.config.initial_state
         self.buffer = (
             GatePassBuffer(init.buffer_capacity, dtype=dtype, device=self.device) if init.buffer_weight > 0 else None
@@ -144,7 +144,7 @@ class RacingEnv:
             next_gate=starts.next_gate,
             gates_passed=torch.zeros(n, dtype=torch.long, device=self.device),
             laps_completed=torch.zeros(n, dtype=torch.long, device=self.device),
-            lap_start_s=zero,
+            lap_start_s=zero.clone(),  # not t_s itself: compiled steps guard on which inputs alias
             lap_timed=starts.from_race_start,
             last_action=torch.zeros(n, 4, dtype=self.dtype, device=self.device),
         )

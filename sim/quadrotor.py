@@ -351,8 +351,9 @@ def step(
         applied = torch.gather(history, 1, index[:, j, None, None].expand(-1, 1, 4))[:, 0].unbind(-1)
         u = _motor_commands(k, x[10:13], applied)
         x = substep(k, x, u, h)
-    x = torch.stack(x, -1)
-    return QuadState(x[:, 0:3], x[:, 3:6], x[:, 6:10], x[:, 10:13], x[:, 13:17], history)
+    # one contiguous tensor per field, laid out as reset's states are: views of one stacked tensor
+    # would differ in strides, and torch.compile would compile the step again for them
+    return QuadState(*(torch.stack(x[a:b], -1) for a, b in ((0, 3), (3, 6), (6, 10), (10, 13), (13, 17))), history)
 
 
 def hover_state(

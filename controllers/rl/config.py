@@ -165,6 +165,19 @@ class TrainConfig(_Strict):
     threads: Annotated[int, Field(ge=0)] = 0
     """torch intra-op threads (0: leave torch's default)."""
 
+    def evaluation_env(self) -> RacingConfig:
+        """The training env flown as the evaluations fly it: noisy race starts only, eval laps and limit."""
+        return self.env.model_copy(
+            update={
+                "laps": self.eval.laps,
+                "max_time_s": self.eval.max_time_s,
+                "initial_state": self.env.initial_state.model_copy(
+                    update={"race_start_weight": 1.0, "segment_weight": 0.0, "buffer_weight": 0.0,
+                            "race_start_noise_m": self.eval.start_noise_m}
+                ),
+            }
+        )
+
     @property
     def batch_size(self) -> int:
         return self.ppo.num_envs * self.ppo.rollout_steps

@@ -163,16 +163,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
 
     started = time.perf_counter()
     result = TrainResult(model, config)
-    eval_env_config = config.env.model_copy(
-        update={
-            "laps": config.eval.laps,
-            "max_time_s": config.eval.max_time_s,
-            "initial_state": config.env.initial_state.model_copy(
-                update={"race_start_weight": 1.0, "segment_weight": 0.0, "buffer_weight": 0.0,
-                        "race_start_noise_m": config.eval.start_noise_m}
-            ),
-        }
-    )
+    eval_env_config = config.evaluation_env()
 
     target_kl = ppo.target_kl if ppo.target_kl is not None else (0.01 if ppo.lr_schedule == "adaptive" else None)
 
