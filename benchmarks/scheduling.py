@@ -13,12 +13,14 @@ One JSON object per line:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 TINY = str(Path(__file__).resolve().parents[1] / "tests" / "data" / "tiny_loop.yaml")
@@ -99,6 +101,21 @@ def tune_costs(trials: int) -> dict:
         shutil.rmtree(work, ignore_errors=True)
 
 
+@contextlib.contextmanager
+def _stdout_to_stderr() -> Iterator[None]:
+    """Everything written to stdout meanwhile goes to stderr, at the descriptor level: Tune prints
+    its console boxes even at verbose=0, and stdout must stay JSON lines."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="JSON lines (the default output)")
@@ -109,9 +126,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     os.environ.setdefault("RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS", "0")
     if args.only in (None, "evaluation"):
-        print(json.dumps(evaluation(args.rollouts, args.per_task)), flush=True)
+        with _stdout_to_stderr():
+            line = evaluation(args.rollouts, args.per_task)
+        print(json.dumps(line), flush=True)
     if args.only in (None, "tune"):
-        print(json.dumps(tune_costs(args.trials)), flush=True)
+        with _stdout_to_stderr():
+            line = tune_costs(args.trials)
+        print(json.dumps(line), flush=True)
     return 0
 
 

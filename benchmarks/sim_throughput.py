@@ -33,7 +33,9 @@ def _measure(model: str, num_envs: int, mode: str, scope: str, seconds: float, t
     env.reset(seed=0)
     hover = env.state.command_history[:, 0].clone()
     if scope == "physics":
-        step = env._physics_step  # noqa: SLF001 - the benchmark measures the bare step
+        step = env._physics_step  # noqa: SLF001 - the benchmark measures the bare step (eager or AOT)
+        if mode == "jit":  # the env compiles it fused into its race step; here it is compiled alone
+            step = torch.compile(step, dynamic=False)
         params = env.params
         state = step(params, env.state, hover)
 

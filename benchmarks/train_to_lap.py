@@ -18,6 +18,7 @@ examples/policies/<track>_<drone>.pt) that examples and evaluations can load.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import logging
 import math
@@ -123,12 +124,11 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(line), flush=True)
             if first_lap_s is None and math.isfinite(e.mean_lap_time_s):
                 first_lap_s = report.elapsed_s
+            kept.clear()  # the policy as it is now: training changes the weights in place afterwards
+            kept.update(copy.deepcopy(ckpt.policy_only(state())))
             if e.success_rate >= 0.95:
                 first_95_s = report.elapsed_s
-                kept.update(state())
                 return True
-            kept.clear()
-            kept.update(state())
         return report.elapsed_s >= args.budget_s
 
     started = time.perf_counter()
@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     last_eval = next((r.eval for r in reversed(result.reports) if r.eval is not None), None)
     keep = args.keep or Path("examples/policies") / f"{args.track}_{args.drone}.pt"
     if kept:
-        ckpt.save(keep, ckpt.policy_only(kept))
+        ckpt.save(keep, kept)
     obs_dim = result.model.obs_dim
     holdout = None
     if kept and args.holdout_starts > 0:

@@ -148,8 +148,10 @@ class Storage:
         return (self.local / relative).is_file() if not self.remote else bool(self.list(relative))
 
     def push(self, *relatives: str, delete: bool = False) -> int:
-        """Upload local files or folders (replacing what the store holds under the same names);
-        ``delete`` also removes the store's files under those folders that the mirror lacks.
+        """Upload local files or folders the store lacks or holds in another version (size or time),
+        replacing what it holds under the same names; ``delete`` also removes the store's files
+        under those folders that the mirror lacks. Uploaded files get the store's modification
+        time locally, as pulled ones do, so neither a later push nor a later pull moves them again.
         Returns the number of files uploaded."""
         if not self.remote:
             return 0
@@ -157,21 +159,38 @@ class Storage:
         for relative in relatives:
             source = self.local / relative
             files = [source] if source.is_file() else sorted(p for p in source.rglob("*") if p.is_file()) if source.is_dir() else []
-            keep = set()
+            stored = {f.relative: f for f in self.list(relative)}
+            keep, uploaded = set(), []
             for path in files:
                 if path.name.startswith("."):  # a temporary file of a writer in progress
                     continue
                 name = path.relative_to(self.local).as_posix()
                 keep.add(name)
+                if _same(path.stat(), stored.get(name)):  # this version is in the store already
+                    continue
                 with path.open("rb") as src, self._fs.open_output_stream(self._key(name)) as dst:
                     while chunk := src.read(8 << 20):
                         dst.write(chunk)
-                sent += 1
+                uploaded.append(name)
+            sent += len(uploaded)
+            if uploaded:
+                self._stamp(relative, uploaded)
             if delete:
-                for stored in self.list(relative):
-                    if stored.relative not in keep:
-                        self._fs.delete_file(self._key(stored.relative))
+                for name in stored:
+                    if name not in keep:
+                        self._fs.delete_file(self._key(name))
         return sent
+
+    def _stamp(self, relative: str, names: list[str]) -> None:
+        """Give just-uploaded local files the store's times (not a file that grew meanwhile)."""
+        now = {f.relative: f for f in self.list(relative)}
+        touched: dict[Path, float] = {}
+        for name in names:
+            item, path = now.get(name), self.local / name
+            if item is not None and path.is_file() and path.stat().st_size == item.size:
+                os.utime(path, (item.mtime_s, item.mtime_s))
+                touched[path.parent] = max(touched.get(path.parent, 0.0), item.mtime_s)
+        _stamp_folders(touched)
 
     def remove(self, relative: str) -> None:
         """Delete one file from the store (and the mirror) if it is there."""
@@ -193,10 +212,8 @@ class Storage:
             for item in stored:
                 names.add(item.relative)
                 target = self.local / item.relative
-                if target.is_file():
-                    st = target.stat()
-                    if st.st_size == item.size and abs(st.st_mtime - item.mtime_s) < 1e-3:
-                        continue
+                if target.is_file() and _same(target.stat(), item):
+                    continue
                 target.parent.mkdir(parents=True, exist_ok=True)
                 tmp = target.with_name(f".{target.name}.pull{os.getpid()}")
                 with self._fs.open_input_stream(self._key(item.relative)) as src, tmp.open("wb") as dst:
@@ -211,8 +228,7 @@ class Storage:
                 for path in sorted(base.rglob("*")) if base.is_dir() else []:
                     if path.is_file() and path.relative_to(self.local).as_posix() not in names:
                         path.unlink()
-            for folder, mtime in touched.items():  # folders as old as their newest file (the indexer compares times)
-                os.utime(folder, (mtime, mtime))
+            _stamp_folders(touched)
         return fetched
 
     def fetch(self, name: str | Path) -> Path:
@@ -233,3 +249,13 @@ class Storage:
             return str(self.local / relative), None
         return self._key(relative), self._fs
 
+
+def _same(local: os.stat_result, stored: RemoteFile | None) -> bool:
+    """Whether a mirror file is the store's version: same size, and the store's time stamped on it."""
+    return stored is not None and local.st_size == stored.size and abs(local.st_mtime - stored.mtime_s) < 1e-3
+
+
+def _stamp_folders(touched: dict[Path, float]) -> None:
+    """Folders as old as their newest stamped file: the indexer compares a run folder's time too."""
+    for folder, mtime in touched.items():
+        os.utime(folder, (mtime, mtime))

@@ -20,6 +20,7 @@ from rich.table import Table
 
 from controllers.baseline import BaselinePilot
 from datasets.indexer import index, publish_run
+from datasets.storage import Storage
 from datasets.writer import RolloutLogger
 from platform.storage import finalize_experiment, open_storage
 from sim.config import RacingConfig
@@ -55,14 +56,14 @@ def _python() -> str:
 
 
 def _logger(args: argparse.Namespace, config: RacingConfig, env: RacingEnv, pilot: BaselinePilot
-            ) -> tuple[RolloutLogger, Path, str]:
-    root = open_storage(args.storage).local
+            ) -> tuple[RolloutLogger, Storage, str]:
+    store = open_storage(args.storage)
     experiment = args.experiment or datetime.now(UTC).strftime("race-%Y%m%d-%H%M%S")
-    logger = rollout_logger(root, experiment, f"baseline-{env.track.spec.name}",
+    logger = rollout_logger(store.local, experiment, f"baseline-{env.track.spec.name}",
                             [f"race{i:03d}" for i in range(env.num_envs)], env, pilot, kind="evaluate",
                             controller_type="baseline", seeds=[args.seed] * env.num_envs,
                             attachments_json=config.model_dump_json(indent=2))
-    return logger, root, experiment
+    return logger, store, experiment
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -86,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         console.print(f"[red]error:[/red] {exc}", highlight=False)
         return 2
     pilot = BaselinePilot(env.track, env.drone)
-    logger, root, experiment = (None, None, None) if args.no_log else _logger(args, config, env, pilot)
+    logger, store, experiment = (None, None, None) if args.no_log else _logger(args, config, env, pilot)
     started = time.perf_counter()
     summaries = fly_races(env, pilot, seed=args.seed, logger=logger)
     wall_s = time.perf_counter() - started
@@ -113,9 +114,8 @@ def main(argv: list[str] | None = None) -> int:
         + f"; {simulated_s:.0f} s of flight simulated in {wall_s:.1f} s of wall clock",
         highlight=False,
     )
-    if root is not None:
-        report = index(root, experiments=[experiment])
-        store = open_storage(args.storage)
+    if store is not None:
+        report = index(store.local, experiments=[experiment])
         if store.remote:  # publish the run and its index
             publish_run(store, experiment, f"baseline-{env.track.spec.name}")
             finalize_experiment(store, experiment)

@@ -226,8 +226,9 @@ def _trial_payload(plan: Plan, job: TrainJob, trial: TrialPlan, store: Storage) 
             "experiment_id": plan.experiment_id, "checkpoint_every": job.checkpoint_every, "cpus": job.resources.cpus}
 
 
-def select_policy(plan: Plan, spec: Spec, job_name: str, select: str, root: Storage | Path) -> str:
-    """The checkpoint of a training job's best (or last) trial."""
+def select_policy(plan: Plan, spec: Spec, job_name: str, select: str, root: Storage | Path,
+                  snapshot: str = "best_eval") -> str:
+    """The checkpoint of a training job's best (or last) trial: its best-evaluated policy or its final one."""
     job = spec.job(job_name)
     assert isinstance(job, TrainJob)
     store = Storage.of(root)
@@ -235,14 +236,22 @@ def select_policy(plan: Plan, spec: Spec, job_name: str, select: str, root: Stor
     trials = [t for t in plan.trials_of(job_name) if t.trial_id in done and store.exists(done[t.trial_id]["checkpoint"])]
     if not trials:
         raise InfrastructureError(f"training job {job_name!r} left no checkpoint")
+    def policy_of(summary: dict[str, Any]) -> str:
+        best = summary.get("best_policy")
+        return best if snapshot == "best_eval" and best and store.exists(best) else summary["checkpoint"]
+
     if select == "last":
-        return done[trials[-1].trial_id]["checkpoint"]
+        return policy_of(done[trials[-1].trial_id])
     metric = job.sweep.metric if job.sweep else None
     name, sign = (metric.name, 1 if metric.goal == "maximize" else -1) if metric else ("eval_success_rate", 1)
+
     def score(t: TrialPlan) -> float:
-        value = done[t.trial_id]["metrics"].get(name)
+        summary = done[t.trial_id]
+        value = summary["metrics"].get(name)
+        if snapshot == "best_eval" and name.startswith("eval_") and summary.get("best_eval"):
+            value = summary["best_eval"].get(name.removeprefix("eval_"), value)
         return sign * value if isinstance(value, int | float) else float("-inf")
-    return done[max(trials, key=score).trial_id]["checkpoint"]
+    return policy_of(done[max(trials, key=score).trial_id])
 
 
 def resolve_policies(plan: Plan, spec: Spec, controllers: list[dict[str, Any]], root: Storage | Path) -> dict[str, str]:
@@ -255,7 +264,8 @@ def resolve_policies(plan: Plan, spec: Spec, controllers: list[dict[str, Any]], 
             given = ref["checkpoint"]
             policies[c["name"]] = given if is_remote(given) else str(Path(given).resolve())
         else:
-            policies[c["name"]] = select_policy(plan, spec, ref["from_job"], ref.get("select", "best"), root)
+            policies[c["name"]] = select_policy(plan, spec, ref["from_job"], ref.get("select", "best"), root,
+                                                ref.get("snapshot", "best_eval"))
     return policies
 
 

@@ -127,6 +127,10 @@ class PolicyRef(_Strict):
     from_job: Name | None = None
     select: Literal["best", "last"] = "best"
     """best: the trial with the best sweep metric; last: the last trial of the list."""
+    snapshot: Literal["best_eval", "final"] = "best_eval"
+    """Which of that trial's policies: best_eval, the one of its best evaluation during training
+    (success rate, then gates, then lap time; ranks trials by their best evaluation when the sweep
+    metric is an eval_ metric); final, its last checkpoint."""
     checkpoint: Path | None = None
 
     @model_validator(mode="after")

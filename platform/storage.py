@@ -60,7 +60,7 @@ def log_file(store: Storage, experiment_id: str, run_id: str, indexed_path: str)
         try:
             return store.fetch(relative)
         except BadInputError:
-            return store.local / relative
+            pass  # not in the store either: the path returned does not exist, the caller reports it
     return store.local / relative
 
 

@@ -232,13 +232,14 @@ def _finish(console: Console, store: Storage, spec: Spec, experiment_id: str, re
     for job in spec.jobs:
         if isinstance(job, TrainJob):
             table = Table(title=f"training {job.name}")
-            for column in ("trial", "env steps", "eval success", "eval lap time (s)", "checkpoint"):
+            for column in ("trial", "env steps", "eval success", "eval lap time (s)", "best eval success", "checkpoint"):
                 table.add_column(column)
             for trial_id, s in sorted(summaries.items()):
                 if s.get("kind") == "train" and s.get("job") == job.name:
                     m = s["metrics"]
                     table.add_row(trial_id, f"{int(m.get('env_steps', 0)):,}", f"{m.get('eval_success_rate', float('nan')):.0%}",
-                                  f"{m.get('eval_mean_lap_time_s', float('nan')):.2f}", s["checkpoint"])
+                                  f"{m.get('eval_mean_lap_time_s', float('nan')):.2f}",
+                                  f"{s.get('best_eval', {}).get('success_rate', float('nan')):.0%}", s["checkpoint"])
             console.print(table)
         elif isinstance(job, FlightJob):
             for s in summaries.values():

@@ -36,11 +36,16 @@ class StepResult(NamedTuple):
     command: Tensor  # [N, 4] the applied command (collective m/s^2, body rates rad/s) before the delay line
 
 
+COMPILE_BACKEND = "inductor"
+"""torch.compile's backend for ``compile=True`` (tests trace with "eager": Dynamo's guards, no Inductor)."""
+
+
 class RacingEnv:
     """N drone races in lock-step on one device.
 
     ``compile``: False (eager), True or "jit" (torch.compile of the whole race step, physics and
-    task fused; 20-50 s warm-up), "aot" (the physics ahead-of-time compiled and cached on disk,
+    task fused, for any number of envs: ~60-75 s once per machine at 8 substeps, then cached by
+    Inductor; envs of the same rules in one process share it), "aot" (the physics ahead-of-time compiled and cached on disk,
     the task eager: the one-drone real-time path).
     """
 
@@ -96,7 +101,8 @@ class RacingEnv:
         )
         step_fn = functools.partial(race_step, self.rules, physics_step)
         self._physics_step = physics_step  # eager or AOT; under jit it is compiled fused into the race step
-        self._race_step = torch.compile(step_fn, dynamic=False) if mode == "jit" else step_fn
+        self._race_step = torch.compile(step_fn, dynamic=False, backend=COMPILE_BACKEND) if mode == "jit" else step_fn
+        self._mark_batch_dynamic = mode == "jit"  # at the first step; see step()
         init = self.config.initial_state
         self.buffer = (
             GatePassBuffer(init.buffer_capacity, dtype=dtype, device=self.device) if init.buffer_weight > 0 else None
@@ -177,6 +183,12 @@ class RacingEnv:
         if bool(bad.any()):
             envs = torch.nonzero(bad).flatten()[:8].tolist()
             raise InvalidActionError(f"non-finite action for envs {envs} (of {int(bad.sum())})")
+        if self._mark_batch_dynamic:
+            # compiled for any number of envs: another env with the same rules (an evaluation's 50
+            # envs beside training's 4096) then reuses this compilation instead of paying its own
+            for t in (*self.params, *self.state, *self.race, action):
+                torch._dynamo.maybe_mark_dynamic(t, 0)  # noqa: SLF001
+            self._mark_batch_dynamic = False
         out = self._race_step(self.params, self.state, self.race, action)
         self.state, self.race = out.quad, out.race
         if self.buffer is not None:

@@ -353,7 +353,8 @@ def step(
         x = substep(k, x, u, h)
     # one contiguous tensor per field, laid out as reset's states are: views of one stacked tensor
     # would differ in strides, and torch.compile would compile the step again for them
-    return QuadState(*(torch.stack(x[a:b], -1) for a, b in ((0, 3), (3, 6), (6, 10), (10, 13), (13, 17))), history)
+    return QuadState(torch.stack(x[0:3], -1), torch.stack(x[3:6], -1), torch.stack(x[6:10], -1),
+                     torch.stack(x[10:13], -1), torch.stack(x[13:17], -1), history)
 
 
 def hover_state(

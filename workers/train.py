@@ -6,6 +6,9 @@ Plain Python (runs without Ray); the Tune trainable of the submission layer call
 ``report`` callback that forwards metrics and checkpoints to Tune. Checkpoints go to a
 deterministic per-run directory (``<root>/checkpoints/<experiment>/<run>/``), and a run whose
 directory already holds one resumes from it, so a restarted trial continues where it stopped.
+Next to it, ``best.pt`` keeps the policy (policy-only) of the best evaluation so far — success
+rate first, then gates passed, then lap time — with that evaluation's metrics: PPO's curve is not
+monotone, and the last policy of a run may be worse than one it had minutes before.
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ from controllers.rl.ppo import Hooks, IterationReport, TrainResult, train
 from datasets.training_log import TrainingLogger, TrainingLogPolicy
 from datasets.writer import RolloutInfo, rollout_path
 from sim.task import CrashReason
+
+BEST_FILE = "best.pt"
 
 Reporter = Callable[[dict[str, Any], Path | None], None]
 """Called every iteration with the flat metrics and the checkpoint written at it (or None)."""
@@ -56,6 +61,19 @@ def latest_checkpoint(outputs: TrainOutputs) -> Path | None:
     return path if path.is_file() else None
 
 
+def best_policy(outputs: TrainOutputs) -> Path | None:
+    """The policy-only checkpoint of the run's best evaluation so far, if it evaluated."""
+    path = outputs.checkpoint_dir / BEST_FILE
+    return path if path.is_file() else None
+
+
+def eval_score(metrics: dict[str, Any]) -> tuple[float, float, float]:
+    """Orders evaluations: success rate, then mean gates passed, then the shorter mean lap time."""
+    lap = metrics.get("mean_lap_time_s", float("nan"))
+    return (float(metrics["success_rate"]), float(metrics["mean_gates_passed"]),
+            -float(lap) if np.isfinite(lap) else float("-inf"))
+
+
 def run_training(
     config: TrainConfig,
     outputs: TrainOutputs,
@@ -83,6 +101,8 @@ def run_training(
         )
         logger = TrainingLogger(path, info, policy=policy)
     horizon = config.ppo.rollout_steps
+    best_path = outputs.checkpoint_dir / BEST_FILE
+    best_eval: dict[str, Any] | None = ckpt.load(best_path)["eval"] if resume is not None and best_path.is_file() else None
     labels = {int(r): r.label for r in CrashReason}
 
     def on_batch_step(iteration: int, step: int, arrays: dict[str, Tensor]) -> None:
@@ -100,11 +120,18 @@ def run_training(
 
     def on_iteration(rep: IterationReport, state: Callable[[], dict[str, Any]]) -> bool:
         last = rep.env_steps >= config.total_env_steps
+        nonlocal best_eval
         path = None
+        snapshot = None
+        if rep.eval is not None and (best_eval is None or eval_score(rep.eval.metrics()) > eval_score(best_eval)):
+            best_eval = rep.eval.metrics()
+            snapshot = state()
+            ckpt.save(best_path, ckpt.policy_only(snapshot) | {"eval": best_eval})
         if rep.iteration % outputs.checkpoint_every == 0 or last:
-            path = ckpt.save(outputs.checkpoint_dir, state())
+            path = ckpt.save(outputs.checkpoint_dir, snapshot or state())
         if report is not None:
-            report(rep.metrics(), path)
+            best = {f"best_eval_{k}": v for k, v in best_eval.items()} if best_eval is not None else {}
+            report({**rep.metrics(), **best}, path)
         return False
 
     hooks = Hooks(

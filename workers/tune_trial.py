@@ -21,7 +21,7 @@ from controllers.rl import checkpoint as ckpt
 from controllers.rl.config import TrainConfig
 from datasets.indexer import index_run, publish_run
 from datasets.storage import Storage
-from workers.train import TrainOutputs, run_training
+from workers.train import BEST_FILE, TrainOutputs, best_policy, run_training
 
 RESULT_FILE = "result.json"
 
@@ -73,7 +73,11 @@ def train_trial(param: dict[str, Any]) -> None:
     index_run(outputs.storage_root, outputs.experiment_id, outputs.run_id)
     publish_run(store, outputs.experiment_id, outputs.run_id)
     final = result.final.metrics() if result.final else {}
+    best = best_policy(outputs)
     summary = {"trial_id": trial["trial_id"], "checkpoint": store.uri_of(f"{checkpoints}/{ckpt.FILE_NAME}"),
+               "best_policy": store.uri_of(f"{checkpoints}/{BEST_FILE}") if best else None,
+               "best_eval": {k: v for k, v in ckpt.load(best)["eval"].items() if isinstance(v, int | float)
+                             and math.isfinite(v)} if best else {},
                "metrics": {k: v for k, v in {**carried, **final}.items()
                            if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)}}
     path = outputs.checkpoint_dir / RESULT_FILE

@@ -29,12 +29,15 @@ def training_env() -> RacingConfig:
     towards it at 1-3 m/s, the buffer used after 200 passes; the observation in the next gate's
     frame (what is learnt at one gate transfers to the others). It also observes body rates and
     the previous action: with 40 ms of actuation delay the command in flight is otherwise invisible.
+    Race starts carry the evaluation's position noise (0.3 m per axis): trained from the exact start
+    only, a policy that passed 7 gates per training episode could lose every noisy race start.
     """
     return RacingConfig(
         max_time_s=20.0,
         physics=PhysicsConfig(control_hz=50.0, substeps=8),
         initial_state=InitialStateConfig(
-            race_start_weight=0.2, segment_weight=1.0, buffer_weight=1.0, segment_noise_m=1.0, buffer_min_size=200,
+            race_start_weight=0.5, race_start_noise_m=0.3, segment_weight=1.0, buffer_weight=1.0, segment_noise_m=1.0,
+            buffer_min_size=200,
             segment_fraction=Range(low=0.8, high=0.95), segment_speed_mps=Range(low=1.0, high=3.0),
         ),
         observation=ObservationConfig(frame="gate", extras=("body_rates", "last_action")),
@@ -117,9 +120,9 @@ class PPOConfig(_Strict):
     max_grad_norm: Annotated[float, Field(gt=0)] = 5.0
     normalize_advantage: bool = True
     compile_env: bool = True
-    """torch.compile the training env's step: compiling costs ~55 s at 4 substeps and ~130 s at
-    the default 8 once per machine (Inductor caches the kernels under /tmp), then collection costs
-    about a third of the eager env's."""
+    """torch.compile the training env's step: compiling costs ~60-75 s at the default 8 substeps
+    once per machine (Inductor caches the kernels under /tmp; a warm start takes ~10 s), then
+    collection costs about a third of the eager env's."""
     stall_truncate_s: Annotated[float, Field(gt=0)] | None = 3.0
     """Truncate (bootstrap, no penalty) a training episode that passes no gate for this long, so
     hovering envs restart from fresh starts instead of filling batches; None: never."""
@@ -139,8 +142,11 @@ class EvalConfig(_Strict):
     max_time_s: Annotated[float, Field(gt=0)] = 20.0
     stall_timeout_s: Annotated[float, Field(gt=0)] | None = 5.0
     """A rollout that passes no gate for this long stops (counted as failed)."""
-    compile: bool = False
-    """torch.compile the evaluation env (a one-off 20-50 s, then evaluations cost ~20x less)."""
+    compile: bool | None = None
+    """torch.compile the evaluation env: ~10x cheaper evaluations (6 s -> 0.6 s for 50 two-lap
+    rollouts). None: as the training env (``ppo.compile_env``), whose compilation it then shares
+    (compiled for any number of envs) when laps and time limit are the training env's; otherwise
+    it costs a compile of its own (~60 s once per machine)."""
     seed: int = 12345
 
 

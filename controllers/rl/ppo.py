@@ -325,7 +325,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         if iteration % config.eval.every_iterations == 0 or env_steps >= config.total_env_steps:
             summary = summarize(evaluate(model.deterministic(), eval_env_config, num_starts=config.eval.num_starts,
                                          seed=config.eval.seed, stall_timeout_s=config.eval.stall_timeout_s,
-                                         compile=config.eval.compile))
+                                         compile=ppo.compile_env if config.eval.compile is None else config.eval.compile))
         report = _report(iteration, env_steps, elapsed_before_s + time.perf_counter() - started,
                          n * horizon / iter_s, collected - iter_start, updated - collected, lr, float(reward_buf.mean()), eps, lap_times, {**{k: v / max(1, done_updates) for k, v in sums.items()}, "updates_done_fraction": done_updates / updates},
                          summary)

@@ -76,6 +76,12 @@ def test_push_and_pull_mirror_the_store(s3_endpoint, tmp_path):
         (a.local / name).write_bytes(data)
     (a.local / "logs/e/r1/.z.mcap.tmp").write_bytes(b"half")  # a writer's temporary file is never published
     assert a.push("logs", "index") == 3
+    assert a.push("logs", "index") == 0  # unchanged: nothing uploaded again
+    assert a.pull("logs", "index") == 0  # ... nor fetched back: the pusher's mirror has the store's times
+    (a.local / "index/t/p.parquet").write_bytes(b"q")  # rewritten locally, same size: its time differs
+    assert a.push("index") == 1 and a.push("index") == 0
+    (a.local / "index/t/p.parquet").write_bytes(b"p")
+    assert a.push("index/t/p.parquet") == 1
     assert sorted(f.relative for f in b.list("")) == ["index/t/p.parquet", "logs/e/r1/x.mcap", "logs/e/r1/y.mcap"]
     assert b.pull("logs") == 2 and (b.local / "logs/e/r1/x.mcap").read_bytes() == b"x" * 1000
     assert b.pull("logs") == 0  # unchanged: nothing fetched again

@@ -6,7 +6,7 @@ from controllers.rl import checkpoint as ckpt
 from datasets.indexer import index
 from datasets.reader import read_rollout
 from tests.unit.test_rl import tiny_config
-from workers.train import TrainOutputs, latest_checkpoint, run_training
+from workers.train import TrainOutputs, best_policy, eval_score, latest_checkpoint, run_training
 
 
 def test_run_training_logs_batches_and_episodes_and_checkpoints(tmp_path):
@@ -39,3 +39,33 @@ def test_a_restarted_run_resumes_from_its_own_checkpoint(tmp_path):
     run_training(first, outputs, log=False)
     resumed = run_training(tiny_config(), outputs, log=False)  # a larger budget: continues at iteration 3
     assert [r.iteration for r in resumed.reports] == [3]
+
+
+def test_best_policy_keeps_the_best_evaluation_across_a_resume(tmp_path):
+    outputs = TrainOutputs(tmp_path, "exp-train", "trial-2", checkpoint_every=1)
+    reported = []
+
+    def report(metrics, path):
+        reported.append(metrics)
+
+    run_training(tiny_config(**{"eval.every_iterations": 1, "total_env_steps": 64 * 8 * 2}), outputs, report=report, log=False)
+    run_training(tiny_config(**{"eval.every_iterations": 1, "total_env_steps": 64 * 8 * 4}), outputs, report=report, log=False)
+    assert [m["iteration"] for m in reported] == [1, 2, 3, 4]
+    evals = [{k.removeprefix("eval_"): v for k, v in m.items() if k.startswith("eval_")} for m in reported]
+    scores = [eval_score(e) for e in evals]
+    expected = scores.index(max(scores))  # the first of the best: a tie does not replace it
+    best = ckpt.load(best_policy(outputs))
+    assert best["iteration"] == expected + 1 and best["resumable"] is False
+    assert best["eval"]["success_rate"] == evals[expected]["success_rate"]
+    assert reported[-1]["best_eval_mean_gates_passed"] == evals[expected]["mean_gates_passed"]
+    model, _ = ckpt.load_policy(best_policy(outputs))  # a policy-only checkpoint any controller loads
+    assert model.obs_dim > 0
+
+
+def test_eval_score_orders_success_then_gates_then_lap_time():
+    def score(success, gates, lap):
+        return eval_score({"success_rate": success, "mean_gates_passed": gates, "mean_lap_time_s": lap})
+
+    assert score(0.9, 3, 10.0) > score(0.8, 14, 9.0)
+    assert score(0.0, 4, float("nan")) > score(0.0, 3, float("nan"))
+    assert score(1.0, 14, 9.5) > score(1.0, 14, 9.7) > score(1.0, 14, float("nan"))
