@@ -83,6 +83,8 @@ def test_a_small_experiment_end_to_end(tmp_path):
     for trial in ("ppo-000", "ppo-001"):
         assert (storage / "checkpoints" / exp / trial / "checkpoint.pt").is_file()
         assert (storage / "logs" / exp / trial / "train.mcap").is_file()
+        result = json.loads((storage / "checkpoints" / exp / trial / "result.json").read_text())
+        assert result["best_policy"].endswith(f"{trial}/best.pt") and "success_rate" in result["best_eval"]
     status = subprocess.run([sys.executable, "-m", "platform.status", "--storage", str(storage), exp], cwd=REPO_ROOT,
                             capture_output=True, text=True, timeout=120)
     assert status.returncode == 0 and "2/2" in status.stdout and "4/4" in status.stdout
