@@ -45,8 +45,8 @@ class RacingEnv:
 
     ``compile``: False (eager), True or "jit" (torch.compile of the whole race step, physics and
     task fused, for any number of envs: ~60-75 s once per machine at 8 substeps, then cached by
-    Inductor; envs of the same rules in one process share it), "aot" (the physics ahead-of-time compiled and cached on disk,
-    the task eager: the one-drone real-time path).
+    Inductor; envs of the same rules in one process share it), "aot" (the physics ahead-of-time
+    compiled and cached on disk, the task eager: the one-drone real-time path).
     """
 
     action_dim = 4

@@ -119,8 +119,8 @@ def run_training(
                             outcome, reasons, eps["gates_passed"].numpy(), laps, eps["max_speed_mps"].numpy())
 
     def on_iteration(rep: IterationReport, state: Callable[[], dict[str, Any]]) -> bool:
-        last = rep.env_steps >= config.total_env_steps
         nonlocal best_eval
+        last = rep.env_steps >= config.total_env_steps
         path = None
         snapshot = None
         if rep.eval is not None and (best_eval is None or eval_score(rep.eval.metrics()) > eval_score(best_eval)):
