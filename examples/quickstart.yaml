@@ -10,7 +10,7 @@ jobs:
     name: ppo
     total_steps: 1_000_000          # env steps per trial: far too few to race, enough to see the loop
     config:
-      ppo: {num_envs: 2048, rollout_steps: 16, compile_env: false}   # no ~130 s compile for a short run
+      ppo: {num_envs: 2048, rollout_steps: 16, compile_env: false}   # no ~60-75 s compile for a short run
       eval: {every_iterations: 10, num_starts: 20}
       logging: {blocks: every_k, every_k: 16}
     resources: {cpus: 1}

@@ -44,6 +44,12 @@ def finished_result(trial: dict[str, Any]) -> dict[str, Any] | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
+def _finite(metrics: dict[str, Any]) -> dict[str, float]:
+    """The finite numbers of a metrics dict (what Tune and result.json take), as floats."""
+    return {k: float(v) for k, v in metrics.items()
+            if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)}
+
+
 def train_trial(param: dict[str, Any]) -> None:
     """Tune function trainable; ``param["trial"]`` = {trial_id, config, storage_root, experiment_id, ...}."""
     from ray import tune  # a worker-side import: the trainable runs inside Ray
@@ -60,8 +66,7 @@ def train_trial(param: dict[str, Any]) -> None:
     carried: dict[str, float] = {}
 
     def report(metrics: dict[str, Any], checkpoint: Path | None) -> None:
-        clean = {k: float(v) for k, v in metrics.items()
-                 if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)}
+        clean = _finite(metrics)
         for key in [k for k in clean if k.startswith("eval_")]:
             carried[key] = clean[key]
         if checkpoint is not None:
@@ -73,13 +78,11 @@ def train_trial(param: dict[str, Any]) -> None:
     index_run(outputs.storage_root, outputs.experiment_id, outputs.run_id)
     publish_run(store, outputs.experiment_id, outputs.run_id)
     final = result.final.metrics() if result.final else {}
-    best = best_policy(outputs)
+    best = best_policy(outputs)  # its metrics from the file: a resumed trial may report no iteration
     summary = {"trial_id": trial["trial_id"], "checkpoint": store.uri_of(f"{checkpoints}/{ckpt.FILE_NAME}"),
                "best_policy": store.uri_of(f"{checkpoints}/{BEST_FILE}") if best else None,
-               "best_eval": {k: v for k, v in ckpt.load(best)["eval"].items() if isinstance(v, int | float)
-                             and math.isfinite(v)} if best else {},
-               "metrics": {k: v for k, v in {**carried, **final}.items()
-                           if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)}}
+               "best_eval": _finite(ckpt.load(best)["eval"]) if best else {},
+               "metrics": _finite({**carried, **final})}
     path = outputs.checkpoint_dir / RESULT_FILE
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_text(json.dumps(summary, indent=1))

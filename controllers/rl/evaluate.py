@@ -61,7 +61,8 @@ def evaluate(
 
     ``stall_timeout_s``: a rollout that passes no gate for this long is stopped as "stalled" (a
     hovering policy would otherwise fly out the whole time limit). ``compile``: torch.compile the
-    env step (20-50 s once per process; then ~20x faster for a few dozen envs).
+    env step (~10x faster for a few dozen envs; free when an env of the same rules already compiled
+    it in this process, as the training env has, else ~60 s once per machine).
     """
     env = RacingEnv(env_config, num_envs=num_starts, seed=seed, compile=compile)
     obs = env.reset()
