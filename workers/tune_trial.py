@@ -64,6 +64,7 @@ def train_trial(param: dict[str, Any]) -> None:
     logs = _relative(outputs, outputs.log_path.parent)
     store.pull(checkpoints)  # a trial restarted on another node resumes from its last checkpoint
     carried: dict[str, float] = {}
+    last_result: dict[str, Any] = {}
 
     def report(metrics: dict[str, Any], checkpoint: Path | None) -> None:
         clean = _finite(metrics)
@@ -72,7 +73,13 @@ def train_trial(param: dict[str, Any]) -> None:
         if checkpoint is not None:
             store.push(checkpoints, logs)
         # schedulers need the metric in every result: carry the latest evaluation forward
-        tune.report({**carried, **clean, "trial": trial["trial_id"]})
+        result = {**carried, **clean, "trial": trial["trial_id"]}
+        if clean.get("env_steps", 0) >= config.total_env_steps:
+            # the last iteration is reported once result.json exists: a scheduler's rung may fall on
+            # it, and a trial stopped there while indexing would lose its finished result
+            last_result.update(result)
+            return
+        tune.report(result)
 
     result = run_training(config, outputs, report=report)
     index_run(outputs.storage_root, outputs.experiment_id, outputs.run_id)
@@ -88,3 +95,5 @@ def train_trial(param: dict[str, Any]) -> None:
     tmp.write_text(json.dumps(summary, indent=1))
     tmp.replace(path)
     store.push(checkpoints)
+    if last_result:
+        tune.report(last_result)
