@@ -39,7 +39,8 @@ def bench_eval_logging(tmp: Path, num_envs: int, steps: int, compile_mode: bool 
     simulator's caches).
     """
     from controllers.baseline import BaselinePilot
-    from datasets.writer import RolloutInfo, RolloutLogger, rollout_path
+    from datasets.sim_source import RolloutLogger
+    from datasets.writer import RolloutInfo, rollout_path
     from sim.config import RacingConfig
     from sim.env import RacingEnv
     from workers.race import fly_races
@@ -52,8 +53,8 @@ def bench_eval_logging(tmp: Path, num_envs: int, steps: int, compile_mode: bool 
 
     inside = [0.0]
 
-    def timed(method):  # noqa: ANN001, ANN202 - wraps a bound logger method with a stopwatch
-        def call(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+    def timed(method):
+        def call(*args, **kwargs):
             t0 = time.perf_counter()
             try:
                 return method(*args, **kwargs)
@@ -125,7 +126,8 @@ def bench_training_blocks(tmp: Path, num_envs: int, steps: int) -> dict:
 
 
 def _synthetic_rollouts(root: Path, rollouts: int, steps: int) -> None:
-    from datasets.writer import RolloutInfo, RolloutLogger, rollout_path
+    from datasets.sim_source import RolloutLogger
+    from datasets.writer import RolloutInfo, rollout_path
     from sim.drone import load_drone
     from sim.quadrotor import QuadState, make_params
     from sim.race import StepInfo
@@ -176,7 +178,7 @@ def _constant(value: str, n: int) -> pa.Array:
     return pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, dtype=np.int32)), pa.array([value])).cast(pa.string())
 
 
-def _write_synthetic_table(root: Path, table: str, total_rows: int, fragments: int, make) -> None:  # noqa: ANN001
+def _write_synthetic_table(root: Path, table: str, total_rows: int, fragments: int, make) -> None:
     from datasets.tables import SCHEMAS
 
     schema = SCHEMAS[table]

@@ -27,7 +27,8 @@ REPO = Path(__file__).resolve().parents[1]
 def build(root: Path, rollouts: int, batch: int) -> str:
     from controllers.baseline import BaselinePilot
     from datasets.indexer import index
-    from datasets.writer import RolloutInfo, RolloutLogger, rollout_path
+    from datasets.sim_source import RolloutLogger
+    from datasets.writer import RolloutInfo, rollout_path
     from sim.config import RacingConfig
     from sim.env import RacingEnv
     from workers.race import fly_races
@@ -46,7 +47,7 @@ def build(root: Path, rollouts: int, batch: int) -> str:
     return "bench"
 
 
-def timed(fn) -> float:  # noqa: ANN001
+def timed(fn) -> float:
     t0 = time.perf_counter()
     assert fn() == 0
     return time.perf_counter() - t0

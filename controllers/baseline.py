@@ -12,27 +12,14 @@ from __future__ import annotations
 import math
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
 from controllers.base import ControllerInput
+from controllers.baseline_config import BaselineConfig
+from controllers.registry import ControllerRequest, PreparedController
 from sim.drone import DroneSpec
 from sim.quadrotor import GRAVITY_MPS2, rotation_matrix
 from sim.track import TrackGeometry
-
-
-class BaselineConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    max_speed_mps: float = Field(4.0, gt=0)
-    lookahead_m: float = Field(1.5, gt=0)
-    align_gain: float = Field(2.0, ge=0)
-    max_backoff_m: float = Field(3.0, ge=0)
-    position_gain_per_s: float = Field(1.5, gt=0)
-    velocity_gain_per_s: float = Field(3.0, gt=0)
-    attitude_gain_per_s: float = Field(6.0, gt=0)
-    max_tilt_deg: float = Field(40.0, gt=0, lt=90)
-    min_altitude_m: float = Field(0.6, ge=0)
 
 
 class BaselinePilot:
@@ -91,3 +78,18 @@ class BaselinePilot:
         action_thrust = collective / self.collective_max_mps2 * 2 - 1
         action_rates = rates / self.rate_limit_radps
         return torch.cat((action_thrust[:, None], action_rates), -1).clamp(-1.0, 1.0)
+
+
+
+def prepare(request: ControllerRequest) -> PreparedController:
+    """The ``baseline`` controller type's factory (controllers.registry)."""
+
+    def build(env) -> BaselinePilot:
+        pilot = BaselinePilot(env.track, env.drone, request.params)
+        pilot.name = request.name
+        return pilot
+
+    return PreparedController(build=build)
+
+
+__all__ = ["BaselineConfig", "BaselinePilot", "prepare"]

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim.signals import TELEMETRY, SignalSet
+
 WIRE_VARINT, WIRE_I64, WIRE_LEN, WIRE_I32 = 0, 1, 2, 5
 
 
@@ -110,20 +112,21 @@ class Layout:
 
     def encode(self, columns: dict[str, np.ndarray], n: int) -> np.ndarray:
         """``n`` messages as an ``[n, length]`` uint8 array (row i = message i)."""
-        return self._encode(lambda kind, names, dtype: np.stack(
-            [np.broadcast_to(np.asarray(columns[name]), (n,)) for name in names], axis=1).astype(dtype), n)
+        return self._encode(lambda kind, names, dtype: _cast(np.stack(
+            [np.broadcast_to(np.asarray(columns[name]), (n,)) for name in names], axis=1), dtype), n)
 
-    def matrix_encoder(self, column_order: list[str]):  # noqa: ANN201 - returns a closure
+    def matrix_encoder(self, column_order: list[str]):
         """``encode(matrix)`` for float64 matrices whose columns follow ``column_order`` (one gather per kind)."""
         where = {name: k for k, name in enumerate(column_order)}
         picks = {kind: np.array([where[name] for name in names]) for kind, names, _ in self._kinds}
-        return lambda matrix: self._encode(lambda kind, names, dtype: matrix[:, picks[kind]].astype(dtype), matrix.shape[0])
+        return lambda matrix: self._encode(lambda kind, names, dtype: _cast(matrix[:, picks[kind]], dtype), matrix.shape[0])
 
-    def _encode(self, values_of, n: int) -> np.ndarray:  # noqa: ANN001
+    def _encode(self, values_of, n: int) -> np.ndarray:
         out = np.empty((n, self.length), dtype=np.uint8)
         out[:] = self._template
         for kind, names, positions in self._kinds:
-            values = np.ascontiguousarray(values_of(kind, names, {"f8": "<f8", "i8": "<i8", "i4": "<i4", "v5": np.uint64}[kind]))
+            dtype = {"f8": "<f8", "i8": "<i8", "i4": "<i4", "v5": np.uint64}[kind]
+            values = np.ascontiguousarray(values_of(kind, names, dtype))
             if kind == "v5":
                 shifts = np.arange(5, dtype=np.uint64) * np.uint64(7)
                 groups = (values[:, :, None] >> shifts) & np.uint64(0x7F)  # [n, k, 5]
@@ -134,39 +137,47 @@ class Layout:
         return out
 
 
+def _cast(values: np.ndarray, dtype: str | type) -> np.ndarray:
+    """Floats as they are; integers from float columns with NaN (a NULL) written as -1."""
+    if dtype == "<f8" or values.dtype.kind in "iu":
+        return values.astype(dtype)
+    return np.where(np.isnan(values), -1, values).astype(dtype)
+
+
 def _timestamp(number: int, prefix: str) -> list[Segment]:
     # google.protobuf.Timestamp {int64 seconds = 1; int32 nanos = 2;}
     return message(number, varint5(1, f"{prefix}sec"), varint5(2, f"{prefix}nsec"))
 
 
-def _vector3(number: int, prefix: str) -> list[Segment]:
-    return message(number, double(1, f"{prefix}x"), double(2, f"{prefix}y"), double(3, f"{prefix}z"))
+def _vector3(number: int, columns: tuple[str, ...]) -> list[Segment]:
+    return message(number, *(double(k, column) for k, column in enumerate(columns, start=1)))
 
 
-def _quaternion(number: int, prefix: str) -> list[Segment]:
-    return message(number, double(1, f"{prefix}x"), double(2, f"{prefix}y"), double(3, f"{prefix}z"), double(4, f"{prefix}w"))
+_quaternion = _vector3  # x, y, z, w: the same layout with a fourth double
 
-
+_POSITION, _ORIENTATION = TELEMETRY["position_m"].columns, TELEMETRY["orientation_xyzw"].columns
 # foxglove.FrameTransform {timestamp=1, parent_frame_id=2, child_frame_id=3, translation=4, rotation=5}
-FRAME_TRANSFORM = Layout(_timestamp(1, "t_"), string(2, "world"), string(3, "base_link"), _vector3(4, "p"), _quaternion(5, "q"))
+FRAME_TRANSFORM = Layout(_timestamp(1, "t_"), string(2, "world"), string(3, "base_link"), _vector3(4, _POSITION),
+                         _quaternion(5, _ORIENTATION))
 # foxglove.PoseInFrame {timestamp=1, frame_id=2, pose=3 {position=1, orientation=2}}
-POSE_IN_FRAME = Layout(_timestamp(1, "t_"), string(2, "world"), message(3, _vector3(1, "p"), _quaternion(2, "q")))
-# racing.Telemetry (datasets.schemas), field numbers in declaration order
-TELEMETRY = Layout(
-    sfixed64(1, "t_ns"),
-    sfixed64(2, "step"),
-    _vector3(3, "p"),
-    _vector3(4, "v"),
-    _quaternion(5, "q"),
-    _vector3(6, "w"),
-    double(7, "collective_cmd"),
-    _vector3(8, "wcmd"),
-    packed_doubles(9, ["f0", "f1", "f2", "f3"]),
-    packed_doubles(10, ["u0", "u1", "u2", "u3"]),
-    double(11, "voltage_v"),
-    double(12, "current_a"),
-    double(13, "reward"),
-    sfixed32(14, "target_gate"),
-    sfixed32(15, "lap_index"),
-    double(16, "speed_mps"),
-)
+POSE_IN_FRAME = Layout(_timestamp(1, "t_"), string(2, "world"), message(3, _vector3(1, _POSITION), _quaternion(2, _ORIENTATION)))
+
+
+def telemetry_layout(signals: SignalSet) -> Layout:
+    """The wire layout of ``racing.Telemetry`` for ``signals`` (datasets.schemas.telemetry_fields:
+    field numbers in the set's order; integers as sfixed64, NaN written as -1)."""
+    fields = []
+    for number, signal in enumerate(signals, start=1):
+        if signal.shape in ("vector3", "quaternion"):
+            fields.append(_vector3(number, signal.columns))
+        elif signal.shape == "per_motor":
+            fields.append(packed_doubles(number, list(signal.columns)))
+        elif signal.dtype == "int64":
+            fields.append(sfixed64(number, signal.columns[0]))
+        else:
+            fields.append(double(number, signal.columns[0]))
+    return Layout(*fields)
+
+
+TELEMETRY_LAYOUT = telemetry_layout(TELEMETRY)
+"""racing.Telemetry with every standard signal."""

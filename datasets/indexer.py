@@ -27,8 +27,9 @@ import pyarrow.parquet as pq
 from datasets.compaction import compacted_runs, manifest_path, remove_compacted_run
 from datasets.reader import RolloutData, read_rollout
 from datasets.storage import Storage
-from datasets.tables import SCHEMAS, TABLES, TELEMETRY_RENAMES
+from datasets.tables import SCHEMAS, TABLES, telemetry_schema
 from datasets.training_log import TRAIN_TOPICS
+from sim.signals import TELEMETRY, SignalSet
 
 log = logging.getLogger(__name__)
 GRAVITY_MPS2 = 9.81
@@ -69,6 +70,19 @@ def _nan_to_none(x: float) -> float | None:
     return None if x is None or not np.isfinite(x) else float(x)
 
 
+def _max_or_none(values: np.ndarray | None, rows: slice | np.ndarray, scale: float = 1.0) -> float | None:
+    """The largest finite value of ``values[rows]`` (times ``scale``); None without values."""
+    if values is None:
+        return None
+    part = values[rows]
+    part = part[np.isfinite(part)]
+    return float(part.max() * scale) if part.size else None
+
+
+def _mean_or_none(flags: np.ndarray | None, rows: slice | np.ndarray) -> float | None:
+    return None if flags is None else float(flags[rows].mean())
+
+
 def rollout_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict] | pa.Table]:
     """The rows one rollout contributes to each table (telemetry as an Arrow table)."""
     key = _rollout_key(data)
@@ -93,10 +107,16 @@ def rollout_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict
     lap_ids = {}
     if n:
         lap_index = tel["lap_index"]
-        speed = tel["speed_mps"]
-        accel_g = _filtered_accel_g(tel["t_ns"], np.stack([tel["vx"], tel["vy"], tel["vz"]], axis=1))
-        saturated = np.stack([tel[f"u{m}"] for m in range(4)], axis=1).max(axis=1) >= SATURATED_THROTTLE
-        voltage = tel["voltage_v"]
+
+        def stacked(signal: str) -> np.ndarray | None:  # [rows, width] of a signal the file has, else None
+            columns = TELEMETRY[signal].columns
+            return np.stack([tel[c] for c in columns], axis=1) if all(c in tel for c in columns) else None
+
+        velocity, throttle = stacked("velocity_mps"), stacked("motor_throttle")
+        speed = tel.get("speed_mps")
+        accel_g = _filtered_accel_g(tel["t_ns"], velocity) if velocity is not None else None
+        saturated = throttle.max(axis=1) >= SATURATED_THROTTLE if throttle is not None else None
+        voltage = tel.get("voltage_v", np.full(n, np.nan, dtype=np.float32))
         if np.all(lap_index[1:] >= lap_index[:-1]):  # laps in time order: each lap is a slice of the rows
             starts = np.concatenate([[0], np.flatnonzero(np.diff(lap_index)) + 1, [n]])
             lap_rows = [(lap_index[a], slice(a, b)) for a, b in zip(starts[:-1].tolist(), starts[1:].tolist(), strict=True)]
@@ -116,45 +136,56 @@ def rollout_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict
                 "complete": bool(event is not None and event["lap_timed"]),
                 "lap_time_s": float(event["lap_time_s"]) if event is not None and event["lap_timed"] else None,
                 "t_start_ns": int(tel["t_ns"][rows][0]), "t_end_ns": int(event["t_ns"]) if event else int(tel["t_ns"][rows][-1]),
-                "gates_passed": len(lap_gates), "max_speed_kmh": float(speed[rows].max() * 3.6),
-                "max_accel_g": float(accel_g[rows].max()), "throttle_saturation_frac": float(saturated[rows].mean()),
+                "gates_passed": len(lap_gates), "max_speed_kmh": _max_or_none(speed, rows, 3.6),
+                "max_accel_g": _max_or_none(accel_g, rows), "throttle_saturation_frac": _mean_or_none(saturated, rows),
                 "min_voltage_v": _nan_to_none(finite_v.min()) if finite_v.size else None,
                 "voltage_drop_v": _nan_to_none(finite_v.max() - finite_v.min()) if finite_v.size else None,
                 "min_gate_margin_m": min((e["margin_m"] for e in lap_gates), default=None),
-                "n_telemetry_rows": int(len(speed[rows])),
+                "n_telemetry_rows": len(lap_index[rows]),
             })
     for e in gate_events:
         passes.append({**key, "lap_id": lap_ids.get(e["lap_index"]), "lap_index": e["lap_index"], "gate_index": e["gate_index"],
                        "t_ns": e["t_ns"], "speed_mps": e["speed_mps"], "margin_m": e["margin_m"]})
-    telemetry = (key, [TELEMETRY_RENAMES.get(name, name) for name in data.telemetry_names], tel["t_ns"],
-                 data.telemetry_matrix) if n else None
+    telemetry = (key, data.telemetry_names, tel["t_ns"], data.telemetry_matrix, data.signals) if n else None
     return {"rollouts": [rollout], "laps": laps, "gate_passes": passes, "telemetry": telemetry}
 
 
-def _telemetry_write_schema() -> pa.Schema:
-    """The telemetry schema with its rollout-level strings dictionary-encoded in memory (stored as
-    Parquet dictionaries either way, and read as VARCHAR by DuckDB), so no string is materialised."""
-    fields = [pa.field(f.name, pa.dictionary(pa.int32(), pa.string())) if pa.types.is_string(f.type) else f
-              for f in SCHEMAS["telemetry"]]
+def telemetry_write_schema(signals: SignalSet = TELEMETRY) -> pa.Schema:
+    """The telemetry schema of ``signals`` with its rollout-level strings dictionary-encoded in
+    memory (stored as Parquet dictionaries either way, and read as VARCHAR by DuckDB), so no
+    string is materialised."""
+    fields = [pa.field(f.name, pa.dictionary(pa.int32(), pa.string()), metadata=f.metadata) if pa.types.is_string(f.type)
+              else f for f in telemetry_schema(signals)]
     return pa.schema(fields)
 
 
-TELEMETRY_WRITE_SCHEMA = _telemetry_write_schema()
+TELEMETRY_WRITE_SCHEMA = telemetry_write_schema()
 
 
-TelemetryPart = tuple[dict[str, str], list[str], np.ndarray, np.ndarray]
-"""One rollout's telemetry: its key columns, the column names but t_ns, t_ns [rows] and the float32 matrix."""
+TelemetryPart = tuple[dict[str, str], list[str], np.ndarray, np.ndarray, SignalSet]
+"""One rollout's telemetry: its key columns, the column names but t_ns, t_ns [rows], the float32
+matrix and the file's signals."""
 
 
-def telemetry_table(parts: list[TelemetryPart]) -> pa.Table:
+def run_signals(parts: list[TelemetryPart]) -> SignalSet:
+    """Every standard signal, then the extra signals the files of a run declare (the same in each)."""
+    extra = {}
+    for part in parts:
+        for signal in part[4]:
+            if signal.name not in TELEMETRY:
+                if extra.setdefault(signal.name, signal) != signal:
+                    raise ValueError(f"files of one run declare signal {signal.name!r} differently")
+    return TELEMETRY.extend(*extra.values())
+
+
+def telemetry_table(parts: list[TelemetryPart], schema: pa.Schema | None = None) -> pa.Table:
     """One Arrow table from the telemetry matrices of many rollouts: one chunk per rollout and
-    column, each a zero-copy view of the rollout's matrix row (no concatenated copy)."""
-    names = parts[0][1]
-    if any(p[1] != names for p in parts):
-        raise ValueError("telemetry blocks of one run have different columns")
-    where = {name: k for k, name in enumerate(names)}
+    column, each a zero-copy view of the rollout's matrix row (no concatenated copy); a column a
+    file lacks (a signal its source does not produce) is NULL."""
+    schema = schema or telemetry_write_schema(run_signals(parts))
+    wheres = [{name: k for k, name in enumerate(p[1])} for p in parts]
     columns = []
-    for field in TELEMETRY_WRITE_SCHEMA:
+    for field in schema:
         if pa.types.is_dictionary(field.type):  # rollout-level columns: one dictionary entry per distinct value
             values, inverse = np.unique(np.array([p[0][field.name] for p in parts], dtype=object), return_inverse=True)
             dictionary = pa.array(values.tolist(), pa.string())
@@ -162,13 +193,22 @@ def telemetry_table(parts: list[TelemetryPart]) -> pa.Table:
                       for p, code in zip(parts, inverse.tolist(), strict=True)]
         elif field.name == "t_ns":
             chunks = [pa.array(p[2]) for p in parts]
-        elif pa.types.is_integer(field.type):
-            chunks = [pa.array(p[3][where[field.name]].astype(np.int64)) for p in parts]
-        else:  # float32 already; NaN -> NULL (the slower conversion only where there are NaNs)
-            rows = [p[3][where[field.name]] for p in parts]
-            chunks = [pa.array(r, from_pandas=True) if np.isnan(r).any() else pa.array(r) for r in rows]
+        else:
+            chunks = []
+            for p, where in zip(parts, wheres, strict=True):
+                k = where.get(field.name)
+                if k is None:  # the file has no such signal
+                    chunks.append(pa.nulls(p[2].shape[0], field.type))
+                    continue
+                row = p[3][k]
+                nan = np.isnan(row)
+                if pa.types.is_integer(field.type):
+                    chunks.append(pa.array(np.where(nan, 0, row).astype(np.int64), mask=nan) if nan.any()
+                                  else pa.array(row.astype(np.int64)))
+                else:  # float32 already; NaN -> NULL (the slower conversion only where there are NaNs)
+                    chunks.append(pa.array(row, from_pandas=True) if nan.any() else pa.array(row))
         columns.append(pa.chunked_array(chunks, type=field.type))
-    return pa.Table.from_arrays(columns, schema=TELEMETRY_WRITE_SCHEMA)
+    return pa.Table.from_arrays(columns, schema=schema)
 
 
 def training_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict] | pa.Table]:
@@ -222,6 +262,7 @@ class _TelemetryFragment:
         self.tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
         self.rows_per_group = TELEMETRY_GROUP_ROWS
         self._parts: list[TelemetryPart] = []
+        self._schema: pa.Schema | None = None
         self._rows = 0
         self._writer: pq.ParquetWriter | None = None
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="parquet")
@@ -236,7 +277,11 @@ class _TelemetryFragment:
     def _flush(self) -> None:
         if not self._parts:
             return
-        table = telemetry_table(self._parts)
+        if self._schema is None:
+            self._schema = telemetry_write_schema(run_signals(self._parts))
+        elif not set(run_signals(self._parts).columns) <= set(self._schema.names):
+            raise ValueError(f"{self.path}: the files of one run declare different extra signals")
+        table = telemetry_table(self._parts, self._schema)
         self._parts, self._rows = [], 0
         if self._writer is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import io
+import json
 import struct
 import zlib
 from collections.abc import Iterable, Iterator
@@ -25,7 +26,8 @@ from mcap.records import Attachment, Channel, Chunk, Message, Metadata
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from datasets import schemas
-from datasets.contract import INTEGER_COLUMNS, RUN_METADATA, TOPICS, TRAIN_TOPICS
+from datasets.contract import LEGACY_BLOCK_COLUMNS, RUN_METADATA, SIGNALS_METADATA, TOPICS, TRAIN_TOPICS
+from sim.signals import TELEMETRY, Signal, SignalSet
 
 
 @dataclass
@@ -43,9 +45,10 @@ class RolloutData:
     complete: bool
     metadata: dict[str, str] = field(default_factory=dict)
     attachments: dict[str, bytes] = field(default_factory=dict)
-    telemetry: dict[str, np.ndarray] = field(default_factory=dict)
+    telemetry: dict[str, np.ndarray] = field(default_factory=dict)  # by column name (sim.signals)
     telemetry_matrix: np.ndarray | None = None  # [columns, rows] float32, the columns of telemetry_names
     telemetry_names: list[str] = field(default_factory=list)  # every column but t_ns (in telemetry["t_ns"])
+    signals: SignalSet | None = None  # the signals the file carries (declared in it, or the standard ones it has)
     events: list[dict] = field(default_factory=list)
     episodes: list[dict] = field(default_factory=list)  # training files: one summary per episode
     topics: set[str] = field(default_factory=set)
@@ -220,9 +223,10 @@ def salvage(path: Path, topics: Iterable[str] | None = None) -> tuple[list[RawMe
 
 def decode_block(data: bytes) -> tuple[list[str], np.ndarray, np.ndarray]:
     """One telemetry block: the column names other than t_ns, t_ns (int64, [rows]) and the
-    [columns, rows] float32 matrix of those columns (float64 blocks of older files are converted)."""
+    [columns, rows] float32 matrix of those columns (float64 blocks of older files are converted,
+    their column names mapped to today's)."""
     block = schemas.TelemetryBlock.FromString(data)
-    names = list(block.column_names)
+    names = [LEGACY_BLOCK_COLUMNS.get(name, name) for name in block.column_names]
     if block.values_f4 or not block.values:
         return names, np.frombuffer(block.t_ns, dtype="<i8"), np.frombuffer(block.values_f4, dtype="<f4").reshape(len(names), block.rows)
     matrix = np.frombuffer(block.values, dtype="<f8").reshape(len(names), block.rows)
@@ -270,14 +274,37 @@ def read_rollout(path: str | Path, *, telemetry: bool = True) -> RolloutData:
             order = np.argsort(t_ns, kind="stable")
             t_ns, matrix = t_ns[order], matrix[:, order]
         data.telemetry_matrix, data.telemetry_names = matrix, names
-        data.telemetry = {"t_ns": t_ns, **{name: matrix[k].astype(np.int64) if name in INTEGER_COLUMNS else matrix[k]
-                                           for k, name in enumerate(names)}}
+        data.signals = file_signals(metadata.get(SIGNALS_METADATA), ["t_ns", *names], path)
+        integers = {c for s in data.signals if s.dtype == "int64" for c in s.columns}
+        data.telemetry = {"t_ns": t_ns}
+        for k, name in enumerate(names):
+            column = matrix[k]
+            # integers as int64 where every row has one (a NULL integer stays a NaN float)
+            data.telemetry[name] = column.astype(np.int64) if name in integers and not np.isnan(column).any() else column
     data.episodes = [decode_episode(m.data) for m in messages if m.topic == TRAIN_TOPICS["episodes"]]
     data.events = sorted((decode_event(m.data) for m in messages if m.topic == TOPICS["events"]), key=lambda e: (e["t_ns"], e["step"]))
     return data
 
 
-def read_track(path: str | Path, name: str = ""):  # noqa: ANN201 - a sim.track.TrackSpec or None
+def file_signals(record: dict[str, str] | None, columns: list[str], path: Path) -> SignalSet:
+    """The signals of a file: its ``signals`` record, or (files before 2026-12-16) the standard
+    signals whose columns its blocks carry."""
+    if record:
+        try:
+            signals = SignalSet(Signal.from_declaration(json.loads(text)) for text in record.values())
+        except (ValueError, TypeError, KeyError) as exc:
+            raise ValueError(f"{path}: bad '{SIGNALS_METADATA}' record: {exc}") from exc
+        if set(signals.columns) != set(columns):
+            raise ValueError(f"{path}: telemetry blocks carry columns {sorted(set(columns) ^ set(signals.columns))} "
+                             f"that the '{SIGNALS_METADATA}' record does not declare, or lack declared ones")
+        return signals
+    unknown = [c for c in columns if c not in TELEMETRY.by_column]
+    if unknown:
+        raise ValueError(f"{path}: telemetry columns {unknown} are neither standard nor declared")
+    return TELEMETRY.select({TELEMETRY.by_column[c].name for c in columns})
+
+
+def read_track(path: str | Path, name: str = ""):
     """The track attached to a rollout file (``track.yaml``), else the registered track ``name``, else None."""
     import tempfile
 

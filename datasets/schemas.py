@@ -1,6 +1,7 @@
 """The platform's own protobuf schemas (package ``racing``), built at run time — no protoc step.
 
-``racing.Telemetry`` (one message per drone per control step), ``racing.TelemetryBlock`` (the same
+``racing.Telemetry`` (one message per drone per control step, its fields derived from the file's
+signals, :mod:`sim.signals`), ``racing.TelemetryBlock`` (the same
 signals for a second of steps, columnar, for the indexer), ``racing.RaceEvent`` (gate passed,
 crash, lap completed, finished) and ``racing.ArrayBlock`` (training batches: named arrays for all
 envs of one batch step) and ``racing.EpisodeSummary`` (one per finished training episode). :data:`FILE_DESCRIPTOR_SET` is what MCAP Schema records carry, so any
@@ -13,7 +14,11 @@ encode a whole batch of messages with numpy.
 
 from __future__ import annotations
 
+import functools
+
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+from sim.signals import TELEMETRY, SignalSet
 
 PACKAGE = "racing"
 FDP = descriptor_pb2.FieldDescriptorProto
@@ -24,24 +29,6 @@ _MESSAGES: dict[str, list[tuple[str, int, int, str]]] = {
                 ("z", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, "")],
     "Quaternion": [("x", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""), ("y", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
                    ("z", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""), ("w", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, "")],
-    "Telemetry": [
-        ("t_ns", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
-        ("step", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
-        ("position_m", FDP.TYPE_MESSAGE, FDP.LABEL_OPTIONAL, ".racing.Vector3"),
-        ("velocity_mps", FDP.TYPE_MESSAGE, FDP.LABEL_OPTIONAL, ".racing.Vector3"),
-        ("orientation_xyzw", FDP.TYPE_MESSAGE, FDP.LABEL_OPTIONAL, ".racing.Quaternion"),
-        ("body_rates_radps", FDP.TYPE_MESSAGE, FDP.LABEL_OPTIONAL, ".racing.Vector3"),
-        ("collective_thrust_cmd_mps2", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
-        ("body_rates_cmd_radps", FDP.TYPE_MESSAGE, FDP.LABEL_OPTIONAL, ".racing.Vector3"),
-        ("motor_thrust_n", FDP.TYPE_DOUBLE, FDP.LABEL_REPEATED, ""),
-        ("motor_throttle", FDP.TYPE_DOUBLE, FDP.LABEL_REPEATED, ""),
-        ("battery_voltage_v", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
-        ("battery_current_a", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
-        ("reward", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
-        ("target_gate", FDP.TYPE_SFIXED32, FDP.LABEL_OPTIONAL, ""),
-        ("lap_index", FDP.TYPE_SFIXED32, FDP.LABEL_OPTIONAL, ""),
-        ("speed_mps", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
-    ],
     "Array": [
         ("name", FDP.TYPE_STRING, FDP.LABEL_OPTIONAL, ""),
         ("dtype", FDP.TYPE_STRING, FDP.LABEL_OPTIONAL, ""),
@@ -94,9 +81,26 @@ _MESSAGES: dict[str, list[tuple[str, int, int, str]]] = {
 }
 
 
-def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
+_SHAPE_TYPES = {"vector3": ".racing.Vector3", "quaternion": ".racing.Quaternion"}
+
+
+def telemetry_fields(signals: SignalSet) -> list[tuple[str, int, int, str]]:
+    """``racing.Telemetry``'s fields for ``signals``, one per signal, numbered in the set's order."""
+    fields = []
+    for signal in signals:
+        if signal.shape in _SHAPE_TYPES:
+            fields.append((signal.name, FDP.TYPE_MESSAGE, FDP.LABEL_OPTIONAL, _SHAPE_TYPES[signal.shape]))
+        elif signal.shape == "per_motor":
+            fields.append((signal.name, FDP.TYPE_DOUBLE, FDP.LABEL_REPEATED, ""))
+        else:
+            ftype = FDP.TYPE_SFIXED64 if signal.dtype == "int64" else FDP.TYPE_DOUBLE
+            fields.append((signal.name, ftype, FDP.LABEL_OPTIONAL, ""))
+    return fields
+
+
+def _file_descriptor(signals: SignalSet) -> descriptor_pb2.FileDescriptorProto:
     fd = descriptor_pb2.FileDescriptorProto(name="racing/racing.proto", package=PACKAGE, syntax="proto3")
-    for message_name, fields in _MESSAGES.items():
+    for message_name, fields in {**_MESSAGES, "Telemetry": telemetry_fields(signals)}.items():
         message = fd.message_type.add(name=message_name)
         for number, (name, ftype, label, type_name) in enumerate(fields, start=1):
             field = message.field.add(name=name, number=number, type=ftype, label=label, json_name=name)
@@ -107,18 +111,26 @@ def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     return fd
 
 
-FILE_DESCRIPTOR = _file_descriptor()
-FILE_DESCRIPTOR_SET: bytes = descriptor_pb2.FileDescriptorSet(file=[FILE_DESCRIPTOR]).SerializeToString()
-_POOL = descriptor_pool.DescriptorPool()
-_POOL.Add(FILE_DESCRIPTOR)
+@functools.lru_cache(maxsize=32)
+def _pool(signals: SignalSet) -> tuple[descriptor_pool.DescriptorPool, bytes]:
+    fd = _file_descriptor(signals)
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(fd)
+    return pool, descriptor_pb2.FileDescriptorSet(file=[fd]).SerializeToString()
 
 
-def message_class(name: str) -> type:
-    """The generated protobuf class of ``racing.<name>``."""
-    return message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.{name}"))
+def file_descriptor_set(signals: SignalSet = TELEMETRY) -> bytes:
+    """What the MCAP Schema records of a file with ``signals`` carry (every ``racing`` message)."""
+    return _pool(signals)[1]
 
 
-Telemetry = message_class("Telemetry")
+def message_class(name: str, signals: SignalSet = TELEMETRY) -> type:
+    """The generated protobuf class of ``racing.<name>`` (Telemetry: for ``signals``)."""
+    return message_factory.GetMessageClass(_pool(signals)[0].FindMessageTypeByName(f"{PACKAGE}.{name}"))
+
+
+FILE_DESCRIPTOR_SET: bytes = file_descriptor_set()
+Telemetry = message_class("Telemetry")  # with every standard signal
 TelemetryBlock = message_class("TelemetryBlock")
 ArrayBlock = message_class("ArrayBlock")
 RaceEvent = message_class("RaceEvent")

@@ -1,6 +1,7 @@
 """The Parquet tables of the index: their schemas (the SQL contract of DESIGN.md).
 
-Telemetry values are stored as float32 (micrometres at 100 m, well below any sensor's noise) to
+The ``telemetry`` schema derives from the signal declarations (:mod:`sim.signals`). Telemetry
+values are stored as float32 (micrometres at 100 m, well below any sensor's noise) to
 halve what the indexer writes and DuckDB scans; times are int64 nanoseconds.
 """
 
@@ -8,10 +9,26 @@ from __future__ import annotations
 
 import pyarrow as pa
 
+from sim.signals import TELEMETRY, SignalSet
+
 ROLLOUT_COLUMNS = [
     ("rollout_id", pa.string()), ("run_id", pa.string()), ("controller", pa.string()), ("pilot", pa.string()),
     ("pilot_kind", pa.string()), ("model", pa.string()), ("track", pa.string()),
 ]
+
+_ARROW_TYPES = {"float32": pa.float32(), "int64": pa.int64()}
+
+
+def telemetry_schema(signals: SignalSet) -> pa.Schema:
+    """The ``telemetry`` table for ``signals``: the rollout key columns, then every signal's columns
+    (with its unit, frame and description as field metadata, which pyarrow and polars show)."""
+    fields = [pa.field(name, dtype) for name, dtype in ROLLOUT_COLUMNS]
+    for signal in signals:
+        meta = {"signal": signal.name, "unit": signal.unit, "frame": signal.frame, "description": signal.description}
+        for column in signal.columns:
+            fields.append(pa.field(column, _ARROW_TYPES[signal.dtype], nullable=signal.nullable, metadata=meta))
+    return pa.schema(fields)
+
 
 SCHEMAS: dict[str, pa.Schema] = {
     "experiments": pa.schema([("n_runs", pa.int64()), ("n_rollouts", pa.int64()), ("kinds", pa.string()),
@@ -35,28 +52,9 @@ SCHEMAS: dict[str, pa.Schema] = {
         *ROLLOUT_COLUMNS, ("lap_id", pa.string()), ("lap_index", pa.int64()), ("gate_index", pa.int64()),
         ("t_ns", pa.int64()), ("speed_mps", pa.float64()), ("margin_m", pa.float64()),
     ]),
-    "telemetry": pa.schema([
-        *ROLLOUT_COLUMNS, ("lap_index", pa.int64()), ("t_ns", pa.int64()), ("step", pa.int64()),
-        ("px_m", pa.float32()), ("py_m", pa.float32()), ("pz_m", pa.float32()),
-        ("vx_mps", pa.float32()), ("vy_mps", pa.float32()), ("vz_mps", pa.float32()), ("speed_mps", pa.float32()),
-        ("qx", pa.float32()), ("qy", pa.float32()), ("qz", pa.float32()), ("qw", pa.float32()),
-        ("wx_radps", pa.float32()), ("wy_radps", pa.float32()), ("wz_radps", pa.float32()),
-        ("collective_cmd_mps2", pa.float32()), ("wx_cmd_radps", pa.float32()), ("wy_cmd_radps", pa.float32()),
-        ("wz_cmd_radps", pa.float32()),
-        ("thrust0_n", pa.float32()), ("thrust1_n", pa.float32()), ("thrust2_n", pa.float32()), ("thrust3_n", pa.float32()),
-        ("throttle0", pa.float32()), ("throttle1", pa.float32()), ("throttle2", pa.float32()), ("throttle3", pa.float32()),
-        ("voltage_v", pa.float32()), ("current_a", pa.float32()), ("reward", pa.float32()), ("target_gate", pa.int64()),
-    ]),
+    "telemetry": telemetry_schema(TELEMETRY),
     "index_errors": pa.schema([("run_id", pa.string()), ("path", pa.string()), ("error", pa.string())]),
 }
 
 TABLES = tuple(SCHEMAS)
 
-# telemetry block column -> telemetry table column
-TELEMETRY_RENAMES = {
-    "px": "px_m", "py": "py_m", "pz": "pz_m", "vx": "vx_mps", "vy": "vy_mps", "vz": "vz_mps",
-    "wx": "wx_radps", "wy": "wy_radps", "wz": "wz_radps", "collective_cmd": "collective_cmd_mps2",
-    "wcmdx": "wx_cmd_radps", "wcmdy": "wy_cmd_radps", "wcmdz": "wz_cmd_radps",
-    "f0": "thrust0_n", "f1": "thrust1_n", "f2": "thrust2_n", "f3": "thrust3_n",
-    "u0": "throttle0", "u1": "throttle1", "u2": "throttle2", "u3": "throttle3",
-}

@@ -22,9 +22,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from datasets import schemas
+from datasets.contract import TRAIN_TOPICS
 from datasets.writer import RUN_METADATA, RolloutInfo, write_options
-
-from datasets.contract import TRAIN_TOPICS  # noqa: E402 - re-exported
 
 
 class TrainingLogPolicy(BaseModel):

@@ -1,17 +1,26 @@
-"""Stream rollouts into MCAP files: one file per rollout, all rollouts of a batched env at once.
+"""Stream rollouts into MCAP files: one file per rollout, all rollouts of a batched source at once.
+
+:class:`RolloutWriter` takes named signals (:mod:`sim.signals`) and race events, batched over the
+rollouts it writes; it knows nothing of where they come from. The simulator
+(:class:`datasets.sim_source.RolloutLogger`), the flight stack and importers all feed it, so every
+file has the same form and the indexer computes laps, gate passes, saturation and voltage metrics
+with the same code whatever the source. A source declares the signals it produces; a file carries
+exactly those (its ``racing.Telemetry`` schema and its blocks) plus the ones the writer fills
+itself (``t_ns``, ``step``, ``lap_index``, ``speed_mps``), and a metadata record ``signals`` with
+their declarations.
 
 Channels of every rollout file (DESIGN.md, MCAP contract):
 
-    /tf                      foxglove.FrameTransform (world -> base_link), every control step
-    /drone/pose              foxglove.PoseInFrame, every control step
+    /tf                      foxglove.FrameTransform (world -> base_link), every step (if the source has a pose)
+    /drone/pose              foxglove.PoseInFrame, every step (if the source has a pose)
     /track/gates             foxglove.SceneUpdate, once (each gate frame as four bars)
     /drone/telemetry         racing.Telemetry, every control step
     /drone/telemetry_block   racing.TelemetryBlock: the same signals, columnar, one per second
     /race/events             racing.RaceEvent: gate passed, crash, lap completed, finished, timeout
 
-plus a metadata record ``run`` and attachments (the spec, the track file). Message times are
-simulated time since the rollout began (``t_ns``; real time for flights). Every ``flush_every_s``
-of simulated time the writer closes the chunk of per-step messages, writes that second's events
+plus the metadata records ``run`` and ``signals`` and attachments (the spec, the track file). Message times are
+the rows' ``t_ns``: simulated time since the rollout began, measured time for flights and imports.
+Every ``flush_every_s`` of the nominal period the writer closes the chunk of per-step messages, writes that second's events
 and telemetry block and closes their chunk too: a killed process loses at most the last second,
 and readers that want only blocks and events (the indexer) decompress only their small chunks. Writers cannot be pickled: create them in the
 process that runs the rollouts.
@@ -19,30 +28,56 @@ process that runs the rollouts.
 
 from __future__ import annotations
 
+import json
 import math
 import os
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import foxglove
 import foxglove.messages as fm
 import numpy as np
-import torch
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
 from datasets import schemas
-from datasets.fixed_encoding import FRAME_TRANSFORM, POSE_IN_FRAME, TELEMETRY, Layout
-from sim.quadrotor import QuadParams, QuadState
-from sim.race import StepInfo
-from sim.task import CrashReason
+from datasets.contract import RUN_METADATA, SIGNALS_METADATA, TOPICS
+from datasets.fixed_encoding import FRAME_TRANSFORM, POSE_IN_FRAME, Layout, telemetry_layout
+from sim.signals import TELEMETRY, Signal, SignalSet
 from sim.track import TrackSpec
 
-from datasets.contract import BLOCK_COLUMNS, INTEGER_COLUMNS, RUN_METADATA, TOPICS  # noqa: E402, F401 - re-exported
-# the three per-step messages side by side in one row: one vectorised encoding per step
-_STEP_MESSAGES = Layout(FRAME_TRANSFORM.segments, POSE_IN_FRAME.segments, TELEMETRY.segments)
-_TF_END = FRAME_TRANSFORM.length
-_POSE_END = _TF_END + POSE_IN_FRAME.length
-_ENCODE_STEP = _STEP_MESSAGES.matrix_encoder([*BLOCK_COLUMNS, "t_sec", "t_nsec"])
+EVENT_KINDS = ("gate_passed", "lap_completed", "crash", "finished", "timeout")
+
+
+def file_signals(produces: Iterable[str | Signal]) -> SignalSet:
+    """The signals of a file whose source produces ``produces`` (standard names, or a source's own
+    :class:`Signal` declarations): those plus the writer's own (t_ns, step, lap_index, and
+    speed_mps where there is a velocity), standard ones in their order."""
+    names, extra = {"t_ns", "step", "lap_index"}, []
+    for item in produces:
+        if isinstance(item, Signal):
+            extra.append(item)
+        elif item in TELEMETRY:
+            names.add(item)
+        else:
+            raise KeyError(f"unknown signal {item!r}: declare it in sim.signals.TELEMETRY or pass its Signal; "
+                           f"known: {', '.join(TELEMETRY.by_name)}")
+    if "velocity_mps" in names:
+        names.add("speed_mps")  # derived by the writer unless the source gives it
+    return TELEMETRY.select(names).extend(*extra)
+
+
+class _StepEncoder:
+    """The per-step messages of a file's signals (tf, pose when it has a pose, telemetry) side by
+    side in one row: one vectorised encoding for a whole second of steps."""
+
+    def __init__(self, signals: SignalSet) -> None:
+        telemetry = telemetry_layout(signals)
+        self.has_pose = "position_m" in signals and "orientation_xyzw" in signals
+        parts = [FRAME_TRANSFORM.segments, POSE_IN_FRAME.segments] if self.has_pose else []
+        self.tf_end = FRAME_TRANSFORM.length if self.has_pose else 0
+        self.pose_end = self.tf_end + (POSE_IN_FRAME.length if self.has_pose else 0)
+        self.encode = Layout(*parts, telemetry.segments).matrix_encoder([*signals.columns, "t_sec", "t_nsec"])
 
 
 @dataclass
@@ -95,26 +130,29 @@ def gate_scene(track: TrackSpec) -> fm.SceneUpdate:
 
 
 class _RolloutFile:
-    def __init__(self, path: Path, info: RolloutInfo, track: TrackSpec, attachments: dict[str, tuple[str, bytes]],
-                 options: MCAPWriteOptions) -> None:
+    def __init__(self, path: Path, info: RolloutInfo, track: TrackSpec, signals: SignalSet,
+                 attachments: dict[str, tuple[str, bytes]], options: MCAPWriteOptions, has_pose: bool) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self.context = foxglove.Context()
         self.writer = foxglove.open_mcap(str(path), allow_overwrite=True, context=self.context, writer_options=options)
         self.writer.write_metadata(RUN_METADATA, info.record())
+        self.writer.write_metadata(SIGNALS_METADATA, {s.name: json.dumps(s.declaration()) for s in signals})
         for name, (media_type, data) in attachments.items():
             self.writer.attach(log_time=0, create_time=0, name=name, media_type=media_type, data=data)
         ctx = self.context
-        self.tf = foxglove.Channel(TOPICS["tf"], schema=fm.FrameTransform.get_schema(), message_encoding="protobuf", context=ctx)
-        self.pose = foxglove.Channel(TOPICS["pose"], schema=fm.PoseInFrame.get_schema(), message_encoding="protobuf", context=ctx)
-        pb = foxglove.Schema(name="racing.Telemetry", encoding="protobuf", data=schemas.FILE_DESCRIPTOR_SET)
-        self.telemetry = foxglove.Channel(TOPICS["telemetry"], schema=pb, message_encoding="protobuf", context=ctx)
-        self.block = foxglove.Channel(
-            TOPICS["block"], message_encoding="protobuf", context=ctx,
-            schema=foxglove.Schema(name="racing.TelemetryBlock", encoding="protobuf", data=schemas.FILE_DESCRIPTOR_SET))
-        self.events = foxglove.Channel(
-            TOPICS["events"], message_encoding="protobuf", context=ctx,
-            schema=foxglove.Schema(name="racing.RaceEvent", encoding="protobuf", data=schemas.FILE_DESCRIPTOR_SET))
+        if has_pose:
+            self.tf = foxglove.Channel(TOPICS["tf"], schema=fm.FrameTransform.get_schema(), message_encoding="protobuf", context=ctx)
+            self.pose = foxglove.Channel(TOPICS["pose"], schema=fm.PoseInFrame.get_schema(), message_encoding="protobuf", context=ctx)
+        fds = schemas.file_descriptor_set(signals)
+
+        def channel(topic: str, message: str) -> foxglove.Channel:
+            schema = foxglove.Schema(name=f"racing.{message}", encoding="protobuf", data=fds)
+            return foxglove.Channel(topic, schema=schema, message_encoding="protobuf", context=ctx)
+
+        self.telemetry = channel(TOPICS["telemetry"], "Telemetry")
+        self.block = channel(TOPICS["block"], "TelemetryBlock")
+        self.events = channel(TOPICS["events"], "RaceEvent")
         gates = foxglove.channels.SceneUpdateChannel(TOPICS["gates"], context=ctx)
         gates.log(gate_scene(track), log_time=0)
         self.pending_events: list[tuple[bytes, int]] = []
@@ -127,22 +165,25 @@ class _RolloutFile:
 
 
 class _Sink:
-    """The file side of a RolloutLogger: per-step matrices and events in, MCAP files out (numpy only)."""
+    """The file side of a RolloutWriter: per-step matrices and events in, MCAP files out (numpy only)."""
 
-    def __init__(self, paths: list[Path], infos: list[RolloutInfo], track: TrackSpec, *, control_dt_s: float,
-                 attachments: dict[str, tuple[str, bytes]], flush_every_s: float, compression: str) -> None:
+    def __init__(self, paths: list[Path], infos: list[RolloutInfo], track: TrackSpec, signals: SignalSet, *,
+                 period_s: float, attachments: dict[str, tuple[str, bytes]], flush_every_s: float, compression: str) -> None:
         options = write_options(compression=compression)
-        self.files = [_RolloutFile(Path(p), info, track, attachments, options) for p, info in zip(paths, infos, strict=True)]
+        self.signals = signals
+        self.step_encoder = _StepEncoder(signals)
+        self.files = [_RolloutFile(Path(p), info, track, signals, attachments, options, self.step_encoder.has_pose)
+                      for p, info in zip(paths, infos, strict=True)]
         self.n = len(self.files)
-        self.block_steps = max(1, int(round(flush_every_s / control_dt_s)))
+        self.block_steps = max(1, int(round(flush_every_s / period_s)))
         # the current second of telemetry: [block_steps, n, columns], and which rollouts were live
-        self._block = np.empty((self.block_steps, self.n, len(BLOCK_COLUMNS)))
+        self._block = np.empty((self.block_steps, self.n, len(signals.columns)))
         self._block_live = np.zeros((self.block_steps, self.n), dtype=bool)
         self._block_len = 0
         self.open = np.ones(self.n, dtype=bool)
 
     def next_row(self) -> np.ndarray:
-        """The [n, len(BLOCK_COLUMNS)] matrix of the next step, to fill in place, then :meth:`commit`."""
+        """The [n, columns] matrix of the next step, to fill in place, then :meth:`commit`."""
         return self._block[self._block_len]
 
     def commit(self, active: np.ndarray, events: list[tuple[int, bytes, int]]) -> None:
@@ -165,24 +206,31 @@ class _Sink:
         if count == 0 or targets.size == 0:
             return
         values = self._block[:count][:, targets]  # [steps, k, columns]
-        t_ns = values[:, 0, 0].astype(np.int64)
+        t_ns = values[..., 0].astype(np.int64)  # [steps, k]: per rollout (measured times may differ)
         stamped = np.empty((count, targets.size, values.shape[2] + 2))
         stamped[..., :-2] = values
-        stamped[..., -2] = (t_ns // 1_000_000_000)[:, None]
-        stamped[..., -1] = (t_ns % 1_000_000_000)[:, None]
-        encoded = _ENCODE_STEP(stamped.reshape(-1, stamped.shape[2])).reshape(count, targets.size, -1)
-        width = encoded.shape[2]
+        stamped[..., -2] = t_ns // 1_000_000_000
+        stamped[..., -1] = t_ns % 1_000_000_000
+        encoder = self.step_encoder
+        encoded = encoder.encode(stamped.reshape(-1, stamped.shape[2])).reshape(count, targets.size, -1)
+        width, tf_end, pose_end = encoded.shape[2], encoder.tf_end, encoder.pose_end
         live = self._block_live[:count][:, targets]
-        times = t_ns.tolist()
         for k, i in enumerate(targets.tolist()):
             rollout = self.files[i]
-            tf, pose, telemetry = rollout.tf.base.log, rollout.pose.base.log, rollout.telemetry.base.log
+            telemetry = rollout.telemetry.base.log
             data = encoded[:, k].tobytes()
-            for step in np.flatnonzero(live[:, k]).tolist():
-                at, time_ns = step * width, times[step]
-                tf(data[at : at + _TF_END], time_ns, None)
-                pose(data[at + _TF_END : at + _POSE_END], time_ns, None)
-                telemetry(data[at + _POSE_END : at + width], time_ns, None)
+            times = t_ns[:, k].tolist()
+            if encoder.has_pose:
+                tf, pose = rollout.tf.base.log, rollout.pose.base.log
+                for step in np.flatnonzero(live[:, k]).tolist():
+                    at, time_ns = step * width, times[step]
+                    tf(data[at : at + tf_end], time_ns, None)
+                    pose(data[at + tf_end : at + pose_end], time_ns, None)
+                    telemetry(data[at + pose_end : at + width], time_ns, None)
+            else:
+                for step in np.flatnonzero(live[:, k]).tolist():
+                    at = step * width
+                    telemetry(data[at : at + width], times[step], None)
 
     def _write_blocks(self, *, flush: bool, only: np.ndarray | None = None) -> None:
         """Per rollout: the stored steps' messages in one chunk, then pending events and the telemetry block."""
@@ -190,6 +238,7 @@ class _Sink:
         has_events = np.array([bool(f.pending_events) for f in self.files])
         targets = np.flatnonzero((live.any(0) | has_events) & self.open) if only is None else only
         self._write_steps(targets)
+        names = list(self.signals.columns[1:])
         for i in targets:
             rollout = self.files[i]
             rollout.writer.flush()  # close the chunk of per-step messages
@@ -201,7 +250,7 @@ class _Sink:
                 values = self._block[: self._block_len][rows, i]
                 t_ns = values[:, 0].astype("<i8")  # exact; every other signal as float32 (far below any noise)
                 block = schemas.TelemetryBlock(t_ns_first=int(t_ns[0]), t_ns_last=int(t_ns[-1]), rows=values.shape[0],
-                                               column_names=BLOCK_COLUMNS[1:], t_ns=t_ns.tobytes(),
+                                               column_names=names, t_ns=t_ns.tobytes(),
                                                values_f4=np.ascontiguousarray(values[:, 1:].T, dtype="<f4").tobytes())
                 rollout.block.log(block.SerializeToString(), log_time=block.t_ns_last)
             if flush:
@@ -223,119 +272,108 @@ class _Sink:
         self.end(np.flatnonzero(self.open), [])
 
 
-class RolloutLogger:
-    """Streams N rollouts (one per env of a batched env) into N MCAP files.
+class RolloutWriter:
+    """Writes N rollouts (one MCAP file each) from named signals and race events.
 
-    Call :meth:`log_reset` once with the initial state, :meth:`log_step` after every env step,
-    and :meth:`end` for each rollout that has finished (or :meth:`close` for all).
+    Per row (one step of every live rollout): call :meth:`event` for what happened in it, then
+    :meth:`log` with its signal values; :meth:`end` finishes rollouts, :meth:`close` all.
 
-    The front turns tensors into one float64 matrix per step and event records; the :class:`_Sink`
-    encodes and writes them (a separate object, so it can move to a writer process later).
+        writer = RolloutWriter(paths, infos, track, produces=["position_m", "velocity_mps"], period_s=0.01)
+        writer.log(t_ns, {"position_m": p, "velocity_mps": v})    # [N, 3] arrays; [N] for scalars
+
+    ``produces``: the signals the source has, by their names in :data:`sim.signals.TELEMETRY` or as
+    the source's own :class:`~sim.signals.Signal` declarations; every other standard signal is
+    NULL in the index. The writer fills ``t_ns`` (given to :meth:`log`), ``step`` (rows logged
+    before), ``lap_index`` (``lap_completed`` events so far) and ``speed_mps`` (from velocity,
+    unless the source gives it). ``period_s`` is the nominal time between rows: a block is written
+    every ``flush_every_s / period_s`` rows, so a killed process loses at most that much.
 
     Chunks are lz4 by default: closing a second's chunk costs a third of zstd's time inside the
-    rollout loop, for files about 1.5x larger (``compression="zstd"`` for archives).
+    rollout loop, for files about 1.5x larger (``compression="zstd"`` for archives). Writers
+    cannot be pickled: create them in the process that writes.
     """
 
-    def __init__(
-        self,
-        paths: list[Path],
-        infos: list[RolloutInfo],
-        track: TrackSpec,
-        *,
-        control_dt_s: float,
-        attachments: dict[str, tuple[str, bytes]] | None = None,
-        flush_every_s: float = 1.0,
-        compression: str = "lz4",
-    ) -> None:
+    def __init__(self, paths: list[Path], infos: list[RolloutInfo], track: TrackSpec, *,
+                 produces: Iterable[str | Signal], period_s: float, attachments: dict[str, tuple[str, bytes]] | None = None,
+                 flush_every_s: float = 1.0, compression: str = "lz4") -> None:
         if len(paths) != len(infos):
             raise ValueError("one RolloutInfo per path")
         self.n = len(paths)
-        self.dt_ns = int(round(control_dt_s * 1e9))
-        self.step = 0
+        produces = list(produces)
+        produced = {p.name if isinstance(p, Signal) else p for p in produces}
+        owned = produced & {"t_ns", "step", "lap_index"}
+        if owned:
+            raise ValueError(f"{sorted(owned)}: the writer fills these itself; a source does not produce them")
+        self.signals = file_signals(produces)
+        self.inputs = tuple(s.name for s in self.signals if s.name in produced)
+        self._derive_speed = "speed_mps" not in self.inputs and "velocity_mps" in self.signals
+        self._slots = [(name, self.signals.slices[name]) for name in self.inputs]
+        self._lap_column = self.signals.slices["lap_index"].start
+        if self._derive_speed:
+            self._speed_column = self.signals.slices["speed_mps"].start
+            self._velocity = self.signals.slices["velocity_mps"]
+        self.rows = 0  # rows logged (the next row's step)
         self.active = np.ones(self.n, dtype=bool)
         self.laps = np.zeros(self.n, dtype=np.int64)
+        self.last_t_ns = np.zeros(self.n, dtype=np.int64)
         self._events_out: list[tuple[int, bytes, int]] = []
-        self._f_max: torch.Tensor | None = None
-        self._sink = _Sink([Path(p) for p in paths], list(infos), track, control_dt_s=control_dt_s,
+        self._sink = _Sink([Path(p) for p in paths], list(infos), track, self.signals, period_s=period_s,
                            attachments=attachments or {}, flush_every_s=flush_every_s, compression=compression)
 
-    # -- per step ------------------------------------------------------------------------------
+    def log(self, t_ns: int | np.ndarray, values: Mapping[str, np.ndarray], *, active: np.ndarray | None = None) -> None:
+        """One row for every active rollout (``active``: [N] bool, default all not ended).
 
-    def log_reset(self, state: QuadState, params: QuadParams) -> None:
-        zero = torch.zeros(self.n, 1, dtype=params.mass_kg.dtype)
-        self._log(state, params, state.command_history[:, 0], zero, None, self.active.copy())
-
-    def log_step(self, state: QuadState, params: QuadParams, command: torch.Tensor, reward: torch.Tensor, info: StepInfo) -> None:
-        """Log the state after a step for every active rollout, and its race events."""
-        self.step += 1
-        self._log(state, params, command, reward[:, None], info, self.active.copy())
-
-    def _log(self, state: QuadState, params: QuadParams, command: torch.Tensor, reward: torch.Tensor,
-             info: StepInfo | None, active: np.ndarray) -> None:
-        t_ns = self.step * self.dt_ns
-        if self._f_max is None:  # per rollout and fixed while it runs: taken once
-            self._f_max = (params.thrust_max_n * params.thrust_scale)[:, None]
-        motors = state.motor_thrust_n
-        if info is None:
-            flags = (torch.full((self.n, 4), -1.0, dtype=motors.dtype),)  # target gate -1, no events
-        else:  # cat promotes the integer and boolean columns
-            flags = (info.next_gate[:, None], info.gate_passed[:, None], info.success[:, None], info.crash_reason[:, None])
-        # one tensor, one copy out of torch per step: the simulator's loop pays for little else
-        xn = torch.cat((*state[:4], command, motors, motors / self._f_max, reward, *flags), -1).detach().cpu().numpy()
-        if info is not None and xn[:, 27:30].any():  # gate passed, finished, crash reason
-            self._events(info, active)
+        ``values``: every produced signal by name, [N] for a scalar, [N, width] otherwise; NaN
+        marks a value missing in a row (NULL in the index).
+        """
+        if values.keys() != set(self.inputs):
+            missing, unknown = set(self.inputs) - values.keys(), values.keys() - set(self.inputs)
+            raise KeyError(f"signals: missing {sorted(missing)}, not declared {sorted(unknown)} (declared: {list(self.inputs)})")
+        live = self.active.copy() if active is None else np.asarray(active, dtype=bool) & self.active
         m = self._sink.next_row()  # written in place, into the second's block
-        m[:, 0], m[:, 1] = t_ns, self.step
-        m[:, 2:27] = xn[:, :25]  # p v q w (13), command (4), motor thrust (4), throttle (4)
-        m[:, 27:29] = np.nan  # nominal model: no battery
-        m[:, 29:31] = xn[:, 25:27]  # reward, target gate
-        m[:, 31] = self.laps
-        m[:, 32] = np.sqrt((xn[:, 3:6] ** 2).sum(1))
+        m[:, 0] = t_ns
+        m[:, 1] = self.rows
+        for name, where in self._slots:
+            value = values[name]
+            m[:, where] = value if value.ndim == 2 else value[:, None]
+        m[:, self._lap_column] = self.laps
+        if self._derive_speed:
+            v = m[:, self._velocity]
+            m[:, self._speed_column] = np.sqrt((v * v).sum(1))
+        self.last_t_ns = np.where(live, m[:, 0].astype(np.int64), self.last_t_ns)
+        self.rows += 1
         events, self._events_out = self._events_out, []
-        self._sink.commit(active, events)
+        self._sink.commit(live, events)
 
-    def _events(self, info: StepInfo, active: np.ndarray) -> None:
-        """The race events of a step in which something happened (the caller checked)."""
-        passed = info.gate_passed.cpu().numpy() & active
-        crash = info.crash_reason.cpu().numpy()
-        lap = info.lap_completed.cpu().numpy() & active
-        success = info.success.cpu().numpy() & active
-        t_ns = self.step * self.dt_ns
-        pass_t = info.pass_time_s.cpu().double().numpy()
-        for i in np.flatnonzero(passed):
-            event_t = int(round(pass_t[i] * 1e9))
-            self._event(i, schemas.RaceEvent(t_ns=event_t, step=self.step, kind="gate_passed",
-                        gate_index=int(info.passed_gate[i]), speed_mps=float(info.pass_speed_mps[i]),
-                        margin_m=float(info.pass_margin_m[i]), lap_index=int(self.laps[i])), event_t)
-            if lap[i]:
-                self._event(i, schemas.RaceEvent(t_ns=event_t, step=self.step, kind="lap_completed",
-                            lap_index=int(self.laps[i]), lap_time_s=float(info.lap_time_s[i]),
-                            lap_timed=bool(info.lap_timed[i])), event_t)
-                self.laps[i] += 1
-        for i in np.flatnonzero((crash != 0) & active):
-            self._event(i, schemas.RaceEvent(t_ns=t_ns, step=self.step, kind="crash",
-                        crash_reason=CrashReason(int(crash[i])).label, lap_index=int(self.laps[i])), t_ns)
-        for i in np.flatnonzero(success):
-            self._event(i, schemas.RaceEvent(t_ns=t_ns, step=self.step, kind="finished", lap_index=int(self.laps[i])), t_ns)
+    def event(self, i: int, kind: str, t_ns: int, **fields: object) -> None:
+        """A race event of rollout ``i`` in the row about to be logged: ``gate_passed`` (gate_index,
+        speed_mps, margin_m), ``lap_completed`` (lap_time_s, lap_timed), ``crash`` (crash_reason),
+        ``finished``, ``timeout``. The writer adds the step and the lap index."""
+        if kind not in EVENT_KINDS:
+            raise ValueError(f"unknown event kind {kind!r}; known: {', '.join(EVENT_KINDS)}")
+        i = int(i)
+        event = schemas.RaceEvent(t_ns=int(t_ns), step=self.rows, kind=kind, lap_index=int(self.laps[i]), **fields)
+        self._events_out.append((i, event.SerializeToString(), int(t_ns)))
+        if kind == "lap_completed":
+            self.laps[i] += 1
 
-    def _event(self, i: int, event: object, t_ns: int) -> None:
-        self._events_out.append((int(i), event.SerializeToString(), t_ns))
-
-    # -- ending --------------------------------------------------------------------------------
-
-    def end(self, indices: list[int] | np.ndarray, *, outcome: list[str] | None = None) -> None:
-        """Finish the rollouts in ``indices``: write their last block and a timeout event if asked, close."""
-        indices = np.asarray(indices, dtype=np.int64)
-        indices = indices[self.active[indices]]
+    def end(self, indices: Iterable[int] | np.ndarray, *, outcome: list[str] | None = None) -> None:
+        """Finish the rollouts in ``indices``: write their last block (and a ``timeout`` event where
+        ``outcome`` says so), close their files."""
+        indices = np.asarray(list(indices) if not isinstance(indices, np.ndarray) else indices, dtype=np.int64)
+        keep = self.active[indices]
+        outcome = [o for o, k in zip(outcome, keep, strict=True) if k] if outcome is not None else None
+        indices = indices[keep]
         if indices.size == 0:
             return
         if outcome is not None:
-            t_ns = self.step * self.dt_ns
             for i, kind in zip(indices, outcome, strict=True):
                 if kind == "timeout":
-                    self._event(int(i), schemas.RaceEvent(t_ns=t_ns, step=self.step, kind="timeout", lap_index=int(self.laps[i])), t_ns)
+                    event = schemas.RaceEvent(t_ns=int(self.last_t_ns[i]), step=max(self.rows - 1, 0), kind="timeout",
+                                              lap_index=int(self.laps[i]))
+                    self._events_out.append((int(i), event.SerializeToString(), int(self.last_t_ns[i])))
         events, self._events_out = self._events_out, []
-        self._sink.end(indices, events)
+        self._sink.end(indices, events)  # the other rollouts' events wait in their files for the next block
         self.active[indices] = False
 
     def close(self) -> None:
@@ -343,7 +381,7 @@ class RolloutLogger:
         self.end(np.flatnonzero(self.active))
         self._sink.close()
 
-    def __enter__(self) -> RolloutLogger:
+    def __enter__(self) -> RolloutWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:

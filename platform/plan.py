@@ -217,20 +217,20 @@ def make_plan(spec: Spec, experiment_id: str, *, data: Any = None, source: str =
                     delay_tag = f"-d{round(delay * 1000):03d}" if len(job.delays_s) > 1 else ""
                     plan.evaluations.append(EvalTaskPlan(
                         task_id=f"{job.name}-{controller.name}-{model}{delay_tag}-{chunk:03d}", job=job.name,
-                        controller=controller.model_dump(mode="json"), model=model, delay_s=delay,
+                        controller=controller.plan_entry(), model=model, delay_s=delay,
                         env=env.model_dump(mode="json"), start_seed=states.seed, first_start=first, count=count,
                         log_telemetry=job.log_telemetry))
         elif isinstance(job, FlightJob):
             _check_checkpoints([job.controller], at, number)
             env = _env_config(spec, job, laps=job.laps, max_time_s=job.safety.max_time_s,
                               physics={"control_hz": job.rate_hz})
-            plan.flights.append(FlightPlan(f"{job.name}-000", job.name, job.controller.model_dump(mode="json"),
+            plan.flights.append(FlightPlan(f"{job.name}-000", job.name, job.controller.plan_entry(),
                                            env.model_dump(mode="json"), job.rate_hz, job.safety.max_speed_mps,
                                            job.safety.max_time_s, job.seed))
     return plan
 
 
-def _check_checkpoints(controllers: list, at: str, number: int) -> None:  # noqa: ANN001 - ControllerSpec
+def _check_checkpoints(controllers: list, at: str, number: int) -> None:
     for controller in controllers:
         ref = controller.policy
         if ref is not None and ref.checkpoint is not None and not Path(ref.checkpoint).is_file():

@@ -21,7 +21,7 @@ from rich.table import Table
 from controllers.baseline import BaselinePilot
 from datasets.indexer import index, publish_run
 from datasets.storage import Storage
-from datasets.writer import RolloutLogger
+from datasets.sim_source import RolloutLogger
 from platform.storage import finalize_experiment, open_storage
 from sim.config import RacingConfig
 from sim.env import RacingEnv

@@ -32,14 +32,15 @@ from datasets.reader import decode_block, iter_raw, read_track
 from datasets.storage import Storage
 from platform.storage import indexed_root, log_file, open_storage
 from sim.errors import BadInputError
+from sim.signals import TELEMETRY
 from sim.track import TrackSpec
 
-SERIES = {  # entity under the lap -> telemetry block columns
-    "speed_mps": ("speed_mps",),
-    "collective_cmd_mps2": ("collective_cmd",),
-    "throttle": ("u0", "u1", "u2", "u3"),
-    "voltage_v": ("voltage_v",),
-    "body_rates_radps": ("wx", "wy", "wz"),
+SERIES = {  # entity under the lap -> the signal plotted there (sim.signals)
+    "speed_mps": "speed_mps",
+    "collective_cmd_mps2": "collective_thrust_cmd_mps2",
+    "throttle": "motor_throttle",
+    "voltage_v": "battery_voltage_v",
+    "body_rates_radps": "body_rates_radps",
 }
 
 
@@ -73,7 +74,7 @@ def find_laps(root: Path, lap_ids: list[str] | None, sql: str | None, store: Sto
             chosen = run_query(con, sql)
         except QueryRefusedError:
             raise
-        except Exception as exc:  # noqa: BLE001 - DuckDB's message is the useful part
+        except Exception as exc:
             raise BadInputError(f"the query failed: {exc}", where="--sql") from exc
         if "lap_id" not in chosen.column_names:
             raise BadInputError(f"the query must return a lap_id column (it returned {chosen.column_names})", where="--sql")
@@ -129,7 +130,7 @@ def speed_colours(speed: np.ndarray) -> np.ndarray:
     return np.stack([255 * x, 64 * (1 - np.abs(2 * x - 1)), 255 * (1 - x)], axis=-1).astype(np.uint8)
 
 
-def log_laps(rec, laps: list[Lap], track: TrackSpec | None) -> dict[str, int]:  # noqa: ANN001 - rr.RecordingStream
+def log_laps(rec, laps: list[Lap], track: TrackSpec | None) -> dict[str, int]:
     import rerun as rr
 
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -146,15 +147,22 @@ def log_laps(rec, laps: list[Lap], track: TrackSpec | None) -> dict[str, int]:  
         data = lap_telemetry(lap)
         t_s = (data["t_ns"] - lap.t_start_ns) * 1e-9
         base = lap.entity
-        position = np.stack([data["px"], data["py"], data["pz"]], axis=-1)
-        quaternion = np.stack([data["qx"], data["qy"], data["qz"], data["qw"]], axis=-1)
+        if not all(c in data for c in (*TELEMETRY["position_m"].columns, *TELEMETRY["orientation_xyzw"].columns)):
+            raise BadInputError(f"lap {lap.lap_id} has no position and orientation to replay (a log without a pose)",
+                                where=str(lap.path))
+        position = np.stack([data[c] for c in TELEMETRY["position_m"].columns], axis=-1)
+        quaternion = np.stack([data[c] for c in TELEMETRY["orientation_xyzw"].columns], axis=-1)
         time = [rr.TimeColumn("lap_time", duration=t_s)]
         rec.send_columns(f"world/{base}/drone", indexes=time,
                          columns=rr.Transform3D.columns(translation=position, quaternion=quaternion))
         rec.log(f"world/{base}/drone/body", rr.Boxes3D(half_sizes=[[0.1, 0.1, 0.03]]), static=True)
         segments = np.stack([position[:-1], position[1:]], axis=1)
-        rec.log(f"world/{base}/path", rr.LineStrips3D(segments, colors=speed_colours(data["speed_mps"][1:])), static=True)
-        for name, cols in SERIES.items():
+        speed = data["speed_mps"] if "speed_mps" in data else np.zeros(len(t_s))
+        rec.log(f"world/{base}/path", rr.LineStrips3D(segments, colors=speed_colours(np.nan_to_num(speed[1:]))), static=True)
+        for name, signal in SERIES.items():
+            cols = TELEMETRY[signal].columns
+            if not all(c in data for c in cols):
+                continue  # a signal the source does not produce (the nominal model has no battery)
             values = np.stack([data[c] for c in cols], axis=-1).astype(np.float64)
             if np.isnan(values).all():
                 continue  # e.g. no battery in the nominal model

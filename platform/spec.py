@@ -12,10 +12,11 @@ import re
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from controllers.registry import CONTROLLERS, entry_type
 from sim.config import DroneName, ModelName, TrackName
-from sim.config_io import parse_yaml, read_yaml, validate
+from sim.config_io import format_validation_error, parse_yaml, read_yaml, validate
 from sim.errors import BadInputError
 
 NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
@@ -140,31 +141,39 @@ class PolicyRef(_Strict):
         return self
 
 
-CONTROLLER_TYPES = ("rl", "baseline", "mpc_tracking", "mpcc")
-AVAILABLE_CONTROLLERS = ("rl", "baseline")
-
-
 class ControllerSpec(_Strict):
     name: Name
     """How this controller is called in logs, tables and the index."""
-    type: Literal["rl", "baseline", "mpc_tracking", "mpcc"] | None = None
-    """Default: rl when a policy is given, else baseline."""
+    type: str | None = None
+    """A registered controller type (controllers.registry: baseline, rl, ...). Default: rl when a
+    policy is given, else baseline."""
     policy: PolicyRef | None = None
+    params: dict[str, Any] = Field(default_factory=dict)
+    """The type's parameters, validated against its config (load_spec reports each bad key)."""
+
+    @field_validator("type")
+    @classmethod
+    def _known_type(cls, value: str | None) -> str | None:
+        if value is not None and value not in CONTROLLERS:
+            raise ValueError(f"unknown controller type {value!r}; known: {', '.join(CONTROLLERS.names())}")
+        return value
 
     @model_validator(mode="after")
     def _consistent(self) -> ControllerSpec:
-        kind = self.kind
-        if kind == "rl" and self.policy is None:
-            raise ValueError("an rl controller needs policy: {from_job: ...} or {checkpoint: ...}")
-        if kind != "rl" and self.policy is not None:
-            raise ValueError(f"a {kind} controller takes no policy")
-        if kind not in AVAILABLE_CONTROLLERS:
-            raise ValueError(f"controller type {kind!r} is not available yet (available: {', '.join(AVAILABLE_CONTROLLERS)})")
+        kind = CONTROLLERS.get(self.kind)
+        if kind.takes_policy and self.policy is None:
+            raise ValueError(f"a {kind.name} controller needs policy: {{from_job: ...}} or {{checkpoint: ...}}")
+        if not kind.takes_policy and self.policy is not None:
+            raise ValueError(f"a {kind.name} controller takes no policy")
         return self
 
     @property
     def kind(self) -> str:
-        return self.type or ("rl" if self.policy is not None else "baseline")
+        return entry_type(self.type, has_policy=self.policy is not None)
+
+    def plan_entry(self) -> dict[str, Any]:
+        """The entry as plan data, with its type resolved (workers build it through the registry)."""
+        return {**self.model_dump(mode="json"), "type": self.kind}
 
 
 # -- jobs ---------------------------------------------------------------------------------------------
@@ -318,4 +327,29 @@ def load_spec(path: str | Path, *, overrides: list[str] | None = None) -> tuple[
         raise BadInputError("a spec is a mapping with experiment and jobs", where=f"{path}:1")
     if overrides:
         data = apply_overrides(data, overrides)
-    return validate(Spec, data, source=str(path)), data
+    spec = validate(Spec, data, source=str(path))
+    check_controller_params(spec, data, source=str(path))
+    return spec, data
+
+
+def _controller_entries(spec: Spec) -> list[tuple[tuple, ControllerSpec]]:
+    entries = []
+    for j, job in enumerate(spec.jobs):
+        if isinstance(job, EvaluateJob):
+            entries += [(("jobs", j, "controllers", k), c) for k, c in enumerate(job.controllers)]
+        elif isinstance(job, FlightJob):
+            entries.append((("jobs", j, "controller"), job.controller))
+    return entries
+
+
+def check_controller_params(spec: Spec, data: Any, *, source: str) -> None:
+    """Every controller entry's ``params`` against its type's config: one ``file:line: field.path``
+    line per problem (the same form as the spec's own errors)."""
+    problems = []
+    for loc, controller in _controller_entries(spec):
+        try:
+            CONTROLLERS.get(controller.kind).config_model().model_validate(controller.params)
+        except ValidationError as exc:
+            problems.append(format_validation_error(exc, data, source, prefix=(*loc, "params")))
+    if problems:
+        raise BadInputError("invalid controller params:\n" + "\n".join(problems), where=source)

@@ -126,11 +126,12 @@ def _data_path(data: Any, loc: tuple[Any, ...]) -> tuple[Any, ...]:
     return tuple(path)
 
 
-def format_validation_error(error: pydantic.ValidationError, data: Any, source: str) -> str:
-    """One line per problem: ``source:line: field.path: message``."""
+def format_validation_error(error: pydantic.ValidationError, data: Any, source: str, *, prefix: tuple = ()) -> str:
+    """One line per problem: ``source:line: field.path: message`` (``prefix``: where in ``data`` the
+    validated value lies, for a part validated on its own)."""
     problems = []
     for item in error.errors(include_url=False):
-        loc = _data_path(data, tuple(item["loc"]))
+        loc = _data_path(data, (*prefix, *item["loc"]))
         line = line_of(data, loc)
         field = ".".join(str(part) for part in loc) or "(top level)"
         where = f"{source}:{line}" if line else source

@@ -19,7 +19,7 @@ from sim.drone import DroneSpec, load_drone
 from sim.errors import InvalidActionError
 from sim.initial_states import GatePassBuffer, sample_starts
 from sim.models import MODELS
-from sim.quadrotor import QuadParams, QuadState, history_length, hover_state, make_params
+from sim.quadrotor import QuadParams, QuadState, history_length, hover_state
 from sim.race import RaceRules, RaceState, StepInfo, observe, race_step
 from sim.randomization import randomize
 from sim.track import TrackGeometry, load_track
@@ -59,7 +59,7 @@ class RacingEnv:
         seed: int | None = None,
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
-        compile: bool | str = False,  # noqa: A002 - mirrors torch.compile
+        compile: bool | str = False,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -75,7 +75,8 @@ class RacingEnv:
         physics = self.config.physics
         self.control_dt_s = physics.control_dt_s
         self.history = history_length(self.config.max_delay_s, self.control_dt_s)
-        self.nominal_params = make_params(self.drone, num_envs, delay_s=physics.delay_s, device=self.device, dtype=dtype)
+        self.model = MODELS.get(self.config.model)
+        self.nominal_params = self.model.make_params(self.drone, num_envs, delay_s=physics.delay_s, device=self.device, dtype=dtype)
         self.rules = RaceRules(
             track=self.track,
             control_dt_s=self.control_dt_s,
@@ -92,7 +93,7 @@ class RacingEnv:
             probe = hover_state(self.nominal_params, zeros, zeros[:, 0], history=self.history)
             example = (self.nominal_params, probe, probe.command_history[:, 0])
         physics_step = compile_step(
-            MODELS.get(self.config.model),
+            self.model.step,
             control_dt_s=self.control_dt_s,
             substeps=physics.substeps,
             integrator=physics.integrator,
@@ -187,7 +188,7 @@ class RacingEnv:
             # compiled for any number of envs: another env with the same rules (an evaluation's 50
             # envs beside training's 4096) then reuses this compilation instead of paying its own
             for t in (*self.params, *self.state, *self.race, action):
-                torch._dynamo.maybe_mark_dynamic(t, 0)  # noqa: SLF001
+                torch._dynamo.maybe_mark_dynamic(t, 0)
             self._mark_batch_dynamic = False
         out = self._race_step(self.params, self.state, self.race, action)
         self.state, self.race = out.quad, out.race

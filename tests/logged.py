@@ -7,7 +7,8 @@ from pathlib import Path
 import torch
 
 from controllers.baseline import BaselineConfig, BaselinePilot
-from datasets.writer import RolloutInfo, RolloutLogger, rollout_path
+from datasets.sim_source import RolloutLogger
+from datasets.writer import RolloutInfo, rollout_path
 from sim.config import RacingConfig
 from sim.env import RacingEnv
 from sim.track import load_track

@@ -21,18 +21,16 @@ from typing import Any
 import torch
 
 from controllers.base import Controller
-from controllers.baseline import BaselinePilot
-from controllers.rl.controller import RLController
+from controllers.registry import CONTROLLERS, entry_type, prepare_controller
 from datasets.indexer import index_run, publish_run
+from datasets.sim_source import RolloutLogger
 from datasets.storage import Storage
-from datasets.writer import RolloutInfo, RolloutLogger, rollout_path
+from datasets.writer import RolloutInfo, rollout_path
 from sim.config import RacingConfig
 from sim.env import RacingEnv
 from sim.errors import BadInputError
 from sim.track import TRACKS
 from workers.race import fly_races
-
-PILOT_KINDS = {"rl": "policy", "baseline": "scripted", "mpc_tracking": "mpc", "mpcc": "mpc"}
 
 
 @dataclass
@@ -75,22 +73,13 @@ ControllerFactory = Callable[[RacingEnv], Controller]
 def make_controller(spec: dict[str, Any], env_config: RacingConfig,
                     policies: dict[str, str]) -> tuple[ControllerFactory, RacingConfig]:
     """How to build the controller of a plan entry for an env, and the env config it must fly
-    (an rl policy's observation and command rate)."""
+    (an rl policy's observation and command rate): through the controller registry."""
     kind = controller_type(spec)
-    if kind == "rl":
-        path = policies.get(spec["name"])
-        if path is None:
-            raise BadInputError(f"no policy checkpoint resolved for controller {spec['name']!r}")
-        controller = RLController.from_checkpoint(path, name=spec["name"])
-        return (lambda env: controller), controller.fly_config(env_config)
-    if kind == "baseline":
-        def baseline(env: RacingEnv) -> Controller:
-            pilot = BaselinePilot(env.track, env.drone)
-            pilot.name = spec["name"]
-            return pilot
-
-        return baseline, env_config
-    raise BadInputError(f"controller type {kind!r} is not available yet")
+    policy = policies.get(spec["name"])
+    if CONTROLLERS.get(kind).takes_policy and policy is None:
+        raise BadInputError(f"no policy checkpoint resolved for controller {spec['name']!r}")
+    prepared = prepare_controller(kind, name=spec["name"], params=spec.get("params"), policy_path=policy)
+    return prepared.build, prepared.fly_config(env_config)
 
 
 def local_policies(store: Storage, policies: dict[str, str]) -> dict[str, str]:
@@ -99,7 +88,7 @@ def local_policies(store: Storage, policies: dict[str, str]) -> dict[str, str]:
 
 
 def controller_type(spec: dict[str, Any]) -> str:
-    return spec.get("type") or ("rl" if spec.get("policy") else "baseline")
+    return entry_type(spec.get("type"), has_policy=bool(spec.get("policy")))
 
 
 def track_file(config: RacingConfig) -> Path:
@@ -113,14 +102,14 @@ def rollout_logger(root: Path, experiment_id: str, run_id: str, rollout_ids: lis
     sha = git_sha()
     infos = [
         RolloutInfo(experiment_id, run_id, rid, kind=kind, controller=controller.name, pilot=controller.name,
-                    pilot_kind=PILOT_KINDS.get(controller_type, "policy"), model=env.config.model, track=track.name,
+                    pilot_kind=CONTROLLERS.get(controller_type).pilot_kind, model=env.config.model, track=track.name,
                     drone=env.drone.name, seed=seed, git_sha=sha,
                     extra={"delay_s": str(env.config.physics.delay_s)})
         for rid, seed in zip(rollout_ids, seeds, strict=True)
     ]
     return RolloutLogger(
         [rollout_path(root, experiment_id, run_id, info.rollout_id) for info in infos], infos, track,
-        control_dt_s=env.control_dt_s,
+        control_dt_s=env.control_dt_s, model=env.config.model,
         attachments={"spec.json": ("application/json", attachments_json.encode()),
                      "track.yaml": ("text/yaml", track_file(env.config).read_bytes())},
     )

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import torch
 
 from controllers.base import Controller, ControllerInput
-from datasets.writer import RolloutLogger
+from datasets.sim_source import RolloutLogger
 from sim.env import RacingEnv
 from sim.task import CrashReason
 

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor, nn
 
 from controllers.base import ControllerInput
+from controllers.registry import ControllerRequest, PreparedController
 from controllers.rl import checkpoint as ckpt
 from sim.config import ObservationConfig, RacingConfig
 
@@ -48,3 +49,10 @@ class RLController:
     @torch.no_grad()
     def act(self, inputs: ControllerInput) -> Tensor:
         return self.policy(inputs.observation)
+
+
+
+def prepare(request: ControllerRequest) -> PreparedController:
+    """The ``rl`` controller type's factory (controllers.registry): the checkpoint is loaded once."""
+    controller = RLController.from_checkpoint(request.policy_path, name=request.name)
+    return PreparedController(build=lambda env: controller, fly_config=controller.fly_config)

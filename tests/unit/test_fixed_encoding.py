@@ -7,7 +7,8 @@ import pytest
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 
-from datasets.fixed_encoding import FRAME_TRANSFORM, POSE_IN_FRAME, TELEMETRY
+from datasets.fixed_encoding import FRAME_TRANSFORM, POSE_IN_FRAME
+from datasets.fixed_encoding import TELEMETRY_LAYOUT as TELEMETRY
 from datasets.schemas import Telemetry
 
 
@@ -21,14 +22,14 @@ def test_telemetry_batch_decodes_row_by_row():
     for i in range(n):
         message = Telemetry.FromString(encoded[i].tobytes())
         assert message.t_ns == columns["t_ns"][i] and message.step == i and message.lap_index == -3
-        assert message.position_m.y == columns["py"][i] and message.orientation_xyzw.w == columns["qw"][i]
-        assert list(message.motor_throttle) == [columns[f"u{m}"][i] for m in range(4)]
+        assert message.position_m.y == columns["py_m"][i] and message.orientation_xyzw.w == columns["qw"][i]
+        assert list(message.motor_throttle) == [columns[f"throttle{m}"][i] for m in range(4)]
         assert message.speed_mps == columns["speed_mps"][i]
 
 
 @pytest.mark.parametrize("t_ns", [0, 999_999_999, 1_000_000_000, 123 * 10**9 + 456, 10**9 * 86_400 * 365])
 def test_foxglove_timestamps_as_five_byte_varints(t_ns):
-    columns = {"t_sec": t_ns // 10**9, "t_nsec": t_ns % 10**9, "px": 1.5, "py": -2.0, "pz": 3.0,
+    columns = {"t_sec": t_ns // 10**9, "t_nsec": t_ns % 10**9, "px_m": 1.5, "py_m": -2.0, "pz_m": 3.0,
                "qx": 0.0, "qy": 0.0, "qz": 0.6, "qw": 0.8}
     tf = FrameTransform.FromString(FRAME_TRANSFORM.encode(columns, 1)[0].tobytes())
     pose = PoseInFrame.FromString(POSE_IN_FRAME.encode(columns, 1)[0].tobytes())

@@ -104,9 +104,17 @@ def test_a_truncated_file_keeps_every_complete_chunk(logged_storage, tmp_path, f
 
 
 
+# the block layout of files written before 2026-12-12 (float64, t_ns among the columns, old names)
+BLOCK_COLUMNS = (
+    "t_ns", "step", "px", "py", "pz", "vx", "vy", "vz", "qx", "qy", "qz", "qw", "wx", "wy", "wz",
+    "collective_cmd", "wcmdx", "wcmdy", "wcmdz", "f0", "f1", "f2", "f3", "u0", "u1", "u2", "u3",
+    "voltage_v", "current_a", "reward", "target_gate", "lap_index", "speed_mps",
+)  # fmt: skip
+
+
 def test_telemetry_blocks_keep_exact_times_and_older_float64_blocks_still_decode():
     from datasets import schemas
-    from datasets.contract import BLOCK_COLUMNS
+    from datasets.contract import LEGACY_BLOCK_COLUMNS
     from datasets.reader import decode_block
 
     rng = np.random.default_rng(0)
@@ -115,7 +123,8 @@ def test_telemetry_blocks_keep_exact_times_and_older_float64_blocks_still_decode
     old = schemas.TelemetryBlock(t_ns_first=int(values[0, 0]), t_ns_last=int(values[0, -1]), rows=100,
                                  column_names=BLOCK_COLUMNS, values=values.astype("<f8").tobytes())
     names, t_ns, matrix = decode_block(old.SerializeToString())
-    assert names == list(BLOCK_COLUMNS[1:]) and t_ns.dtype == np.int64 and matrix.dtype == np.float32
+    assert names == [LEGACY_BLOCK_COLUMNS.get(c, c) for c in BLOCK_COLUMNS[1:]]  # old names -> today's
+    assert t_ns.dtype == np.int64 and matrix.dtype == np.float32
     assert np.array_equal(t_ns, values[0].astype(np.int64))
     assert np.allclose(matrix, values[1:], rtol=1e-6, atol=1e-6)
     new = schemas.TelemetryBlock(t_ns_first=int(t_ns[0]), t_ns_last=int(t_ns[-1]), rows=100, column_names=names,
