@@ -171,6 +171,11 @@ def telemetry_table(parts: list[TelemetryPart]) -> pa.Table:
     return pa.Table.from_arrays(columns, schema=TELEMETRY_WRITE_SCHEMA)
 
 
+# training files written before the outcome followed the contract: "success" for a finished
+# episode, and crash reason "none" when it did not crash
+LEGACY_OUTCOMES = {"success": "finished"}
+
+
 def training_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict] | pa.Table]:
     """A training file: a ``rollouts`` row per episode summary, ``laps`` rows for its lap times."""
     key = _rollout_key(data)
@@ -179,12 +184,13 @@ def training_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dic
     for episode in data.episodes:
         rollout_id = f"{key['rollout_id']}-ep{episode['episode_index']}"
         ep_key = {**key, "rollout_id": rollout_id}
-        outcome = episode["outcome"]
+        outcome = LEGACY_OUTCOMES.get(episode["outcome"], episode["outcome"])
+        crash_reason = episode["crash_reason"] if outcome == "crash" and episode["crash_reason"] not in ("", "none") else None
         rollouts.append({
             **ep_key, "kind": meta.get("kind", "train"), "drone": meta.get("drone", ""),
             "seed": int(meta["seed"]) if meta.get("seed", "").lstrip("-").isdigit() else None,
             "git_sha": meta.get("git_sha", ""), "path": str(data.path), "complete_file": data.complete,
-            "outcome": outcome, "crash_reason": episode["crash_reason"] or None, "success": outcome == "finished",
+            "outcome": outcome, "crash_reason": crash_reason, "success": outcome == "finished",
             "duration_s": None, "gates_passed": episode["gates_passed"], "laps_completed": len(episode["lap_times_s"]),
             "n_telemetry_rows": 0,
             "metadata_json": json.dumps({"episode_return": episode["episode_return"], "length_steps": episode["length_steps"],

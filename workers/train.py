@@ -112,8 +112,10 @@ def run_training(
     def on_episodes(iteration: int, eps: dict[str, Tensor]) -> None:
         assert logger is not None
         success = eps["success"].numpy()
-        reasons = [labels[int(r)] for r in eps["crash_reason"]]
-        outcome = ["success" if s else ("crash" if r != "none" else "timeout") for s, r in zip(success, reasons, strict=True)]
+        labelled = [labels[int(r)] for r in eps["crash_reason"]]
+        # the contract's outcomes (finished | crash | timeout, as race events); no crash reason unless it crashed
+        outcome = ["finished" if s else ("crash" if r != "none" else "timeout") for s, r in zip(success, labelled, strict=True)]
+        reasons = [r if o == "crash" else "" for o, r in zip(outcome, labelled, strict=True)]
         laps = [[float(t) for t in row if np.isfinite(t)] for row in eps["lap_times_s"].numpy()]
         logger.log_episodes(iteration * horizon, eps["env"].numpy(), eps["return"].numpy(), eps["length_steps"].numpy(),
                             outcome, reasons, eps["gates_passed"].numpy(), laps, eps["max_speed_mps"].numpy())

@@ -24,13 +24,15 @@ def test_run_training_logs_batches_and_episodes_and_checkpoints(tmp_path):
     assert "/train/block" in data.topics
     finished = sum(r.episodes for r in result.reports)
     assert finished > 0 and len(data.episodes) == finished
-    assert {e["outcome"] for e in data.episodes} <= {"success", "crash", "timeout"}
+    assert {e["outcome"] for e in data.episodes} <= {"finished", "crash", "timeout"}
+    assert all((e["crash_reason"] != "") == (e["outcome"] == "crash") for e in data.episodes)
 
     index(tmp_path)  # training episodes become rollouts rows
     import duckdb
 
-    rows = duckdb.sql(f"SELECT count(*) FROM read_parquet('{tmp_path}/index/rollouts/**/*.parquet')").fetchall()[0][0]
-    assert rows == finished
+    rows = duckdb.sql(f"SELECT count(*), count(*) FILTER (success), count(*) FILTER (crash_reason = 'none') "
+                      f"FROM read_parquet('{tmp_path}/index/rollouts/**/*.parquet')").fetchall()[0]
+    assert rows == (finished, sum(e["outcome"] == "finished" for e in data.episodes), 0)
 
 
 def test_a_restarted_run_resumes_from_its_own_checkpoint(tmp_path):

@@ -73,3 +73,21 @@ def test_training_episodes_become_rollouts_and_laps(tmp_path):
     laps = run_query(con, "SELECT lap_time_s FROM lap_times ORDER BY lap_time_s").to_pylist()
     assert [r["lap_time_s"] for r in laps] == pytest.approx([4.9, 4.9, 4.9, 5.1, 5.1, 5.1])
     assert run_query(con, "SELECT count(*) AS n FROM telemetry").to_pylist() == [{"n": 0}]
+
+
+@pytest.mark.parametrize(("outcomes", "reasons"), [
+    (["finished", "timeout", "crash"], ["", "", "ground"]),  # as the training worker writes them now
+    (["success", "timeout", "crash"], ["none", "none", "ground"]),  # files written before the fix
+])
+def test_training_outcomes_index_as_the_contract_says(tmp_path, outcomes, reasons):
+    info = RolloutInfo("exp-train", "trial-0", "worker-0", kind="train", controller="ppo", pilot="ppo",
+                       pilot_kind="policy", track="split_s", drone="race_4s", seed=0)
+    with TrainingLogger(rollout_path(tmp_path, "exp-train", "trial-0", "worker-0"), info,
+                        policy=TrainingLogPolicy(blocks="none")) as log:
+        log.log_episodes(0, np.arange(3), np.zeros(3), np.full(3, 10), outcomes, reasons, np.array([14, 2, 1]),
+                         [[5.0], [], []], np.full(3, 10.0))
+    index(tmp_path)
+    rows = run_query(connect(tmp_path), "SELECT outcome, success, crash_reason FROM rollouts ORDER BY rollout_id").to_pylist()
+    assert rows == [{"outcome": "finished", "success": True, "crash_reason": None},
+                    {"outcome": "timeout", "success": False, "crash_reason": None},
+                    {"outcome": "crash", "success": False, "crash_reason": "ground"}]
