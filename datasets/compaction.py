@@ -44,6 +44,14 @@ def _write_manifest(index_dir: Path, experiment_id: str, runs: dict[str, float])
     os.replace(tmp, path)
 
 
+def _read_partition_files(files: list[Path]) -> pa.Table:
+    """The rows of some files of one partition, without the partition column: ``experiment_id`` lives
+    in the folder name only (hive readers such as pyarrow.dataset and polars refuse a file that
+    also holds it; compacted files written before this fix did, as a dictionary column)."""
+    data = pq.read_table([str(f) for f in files], partitioning=None)
+    return data.drop_columns(["experiment_id"]) if "experiment_id" in data.column_names else data
+
+
 def _swap_partition(index_dir: Path, table: str, experiment_id: str, table_data, keep_fragments: bool) -> None:  # noqa: ANN001
     partition = index_dir / table / f"experiment_id={experiment_id}"
     scratch = index_dir / ".scratch" / f"{table}-{experiment_id}-{os.getpid()}"
@@ -79,7 +87,7 @@ def compact(root: str | Path, experiment_id: str) -> int:
             continue
         new_runs |= {f.stem.removeprefix("run-") for f in files if f.name != COMPACTED}
         replaced += len(files)
-        _swap_partition(index_dir, table, experiment_id, pq.read_table(files), keep_fragments=False)
+        _swap_partition(index_dir, table, experiment_id, _read_partition_files(files), keep_fragments=False)
     _write_manifest(index_dir, experiment_id, runs | {run: now for run in new_runs})
     return replaced
 
@@ -93,7 +101,7 @@ def remove_compacted_run(index_dir: Path, experiment_id: str, run_id: str) -> No
         path = index_dir / table / f"experiment_id={experiment_id}" / COMPACTED
         if table == "experiments" or not path.exists():
             continue
-        data = pq.read_table(path)
+        data = _read_partition_files([path])
         _swap_partition(index_dir, table, experiment_id, data.filter(pc.not_equal(data["run_id"], run_id)),
                         keep_fragments=True)
     del runs[run_id]

@@ -234,3 +234,27 @@ def test_telemetry_written_in_many_row_groups_is_the_same(indexed, tmp_path, mon
     sql = "SELECT * FROM telemetry ORDER BY ALL"
     assert _query(work, sql) == _query(root, sql)
     assert not list((work / "index").rglob("*.tmp*"))
+
+
+def test_a_compacted_index_reads_as_a_hive_dataset_in_pyarrow_and_polars(indexed, tmp_path):
+    """experiment_id lives in the folder name only, so hive readers other than DuckDB read the index too."""
+    import pyarrow.dataset as ds
+
+    from datasets.compaction import compact
+
+    root, _, _ = indexed
+    work = tmp_path / "store"
+    shutil.copytree(root / "logs", work / "logs")
+    shutil.copytree(root / "logs/exp-a", work / "logs/exp-b")  # one compacted experiment beside one that is not
+    index(work)
+    compact(work, "exp-a")
+    tables = ("rollouts", "laps", "gate_passes", "telemetry", "runs", "experiments")
+    for table in tables:
+        data = ds.dataset(str(work / "index" / table), format="parquet", partitioning="hive").to_table()
+        assert sorted(set(data["experiment_id"].to_pylist())) == ["exp-a", "exp-b"], table
+        counts = data.group_by("experiment_id").aggregate([([], "count_all")]).to_pylist()
+        assert len({c["count_all"] for c in counts}) == 1, (table, counts)  # the same rows in both
+    polars = pytest.importorskip("polars")
+    laps = polars.scan_parquet(str(work / "index/laps/**/*.parquet"), hive_partitioning=True).collect()
+    assert laps.group_by("experiment_id").len().sort("experiment_id")["len"].to_list() == [
+        _query(work, "SELECT count(*) AS n FROM laps WHERE experiment_id = 'exp-a'")[0]["n"]] * 2
