@@ -362,6 +362,16 @@ def write_experiment(root: Path, index_dir: Path, experiment_id: str, log_times_
     _write_fragment(index_dir / "experiments" / f"experiment_id={experiment_id}" / "experiment.parquet", _to_table("experiments", [row]))
 
 
+def _experiment_stale(index_dir: Path, experiment_id: str) -> bool:
+    """Whether the experiment's row is missing or older than one of its runs' fragments (runs that
+    workers indexed themselves: the driver's index() then finds no stale run, yet has no row)."""
+    row = index_dir / "experiments" / f"experiment_id={experiment_id}" / "experiment.parquet"
+    if not row.exists():
+        return True
+    built = row.stat().st_mtime
+    return any(p.stat().st_mtime > built for p in (index_dir / "runs" / f"experiment_id={experiment_id}").glob("*.parquet"))
+
+
 def _stale(root: Path, index_dir: Path, experiment_id: str, run_id: str, compacted: dict[str, float]) -> bool:
     """Whether a run's logs changed since it was indexed (``compacted``: the experiment's compacted runs)."""
     fragment = fragment_path(index_dir, "runs", experiment_id, run_id)
@@ -432,7 +442,7 @@ def index(root: str | Path, *, experiments: Iterable[str] | None = None, rebuild
             touched = True
             for name in ("runs", "rollouts", "telemetry_rows", "errors"):
                 setattr(total, name, getattr(total, name) + getattr(report, name))
-        if touched or rebuild:
+        if touched or rebuild or _experiment_stale(target, exp_dir.name):
             write_experiment(root, target, exp_dir.name)
     if swap:
         old = root / f"index.old{os.getpid()}"

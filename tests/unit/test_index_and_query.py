@@ -258,3 +258,24 @@ def test_a_compacted_index_reads_as_a_hive_dataset_in_pyarrow_and_polars(indexed
     laps = polars.scan_parquet(str(work / "index/laps/**/*.parquet"), hive_partitioning=True).collect()
     assert laps.group_by("experiment_id").len().sort("experiment_id")["len"].to_list() == [
         _query(work, "SELECT count(*) AS n FROM laps WHERE experiment_id = 'exp-a'")[0]["n"]] * 2
+
+
+def test_an_experiment_whose_runs_the_workers_indexed_gets_its_row(indexed, tmp_path):
+    """As platform.submit runs it (embedded, --address, --detach): every task indexes its own run, then
+    the driver finalises the experiment; platform.status reads the experiments table."""
+    from datasets.indexer import index_run
+    from datasets.storage import Storage
+    from platform.storage import finalize_experiment
+
+    root, _, _ = indexed
+    work = tmp_path / "store"
+    shutil.copytree(root / "logs", work / "logs")
+    for run in ("baseline", "drop"):
+        index_run(work, "exp-a", run)
+    finalize_experiment(Storage.of(work), "exp-a")
+    assert _query(work, "SELECT experiment_id, n_runs, n_rollouts, kinds FROM experiments") == [
+        {"experiment_id": "exp-a", "n_runs": 2, "n_rollouts": 5, "kinds": "evaluate"}]
+    shutil.copytree(root / "logs/exp-a/drop", work / "logs/exp-a/drop2")  # a resumed experiment: one more run
+    index_run(work, "exp-a", "drop2")
+    finalize_experiment(Storage.of(work), "exp-a")
+    assert _query(work, "SELECT n_runs, n_rollouts FROM experiments") == [{"n_runs": 3, "n_rollouts": 7}]
