@@ -11,6 +11,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from sim.config import RacingConfig
+from sim.config_io import validate
 from sim.env import RacingEnv
 from sim.race import StepInfo
 
@@ -30,11 +31,23 @@ def _autoreset_mode(value: str | AutoresetMode) -> AutoresetMode:
         raise ValueError(f"unknown autoreset_mode {value!r}; known: {', '.join(m.value for m in AutoresetMode)}") from None
 
 
-def make_config(config: RacingConfig | dict | None, overrides: dict[str, Any]) -> RacingConfig:
-    """A RacingConfig from a config (or dict) and keyword overrides (``track="split_s"``, ...)."""
+def make_config(config: RacingConfig | dict | None, overrides: dict[str, Any], *,
+                source: str = "DroneRacing-v0") -> RacingConfig:
+    """A RacingConfig from a config (or dict) and keyword overrides (``track="split_s"``,
+    ``physics={"delay_s": 0.04}``: nested fields merge into the config's), validated as every
+    config is: :class:`~sim.errors.BadInputError` (a ValueError) naming each bad field."""
     if isinstance(config, RacingConfig):
-        return config.model_copy(update=overrides) if overrides else config
-    return RacingConfig.model_validate({**(config or {}), **overrides})
+        if not overrides:
+            return config
+        config = config.model_dump(mode="json")
+    return validate(RacingConfig, _merged(dict(config or {}), overrides), source=source)
+
+
+def _merged(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merged(base[key], value) if isinstance(value, dict) and isinstance(base.get(key), dict) else value
+    return out
 
 
 def info_dict(info: StepInfo) -> dict[str, np.ndarray]:

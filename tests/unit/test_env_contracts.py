@@ -12,6 +12,7 @@ from gymnasium.utils.env_checker import check_env
 from torchrl.envs.utils import check_env_specs
 
 import sim
+from sim.config import RacingConfig
 from sim.envs.gym_vector import DroneRacingVectorEnv
 from sim.envs.torchrl_env import DroneRacingTorchRLEnv
 
@@ -114,3 +115,25 @@ def test_same_seed_same_episode_with_randomisation():
     a, b, c = run(1), run(1), run(2)
     assert np.array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize("make", [
+    lambda **kw: gym.make(sim.ENV_ID, **kw),
+    lambda **kw: gym.make(sim.ENV_ID, config=RacingConfig(), **kw),  # a config object and overrides
+    lambda **kw: gym.make_vec(sim.ENV_ID, num_envs=2, vectorization_mode="vector_entry_point",
+                              config=RacingConfig(), **kw),
+    lambda **kw: DroneRacingTorchRLEnv(num_envs=2, config=RacingConfig(), **kw),
+])
+def test_env_overrides_are_validated_with_the_config_messages(make):
+    from sim.errors import BadInputError
+
+    with pytest.raises(BadInputError) as caught:
+        make(track="no_such_track", laps=-5)
+    message = str(caught.value)
+    assert "track: Value error, unknown track 'no_such_track'; known tracks: marv_like, split_s" in message
+    assert "laps: Input should be greater than or equal to 1" in message
+    with pytest.raises(ValueError, match="physics.delay_sx: Extra inputs are not permitted"):
+        make(physics={"delay_sx": 0.04})
+    env = make(physics={"delay_s": 0.04})  # a nested override merges into the config's physics
+    config = getattr(env, "unwrapped", env).config
+    assert config.physics.delay_s == 0.04 and config.physics.control_hz == RacingConfig().physics.control_hz
