@@ -11,8 +11,10 @@ flown again from ``--holdout-starts`` fresh race starts it was never selected on
 the evaluations during training always fly the same 50 seeded starts, and the benchmark keeps the
 first policy that passes 95 % on them).
 
-The trained policy is kept as a policy-only checkpoint (``--keep``, default
-examples/policies/<track>_<drone>.pt) that examples and evaluations can load.
+The trained policy is kept as a policy-only checkpoint that examples and evaluations can load:
+``--out PATH``, by default ``<storage>/checkpoints/benchmarks/train_to_lap/<track>_<drone>-seed<seed>.pt``
+under the storage root (``--storage``, else ``$RACING_STORAGE``, else ./runs). It never writes over a
+file git tracks (the kept policies in examples/policies/): to replace one, copy the new file there.
 """
 
 from __future__ import annotations
@@ -78,6 +80,35 @@ def with_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
         raise ValueError(str(exc)) from None
 
 
+def output_path(out: Path | None, storage: str | None, track: str, drone: str, seed: int) -> Path:
+    """Where the kept policy goes: ``out``, else a file under the storage root's checkpoints;
+    a file git tracks is refused (ValueError)."""
+    import os
+
+    from datasets.storage import Storage
+
+    if out is None:
+        root = Storage.open(storage or os.environ.get("RACING_STORAGE") or "runs").local
+        return root / "checkpoints" / "benchmarks" / "train_to_lap" / f"{Path(track).stem}_{drone}-seed{seed}.pt"
+    if _tracked_by_git(out):
+        raise ValueError(f"--out {out}: git tracks this file; write elsewhere and copy it there if you mean to")
+    return out
+
+
+def _tracked_by_git(path: Path) -> bool:
+    import subprocess
+
+    path = path.expanduser().resolve()
+    if not path.parent.is_dir():
+        return False
+    try:
+        done = subprocess.run(["git", "ls-files", "--error-unmatch", path.name], cwd=path.parent, capture_output=True,
+                              check=False, timeout=30)
+    except (OSError, subprocess.TimeoutExpired):
+        return False  # no git here (a Ray working_dir, a container): nothing is tracked
+    return done.returncode == 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--track", default="split_s")
@@ -89,7 +120,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-every", type=int, default=10, help="iterations between evaluations")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--keep", type=Path, default=None, help="policy checkpoint to write")
+    parser.add_argument("--out", "--keep", dest="out", type=Path, default=None,
+                        help="policy checkpoint to write (default: under the storage root, "
+                             "checkpoints/benchmarks/train_to_lap/); never a file git tracks")
+    parser.add_argument("--storage", help="storage root of the default --out (default $RACING_STORAGE or ./runs)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a TrainConfig field by its dotted path, the value read as YAML "
                              "(e.g. ppo.num_envs=2048, env.physics.control_hz=50); repeatable")
@@ -103,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
                        total_env_steps=args.max_steps, seed=args.seed, threads=args.threads)
     try:
         config = with_overrides(base, args.overrides)
+        keep = output_path(args.out, args.storage, args.track, args.drone, args.seed)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -136,7 +171,6 @@ def main(argv: list[str] | None = None) -> int:
     wall_s = time.perf_counter() - started
     final = result.final
     last_eval = next((r.eval for r in reversed(result.reports) if r.eval is not None), None)
-    keep = args.keep or Path("examples/policies") / f"{args.track}_{args.drone}.pt"
     if kept:
         ckpt.save(keep, kept)
     obs_dim = result.model.obs_dim

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from benchmarks.train_to_lap import with_overrides
@@ -25,3 +27,47 @@ def test_overrides_reach_nested_fields_and_are_validated():
 def test_bad_overrides_say_what_is_wrong(item, message):
     with pytest.raises(ValueError, match=message):
         with_overrides(TrainConfig(), [item])
+
+
+def test_the_kept_policy_goes_under_the_storage_root_never_over_a_tracked_file(tmp_path, monkeypatch):
+    from benchmarks.train_to_lap import output_path
+    from tests.conftest import REPO_ROOT
+
+    monkeypatch.setenv("RACING_STORAGE", str(tmp_path / "store"))
+    default = output_path(None, None, "split_s", "race_4s", 3)
+    assert default == tmp_path / "store/checkpoints/benchmarks/train_to_lap/split_s_race_4s-seed3.pt"
+    assert output_path(None, str(tmp_path / "other"), "split_s", "race_4s", 0).is_relative_to(tmp_path / "other")
+    assert output_path(tmp_path / "mine.pt", None, "split_s", "race_4s", 0) == tmp_path / "mine.pt"
+    tracked = REPO_ROOT / "examples/policies/split_s_race_4s.pt"
+    assert tracked.is_file()
+    with pytest.raises(ValueError, match="git tracks this file"):
+        output_path(tracked, None, "split_s", "race_4s", 0)
+
+
+@pytest.mark.slow
+def test_a_tiny_benchmark_run_writes_its_policy_under_the_storage_root(tmp_path):
+    import hashlib
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO_ROOT
+    from tests.logged import TINY_TRACK
+
+    kept = REPO_ROOT / "examples/policies/split_s_race_4s.pt"
+    before = hashlib.sha256(kept.read_bytes()).hexdigest()
+    args = [sys.executable, "-m", "benchmarks.train_to_lap", "--json", "--track", str(TINY_TRACK), "--budget-s", "0",
+            "--eval-every", "1", "--holdout-starts", "0", "--threads", "1", "--max-steps", "1024",
+            "--set", "ppo.num_envs=64", "--set", "ppo.rollout_steps=8", "--set", "ppo.minibatches=2",
+            "--set", "ppo.epochs=1", "--set", "ppo.compile_env=false", "--set", "eval.num_starts=2",
+            "--set", "eval.max_time_s=0.5", "--set", "env.max_time_s=1.0"]
+    done = subprocess.run(args, cwd=REPO_ROOT, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "RACING_STORAGE": str(tmp_path)})
+    assert done.returncode == 0, done.stdout + done.stderr
+    summary = json.loads(done.stdout.splitlines()[-1])
+    assert summary["checkpoint"] is not None and Path(summary["checkpoint"]).is_relative_to(tmp_path)
+    assert Path(summary["checkpoint"]).is_file()
+    assert hashlib.sha256(kept.read_bytes()).hexdigest() == before
+    refused = subprocess.run([*args, "--out", str(kept)], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+    assert refused.returncode == 2 and "git tracks this file" in refused.stderr
