@@ -23,6 +23,10 @@ from datasets.tables import SCHEMAS
 from sim.errors import BadInputError
 
 CATALOG_FILE = "catalog.duckdb"
+CATALOG_STORAGE_VERSION = "v1.0.0"
+"""The DuckDB storage format the catalog is written in: v1.0.0 is storage version 64, which every
+DuckDB since 0.10 reads (CLI 1.5.x reads up to 68). The Python duckdb 2.x writes version 999 by
+default, which no 1.x CLI opens; the catalog holds views only, so the old format costs nothing."""
 _DUCK_TYPES = {pa.string(): "VARCHAR", pa.int64(): "BIGINT", pa.float64(): "DOUBLE", pa.float32(): "FLOAT",
                pa.bool_(): "BOOLEAN",
                pa.timestamp("us"): "TIMESTAMP"}
@@ -82,7 +86,7 @@ def build_catalog(root: str | Path) -> Path:
     path = root / CATALOG_FILE
     tmp = root / f".{CATALOG_FILE}.tmp{os.getpid()}"
     tmp.unlink(missing_ok=True)
-    con = duckdb.connect(str(tmp))
+    con = duckdb.connect(str(tmp), config={"storage_compatibility_version": CATALOG_STORAGE_VERSION})
     try:
         for name in SCHEMAS:
             con.execute(f"CREATE VIEW {name} AS {_table_view(name, root / 'index')}")
