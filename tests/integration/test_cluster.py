@@ -7,15 +7,16 @@ import json
 import os
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
 from tests.conftest import REPO_ROOT
+from tests.processes import free_ports
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
-PORT = 6391
 SPEC = """\
 experiment: {name}
 track: tests/data/tiny_loop.yaml
@@ -35,16 +36,27 @@ jobs:
 """
 
 
+@dataclass
+class Cluster:
+    address: str  # GCS, for --address
+    jobs: str  # the Jobs API (dashboard), for --detach
+
+
 @pytest.fixture(scope="module")
-def cluster():
-    env = {**os.environ, "RAY_PORT": str(PORT), "RAY_DASHBOARD_PORT": "8267", "RAY": str(Path(sys.executable).parent / "ray")}
+def cluster(tmp_path_factory):
+    """The two nodes of deploy/local-cluster.sh on free ports, stopped by the PIDs the script recorded."""
+    gcs, dashboard, client, agent_head, agent_arena = free_ports(5)
+    env = {**os.environ, "RAY_PORT": str(gcs), "RAY_DASHBOARD_PORT": str(dashboard), "RAY_CLIENT_PORT": str(client),
+           "RAY_AGENT_PORT_HEAD": str(agent_head), "RAY_AGENT_PORT_ARENA": str(agent_arena),
+           "STATE_DIR": str(tmp_path_factory.mktemp("cluster-state")), "RAY": str(Path(sys.executable).parent / "ray")}
     script = REPO_ROOT / "deploy" / "local-cluster.sh"
-    started = subprocess.run([str(script), "start"], env=env, capture_output=True, text=True, timeout=180)
-    assert started.returncode == 0, started.stdout + started.stderr
+    started = subprocess.run([str(script), "start"], env=env, capture_output=True, text=True, timeout=300)
     try:
-        yield f"127.0.0.1:{PORT}"
+        assert started.returncode == 0, started.stdout + started.stderr
+        yield Cluster(f"127.0.0.1:{gcs}", f"http://127.0.0.1:{dashboard}")
     finally:
-        subprocess.run([str(script), "stop"], env=env, capture_output=True, timeout=120)
+        stopped = subprocess.run([str(script), "stop"], env=env, capture_output=True, text=True, timeout=120)
+        assert stopped.returncode == 0, stopped.stdout + stopped.stderr
 
 
 def test_flights_hold_the_arena_and_evaluations_spread(cluster, tmp_path):
@@ -53,7 +65,7 @@ def test_flights_hold_the_arena_and_evaluations_spread(cluster, tmp_path):
     for name in ("one", "two"):
         spec = tmp_path / f"{name}.yaml"
         spec.write_text(SPEC.format(name=name))
-        procs.append(subprocess.Popen([sys.executable, "-m", "platform.submit", str(spec), "--address", cluster,
+        procs.append(subprocess.Popen([sys.executable, "-m", "platform.submit", str(spec), "--address", cluster.address,
                                        "--storage", str(storage)], cwd=REPO_ROOT, stdout=subprocess.PIPE,
                                       stderr=subprocess.STDOUT, text=True))
     outputs = [p.communicate(timeout=600)[0] for p in procs]
@@ -61,7 +73,7 @@ def test_flights_hold_the_arena_and_evaluations_spread(cluster, tmp_path):
 
     # a fresh process: ray reads RAY_AUTH_MODE when it is imported
     probe = ("import json, ray; ray.init(address=%r, log_to_driver=False); "
-             "print(json.dumps([[n['NodeID'], bool(n['Resources'].get('arena'))] for n in ray.nodes() if n['Alive']]))" % cluster)
+             "print(json.dumps([[n['NodeID'], bool(n['Resources'].get('arena'))] for n in ray.nodes() if n['Alive']]))" % cluster.address)
     listed = subprocess.run([sys.executable, "-c", probe], env={**os.environ, "RAY_AUTH_MODE": "token"}, cwd=tmp_path,
                             capture_output=True, text=True, timeout=120)
     alive = json.loads(listed.stdout.strip().splitlines()[-1])
@@ -81,14 +93,14 @@ def test_detach_submits_through_the_jobs_api(cluster, tmp_path):
     spec = tmp_path / "detached.yaml"
     spec.write_text(SPEC.format(name="detached").split("  - kind: flight")[0].replace("count: 8", "count: 2"))
     storage = tmp_path / "storage"
-    submitted = subprocess.run([sys.executable, "-m", "platform.submit", str(spec), "--address", "http://127.0.0.1:8267",
+    submitted = subprocess.run([sys.executable, "-m", "platform.submit", str(spec), "--address", cluster.jobs,
                                 "--storage", str(storage), "--detach", "--set", "jobs.mc.laps=1"],
                                cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
     assert submitted.returncode == 0, submitted.stdout + submitted.stderr
     (exp,) = [p.name for p in (storage / "experiments").iterdir()]
     assert f"submitted job {exp}" in submitted.stdout
     wait = ("import sys, time\nfrom ray.job_submission import JobSubmissionClient, JobStatus\n"
-            "c = JobSubmissionClient('http://127.0.0.1:8267')\n"
+            f"c = JobSubmissionClient({cluster.jobs!r})\n"
             f"for _ in range(600):\n    s = c.get_job_status({exp!r})\n"
             "    if s in (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.STOPPED): break\n    time.sleep(0.5)\n"
             f"print(s); print(c.get_job_logs({exp!r})[-3000:])\n")

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import REPO_ROOT
+from tests.processes import descendants, kill, titled, wait_gone
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
@@ -112,8 +113,15 @@ def test_a_killed_worker_leaves_every_rollout_once(tmp_path):
     try:
         logs = storage / "logs"
         assert _wait_for(lambda: any(logs.glob("*/table-baseline-*/*.mcap")), 300), "no evaluation started"
-        killed = subprocess.run(["pkill", "-9", "-f", "ray::run_eval_task"], capture_output=True)
-        assert killed.returncode == 0, "no evaluation worker to kill"
+        # only this test's workers: the evaluation workers below the driver it started (never by name machine-wide)
+        workers: list = []
+
+        def running() -> bool:
+            workers[:] = titled(descendants(proc.pid), "ray::run_eval_task")
+            return bool(workers)
+
+        assert _wait_for(running, 120), "no evaluation worker to kill"
+        kill(workers)
         out, _ = proc.communicate(timeout=600)
     finally:
         proc.kill()
@@ -136,12 +144,13 @@ def test_a_killed_driver_resumes_without_losing_or_repeating_trials(tmp_path):
     try:
         assert _wait_for(lambda: any(checkpoints.glob("*/*/checkpoint.pt")), 300), "no checkpoint written"
         time.sleep(1.0)
-        os.killpg(proc.pid, signal.SIGKILL)  # the driver and the Ray it started
+        started = descendants(proc.pid)  # the Ray this driver started: gone with it, or killed below
+        os.killpg(proc.pid, signal.SIGKILL)  # the driver and its process group
         proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    subprocess.run([str(Path(sys.executable).parent / "ray"), "stop", "--force"], capture_output=True, check=False)
+    kill(wait_gone(started, timeout_s=10))  # any of them that left the group (never `ray stop`: other users' Ray)
     exp = experiment_id(storage)
     before = {p.parent.name: p.stat().st_mtime for p in checkpoints.glob(f"{exp}/*/result.json")}
     iterations = {}
@@ -159,6 +168,7 @@ def test_a_killed_driver_resumes_without_losing_or_repeating_trials(tmp_path):
         assert r["metrics"]["env_steps"] == 64 * 16 * 30
     # a trial interrupted mid-way resumed from its checkpoint: its log of the resumed part starts later
     interrupted = [t for t in iterations if t not in before]
+    assert interrupted, f"the kill interrupted no trial (checkpoints {iterations}, finished {sorted(before)})"
     for trial in interrupted:
         resumed_logs = sorted((storage / "logs" / exp / trial).glob("train-*.mcap"))
         assert resumed_logs, f"{trial} did not resume from its checkpoint"

@@ -1,0 +1,66 @@
+"""Processes and ports of the tests: only what a test started is ever signalled.
+
+Tests share their machine with other users' Ray clusters, so nothing here matches processes by
+name machine-wide (``pkill -f``, ``ray stop``): a test records the processes it started (the
+descendants of its own subprocess) and signals those PIDs only.
+"""
+
+from __future__ import annotations
+
+import signal
+import socket
+import time
+
+import psutil
+
+
+def free_ports(n: int) -> list[int]:
+    """``n`` distinct TCP ports free on 127.0.0.1 now (held open together, so never the same twice)."""
+    sockets = [socket.socket() for _ in range(n)]
+    try:
+        for s in sockets:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in sockets]
+    finally:
+        for s in sockets:
+            s.close()
+
+
+def descendants(pid: int) -> list[psutil.Process]:
+    """Every live process below ``pid`` (children, grandchildren, ...)."""
+    try:
+        return psutil.Process(pid).children(recursive=True)
+    except psutil.NoSuchProcess:
+        return []
+
+
+def titled(processes: list[psutil.Process], text: str) -> list[psutil.Process]:
+    """The processes whose command line (a Ray worker's title, e.g. ``ray::run_eval_task``) holds ``text``."""
+    out = []
+    for p in processes:
+        try:
+            if text in " ".join(p.cmdline()):
+                out.append(p)
+        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+            continue
+    return out
+
+
+def kill(processes: list[psutil.Process], *, timeout_s: float = 30.0) -> None:
+    """SIGKILL exactly these processes and wait until they are gone."""
+    for p in processes:
+        try:
+            p.send_signal(signal.SIGKILL)
+        except psutil.NoSuchProcess:
+            continue
+    psutil.wait_procs(processes, timeout=timeout_s)
+
+
+def wait_gone(processes: list[psutil.Process], timeout_s: float = 60.0) -> list[psutil.Process]:
+    """Wait for the processes to end by themselves; returns those still alive after ``timeout_s``."""
+    end = time.monotonic() + timeout_s
+    alive = list(processes)
+    while alive and time.monotonic() < end:
+        alive = [p for p in alive if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+        time.sleep(0.2)
+    return alive
