@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
 import tempfile
@@ -24,9 +23,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
+from benchmarks.context import emit
+
 
 def _emit(row: dict) -> None:
-    print(json.dumps(row), flush=True)
+    emit(row)
 
 
 def bench_eval_logging(tmp: Path, num_envs: int, steps: int, compile_mode: bool | str, repeats: int) -> dict:

@@ -13,13 +13,14 @@ One JSON object per line.
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from benchmarks.context import emit
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -70,14 +71,13 @@ def main(argv: list[str] | None = None) -> int:
         replay_in = timed(lambda: replay.main(["--storage", str(work), "--lap", lap, "--save", str(rrd)]))
         command = [sys.executable, "-m", "platform.replay", "--storage", str(work), "--lap", lap, "--save", str(rrd)]
         replay_cmd = timed(lambda: subprocess.run(command, cwd=REPO, capture_output=True).returncode)
-        print(json.dumps({"benchmark": "replay", "laps": 1, "in_process_s": round(replay_in, 2),
-                          "command_s": round(replay_cmd, 2)}), flush=True)
+        emit({"benchmark": "replay", "laps": 1, "in_process_s": round(replay_in, 2), "command_s": round(replay_cmd, 2)})
         out = work / "report"
         report_in = timed(lambda: report.main([exp, "--storage", str(work), "--out", str(out)]))
         command = [sys.executable, "-m", "platform.report", exp, "--storage", str(work), "--out", str(out)]
         report_cmd = timed(lambda: subprocess.run(command, cwd=REPO, capture_output=True).returncode)
-        print(json.dumps({"benchmark": "report", "rollouts": args.rollouts, "in_process_s": round(report_in, 2),
-                          "command_s": round(report_cmd, 2), "build_experiment_s": round(build_s, 1)}), flush=True)
+        emit({"benchmark": "report", "rollouts": args.rollouts, "in_process_s": round(report_in, 2),
+              "command_s": round(report_cmd, 2), "build_experiment_s": round(build_s, 1)})
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return 0

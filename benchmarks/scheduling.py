@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import shutil
 import sys
@@ -22,6 +21,8 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
+
+from benchmarks.context import emit
 
 TINY = str(Path(__file__).resolve().parents[1] / "tests" / "data" / "tiny_loop.yaml")
 
@@ -128,11 +129,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.only in (None, "evaluation"):
         with _stdout_to_stderr():
             line = evaluation(args.rollouts, args.per_task)
-        print(json.dumps(line), flush=True)
+        emit(line)
     if args.only in (None, "tune"):
         with _stdout_to_stderr():
             line = tune_costs(args.trials)
-        print(json.dumps(line), flush=True)
+        emit(line)
     return 0
 
 

@@ -11,12 +11,13 @@ leak between them.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import resource
 import subprocess
 import sys
 import time
+
+from benchmarks.context import emit
 
 DEFAULT_ENVS = (1, 64, 1024, 4096, 16384)
 
@@ -104,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.one:
         n, mode, scope = int(args.one[0]), args.one[1], args.one[2]
         threads = 1 if n <= 64 else args.threads  # thread start-up costs more than it gives on tiny batches
-        print(json.dumps(_measure(args.model, n, mode, scope, args.seconds, threads)), flush=True)
+        emit(_measure(args.model, n, mode, scope, args.seconds, threads))
         return 0
     failed = 0
     for n, mode, scope in _configs(args.num_envs, args.modes, args.scopes):
@@ -113,8 +114,8 @@ def main(argv: list[str] | None = None) -> int:
         done = subprocess.run(command, capture_output=True, text=True, check=False)
         if done.returncode != 0:
             failed += 1
-            print(json.dumps({"model": args.model, "num_envs": n, "mode": mode, "scope": scope,
-                              "error": done.stderr.strip().splitlines()[-1:]}), flush=True)
+            emit({"model": args.model, "num_envs": n, "mode": mode, "scope": scope,
+                  "error": done.stderr.strip().splitlines()[-1:]})
         else:
             print(done.stdout.strip(), flush=True)
     return 1 if failed else 0

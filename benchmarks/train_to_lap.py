@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import logging
 import math
 import sys
@@ -31,6 +30,7 @@ from pathlib import Path
 
 import torch
 
+from benchmarks.context import emit
 from controllers.rl import checkpoint as ckpt
 from controllers.rl.config import EvalConfig, PPOConfig, TrainConfig, training_env
 from controllers.rl.evaluate import evaluate, summarize
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
                     "train_env_steps_per_s": round(report.env_steps_per_s),
                     "train_gates_per_episode": _clean(report.gates_passed),
                     "train_crash_reasons": report.crash_reasons}
-            print(json.dumps(line), flush=True)
+            emit(line)
             if first_lap_s is None and math.isfinite(e.mean_lap_time_s):
                 first_lap_s = report.elapsed_s
             kept.clear()  # the policy as it is now: training changes the weights in place afterwards
@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         "holdout_mean_lap_time_s": _clean(holdout.mean_lap_time_s) if holdout else None,
         "holdout_crash_rate": holdout.crash_rate if holdout else None,
     }
-    print(json.dumps(summary), flush=True)
+    emit(summary)
     return 0
 
 

@@ -74,6 +74,9 @@ class Plan:
     evaluations: list[EvalTaskPlan] = field(default_factory=list)
     flights: list[FlightPlan] = field(default_factory=list)
     format: str = PLAN_FORMAT
+    code_version: dict[str, Any] = field(default_factory=dict)
+    """The code that runs it (datasets.provenance.CodeVersion as data), captured by the driver: workers
+    run without ``.git``, so every task is handed this."""
 
     def trials_of(self, job: str) -> list[TrialPlan]:
         return [t for t in self.trials if t.job == job]
@@ -97,6 +100,7 @@ class Plan:
             trials=[TrialPlan(**t) for t in data["trials"]],
             evaluations=[EvalTaskPlan(**t) for t in data["evaluations"]],
             flights=[FlightPlan(**f) for f in data["flights"]],
+            code_version=data.get("code_version") or {},  # plans written before it was recorded: unknown
         )
 
 

@@ -197,7 +197,8 @@ def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress:
                 if last is not None:  # stopped early by the scheduler or the budget: its last checkpoint counts
                     results[p["trial_id"]] = {"trial_id": p["trial_id"], "stopped": True,
                                               "checkpoint": store.uri_of(f"checkpoints/{plan.experiment_id}/{p['trial_id']}/checkpoint.pt"),
-                                              "metrics": {k: v for k, v in last.items() if isinstance(v, int | float)}}
+                                              "metrics": {k: v for k, v in last.items() if isinstance(v, int | float)},
+                                              "code_version": plan.code_version}
     for trial_id, result in results.items():
         mark_done(store, plan.experiment_id, trial_id, {"kind": "train", "job": job.name, **result})
     return results
@@ -223,7 +224,8 @@ def _progress_callback():  # noqa: ANN202 - a ray.tune.Callback, built where ray
 
 def _trial_payload(plan: Plan, job: TrainJob, trial: TrialPlan, store: Storage) -> dict[str, Any]:
     return {"trial_id": trial.trial_id, "config": trial.config, "storage_root": store.uri,
-            "experiment_id": plan.experiment_id, "checkpoint_every": job.checkpoint_every, "cpus": job.resources.cpus}
+            "experiment_id": plan.experiment_id, "checkpoint_every": job.checkpoint_every, "cpus": job.resources.cpus,
+            "code_version": plan.code_version}
 
 
 def select_policy(plan: Plan, spec: Spec, job_name: str, select: str, root: Storage | Path,
@@ -294,7 +296,7 @@ def run_evaluation_job(plan: Plan, spec: Spec, job: EvaluateJob, settings: RunSe
     while queue or pending:
         while queue and len(pending) < limit:
             task = queue.pop(0)
-            ref = remote.remote(_task_dict(task), root_s, plan.experiment_id, policies)
+            ref = remote.remote(_task_dict(task, plan), root_s, plan.experiment_id, policies)
             pending[ref] = task
         ready, _ = ray.wait(list(pending), num_returns=1)
         for ref in ready:
@@ -307,8 +309,8 @@ def run_evaluation_job(plan: Plan, spec: Spec, job: EvaluateJob, settings: RunSe
     return summaries
 
 
-def _task_dict(task: EvalTaskPlan | FlightPlan) -> dict[str, Any]:
-    return dict(task.__dict__)
+def _task_dict(task: EvalTaskPlan | FlightPlan, plan: Plan) -> dict[str, Any]:
+    return {**task.__dict__, "code_version": plan.code_version}  # workers have no .git to ask
 
 
 def run_flight_job(plan: Plan, spec: Spec, job: FlightJob, settings: RunSettings, progress: Progress) -> list[dict[str, Any]]:
@@ -327,7 +329,7 @@ def run_flight_job(plan: Plan, spec: Spec, job: FlightJob, settings: RunSettings
             out.append(done[flight.task_id])
             continue
         progress.on_job(job.name, "flying")
-        summary = ray.get(remote.remote(_task_dict(flight), store.uri, plan.experiment_id, policies))
+        summary = ray.get(remote.remote(_task_dict(flight, plan), store.uri, plan.experiment_id, policies))
         mark_done(store, plan.experiment_id, flight.task_id, {"kind": "flight", **summary})
         out.append(summary)
     return out

@@ -20,6 +20,7 @@ if os.environ.get("RAY_ADDRESS") or any(arg == "--address" or arg.startswith("--
     os.environ.setdefault("RAY_AUTH_MODE", "token")
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import logging  # noqa: E402
 import statistics  # noqa: E402
 from datetime import UTC, datetime
@@ -30,6 +31,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from datasets.provenance import ENV_VAR as PROVENANCE_ENV
+from datasets.provenance import capture as capture_code_version
 from datasets.storage import Storage, is_remote
 from platform.plan import describe, load_plan, make_plan, save_plan
 from platform.runner import (
@@ -98,6 +101,19 @@ def _summary_table(spec: Spec, summaries: dict[str, dict[str, Any]]) -> Table | 
     return table
 
 
+def _record_code_version(console: Console, plan, *, resumed: bool) -> None:  # noqa: ANN001
+    """The code version (commit, dirty, diff hash) into the plan, captured here once: workers (and a
+    detached driver) run from a copy without .git. A resume where git answers runs, and records,
+    the code checked out now."""
+    here = capture_code_version()
+    if not here.known:
+        return  # a detached driver on the cluster (no .git): the plan's version, captured at submission
+    if resumed and plan.code_version and plan.code_version != here.as_dict():
+        console.print(f"note: resuming with other code ({here.git_sha}{' dirty' if here.git_dirty else ''}) than "
+                      f"the experiment started with ({plan.code_version.get('git_sha') or 'unknown'})", highlight=False)
+    plan.code_version = here.as_dict()
+
+
 def _store(plan, store: Storage, experiment_id: str) -> None:  # noqa: ANN001
     """The plan and the resolved spec (overrides applied) under ``experiments/<id>/``."""
     import yaml
@@ -153,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             experiment_id = _experiment_id(spec)
             plan = make_plan(spec, experiment_id, data=data, source=str(args.spec))
+        _record_code_version(console, plan, resumed=bool(args.resume))
     except BadInputError as exc:
         console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
         return 2
@@ -172,7 +189,8 @@ def main(argv: list[str] | None = None) -> int:
     import ray
 
     try:
-        resources = start_ray(RunSettings(root=store, address=args.address, num_cpus=args.num_cpus, dashboard=args.dashboard))
+        resources = start_ray(RunSettings(root=store, address=args.address, num_cpus=args.num_cpus, dashboard=args.dashboard,
+                                          extra_env={PROVENANCE_ENV: json.dumps(plan.code_version)}))
         check_storage(store, args.address or os.environ.get("RAY_ADDRESS"))
         if not args.resume:
             _store(plan, store, experiment_id)

@@ -12,7 +12,6 @@ index exactly once.
 from __future__ import annotations
 
 import json
-import subprocess
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -24,6 +23,7 @@ from controllers.base import Controller
 from controllers.baseline import BaselinePilot
 from controllers.rl.controller import RLController
 from datasets.indexer import index_run, publish_run
+from datasets.provenance import CodeVersion, code_version
 from datasets.storage import Storage
 from datasets.writer import RolloutInfo, RolloutLogger, rollout_path
 from sim.config import RacingConfig
@@ -64,9 +64,8 @@ def node_id() -> str:
 
 
 def git_sha() -> str:
-    done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False,
-                          cwd=Path(__file__).resolve().parents[1])
-    return done.stdout.strip() if done.returncode == 0 else ""
+    """The commit of the code this worker runs (see :mod:`datasets.provenance`: workers have no ``.git``)."""
+    return code_version().git_sha
 
 
 ControllerFactory = Callable[[RacingEnv], Controller]
@@ -108,14 +107,14 @@ def track_file(config: RacingConfig) -> Path:
 
 def rollout_logger(root: Path, experiment_id: str, run_id: str, rollout_ids: list[str], env: RacingEnv,
                    controller: Controller, *, kind: str, controller_type: str, seeds: list[int],
-                   attachments_json: str) -> RolloutLogger:
+                   attachments_json: str, code: CodeVersion | None = None) -> RolloutLogger:
     track = env.track.spec
-    sha = git_sha()
+    code = code or code_version()
     infos = [
         RolloutInfo(experiment_id, run_id, rid, kind=kind, controller=controller.name, pilot=controller.name,
                     pilot_kind=PILOT_KINDS.get(controller_type, "policy"), model=env.config.model, track=track.name,
-                    drone=env.drone.name, seed=seed, git_sha=sha,
-                    extra={"delay_s": str(env.config.physics.delay_s)})
+                    drone=env.drone.name, seed=seed, git_sha=code.git_sha,
+                    extra={"delay_s": str(env.config.physics.delay_s), **code.metadata()})
         for rid, seed in zip(rollout_ids, seeds, strict=True)
     ]
     return RolloutLogger(
@@ -144,7 +143,7 @@ def run_eval_task(task: dict[str, Any], storage_root: str, experiment_id: str, p
     if task.get("log_telemetry", True):
         logger = rollout_logger(root, experiment_id, task["task_id"], [f"r{k:04d}" for k in starts], env, controller,
                                 kind="evaluate", controller_type=kind, seeds=list(starts),
-                                attachments_json=json.dumps(task, indent=1))
+                                attachments_json=json.dumps(task, indent=1), code=code_version(task))
     summaries = fly_races(env, controller, seed=task["start_seed"] * 1_000_003 + task["first_start"], logger=logger)
     rows = 0
     if logger is not None:

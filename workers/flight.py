@@ -19,6 +19,7 @@ import torch
 
 from controllers.base import ControllerInput
 from datasets.indexer import index_run, publish_run
+from datasets.provenance import code_version
 from datasets.storage import Storage
 from sim.config import RacingConfig
 from sim.env import RacingEnv
@@ -36,7 +37,7 @@ def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, po
     controller = build(env)
     logger = rollout_logger(root, experiment_id, flight["task_id"], ["session"], env, controller, kind="flight",
                             controller_type=controller_type(flight["controller"]), seeds=[flight["seed"]],
-                            attachments_json=json.dumps(flight, indent=1))
+                            attachments_json=json.dumps(flight, indent=1), code=code_version(flight))
     period_s = env.control_dt_s  # the flight's rate_hz, or the rate a trained policy flies at
     obs = env.reset(seed=flight["seed"])
     controller.reset()

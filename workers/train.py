@@ -26,6 +26,7 @@ from torch import Tensor
 from controllers.rl import checkpoint as ckpt
 from controllers.rl.config import TrainConfig
 from controllers.rl.ppo import Hooks, IterationReport, TrainResult, train
+from datasets.provenance import CodeVersion, code_version
 from datasets.training_log import TrainingLogger, TrainingLogPolicy
 from datasets.writer import RolloutInfo, rollout_path
 from sim.task import CrashReason
@@ -46,6 +47,12 @@ class TrainOutputs:
     checkpoint_every: int = 10
     """Iterations between checkpoints (the last iteration always writes one)."""
     log_compression: str = "zstd"
+    code_version: CodeVersion | None = None
+    """The code that trains (the plan's); None: ask :func:`datasets.provenance.code_version`."""
+
+    @property
+    def code(self) -> CodeVersion:
+        return self.code_version or code_version()
 
     @property
     def checkpoint_dir(self) -> Path:
@@ -97,13 +104,15 @@ def run_training(
         info = RolloutInfo(
             experiment_id=outputs.experiment_id, run_id=outputs.run_id, rollout_id=path.stem, kind="train",
             controller="ppo", pilot="ppo", pilot_kind="policy", model=config.env.model, track=config.env.track,
-            drone=config.env.drone, seed=config.seed, extra={"config": config.model_dump_json()},
+            drone=config.env.drone, seed=config.seed, git_sha=outputs.code.git_sha,
+            extra={"config": config.model_dump_json(), **outputs.code.metadata()},
         )
         logger = TrainingLogger(path, info, policy=policy)
     horizon = config.ppo.rollout_steps
     best_path = outputs.checkpoint_dir / BEST_FILE
     best_eval: dict[str, Any] | None = ckpt.load(best_path)["eval"] if resume is not None and best_path.is_file() else None
     labels = {int(r): r.label for r in CrashReason}
+    code = outputs.code.as_dict()  # in every checkpoint: which code trained it
 
     def on_batch_step(iteration: int, step: int, arrays: dict[str, Tensor]) -> None:
         assert logger is not None
@@ -128,9 +137,9 @@ def run_training(
         if rep.eval is not None and (best_eval is None or eval_score(rep.eval.metrics()) > eval_score(best_eval)):
             best_eval = rep.eval.metrics()
             snapshot = state()
-            ckpt.save(best_path, ckpt.policy_only(snapshot) | {"eval": best_eval})
+            ckpt.save(best_path, ckpt.policy_only(snapshot) | {"eval": best_eval, "code_version": code})
         if rep.iteration % outputs.checkpoint_every == 0 or last:
-            path = ckpt.save(outputs.checkpoint_dir, snapshot or state())
+            path = ckpt.save(outputs.checkpoint_dir, (snapshot or state()) | {"code_version": code})
         if report is not None:
             best = {f"best_eval_{k}": v for k, v in best_eval.items()} if best_eval is not None else {}
             report({**rep.metrics(), **best}, path)

@@ -20,6 +20,7 @@ from typing import Any
 from controllers.rl import checkpoint as ckpt
 from controllers.rl.config import TrainConfig
 from datasets.indexer import index_run, publish_run
+from datasets.provenance import code_version
 from datasets.storage import Storage
 from workers.train import BEST_FILE, TrainOutputs, best_policy, run_training
 
@@ -29,7 +30,7 @@ RESULT_FILE = "result.json"
 def trial_outputs(trial: dict[str, Any], store: Storage | None = None) -> TrainOutputs:
     store = store or Storage.open(trial["storage_root"])
     return TrainOutputs(store.local, trial["experiment_id"], trial["trial_id"],
-                        checkpoint_every=trial.get("checkpoint_every", 10))
+                        checkpoint_every=trial.get("checkpoint_every", 10), code_version=code_version(trial))
 
 
 def _relative(outputs: TrainOutputs, path: Path) -> str:
@@ -89,7 +90,7 @@ def train_trial(param: dict[str, Any]) -> None:
     summary = {"trial_id": trial["trial_id"], "checkpoint": store.uri_of(f"{checkpoints}/{ckpt.FILE_NAME}"),
                "best_policy": store.uri_of(f"{checkpoints}/{BEST_FILE}") if best else None,
                "best_eval": _finite(ckpt.load(best)["eval"]) if best else {},
-               "metrics": _finite({**carried, **final})}
+               "metrics": _finite({**carried, **final}), "code_version": outputs.code.as_dict()}
     path = outputs.checkpoint_dir / RESULT_FILE
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_text(json.dumps(summary, indent=1))

@@ -20,6 +20,7 @@ def test_sim_throughput_prints_json_lines():
     assert [(r["num_envs"], r["scope"]) for r in rows] == [(1, "physics"), (64, "physics"), (1, "env"), (64, "env")]
     for row in rows:
         assert row["model"] == "nominal" and row["env_steps_per_s"] > 0 and row["peak_rss_mb"] > 0
+        assert row["git_sha"] and row["cpu_cores"] >= 1 and "cpu_model" in row and "git_dirty" in row  # provenance
 
 
 def test_logging_benchmark_quick_run_prints_every_measurement():

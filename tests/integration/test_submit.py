@@ -81,11 +81,30 @@ def test_a_small_experiment_end_to_end(tmp_path):
     assert by[("evaluate", "baseline")]["n"] == 6 and by[("evaluate", "baseline")]["ok"] == 6
     assert by[("evaluate", "ppo-best")]["n"] == 6
     assert by[("flight", "baseline")]["n"] == 1
+    # provenance: workers run from a copy without .git, yet every rollout, result and checkpoint names the code
+    import torch
+
+    from datasets.provenance import capture
+
+    code = capture().as_dict()
+    assert code["git_sha"]
+    plan = json.loads((storage / "experiments" / exp / "plan.json").read_text())
+    assert plan["code_version"] == code
+    shas = query(storage, f"SELECT DISTINCT kind, git_sha, json_extract_string(metadata_json, '$.git_dirty') AS dirty "
+                          f"FROM rollouts WHERE experiment_id = '{exp}' ORDER BY ALL")
+    assert shas == [{"kind": k, "git_sha": code["git_sha"], "dirty": str(code["git_dirty"]).lower()}
+                    for k in ("evaluate", "flight", "train")]
+    # the experiments row, without an index --rebuild
+    assert query(storage, f"SELECT n_runs > 0 AND n_rollouts > 0 AS ok FROM experiments WHERE experiment_id = '{exp}'") == [
+        {"ok": True}]
     for trial in ("ppo-000", "ppo-001"):
         assert (storage / "checkpoints" / exp / trial / "checkpoint.pt").is_file()
         assert (storage / "logs" / exp / trial / "train.mcap").is_file()
         result = json.loads((storage / "checkpoints" / exp / trial / "result.json").read_text())
         assert result["best_policy"].endswith(f"{trial}/best.pt") and "success_rate" in result["best_eval"]
+        assert result["code_version"] == code
+        saved = torch.load(storage / "checkpoints" / exp / trial / "checkpoint.pt", weights_only=True)
+        assert saved["code_version"] == code
     status = subprocess.run([sys.executable, "-m", "platform.status", "--storage", str(storage), exp], cwd=REPO_ROOT,
                             capture_output=True, text=True, timeout=120)
     assert status.returncode == 0 and "2/2" in status.stdout and "4/4" in status.stdout
