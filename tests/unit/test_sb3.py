@@ -38,6 +38,7 @@ def test_rgb_array_render_passes_check_env():
         DroneRacingEnv(render_mode="ansi")  # (gym.make wraps rgb_array in HumanRendering for 'human')
 
 
+@pytest.mark.slow
 def test_sb3_ppo_learns_a_few_hundred_steps_from_the_env_id():
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
@@ -49,6 +50,7 @@ def test_sb3_ppo_learns_a_few_hundred_steps_from_the_env_id():
     assert action.shape == (1, 4) and np.all(np.abs(action) <= 1.0)
 
 
+@pytest.mark.slow
 def test_sb3_make_vec_env_and_ppo():
     from stable_baselines3.common.env_util import make_vec_env
 
