@@ -61,6 +61,13 @@ def wait_gone(processes: list[psutil.Process], timeout_s: float = 60.0) -> list[
     end = time.monotonic() + timeout_s
     alive = list(processes)
     while alive and time.monotonic() < end:
-        alive = [p for p in alive if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+        alive = [p for p in alive if _alive(p)]
         time.sleep(0.2)
     return alive
+
+
+def _alive(process: psutil.Process) -> bool:
+    try:
+        return process.is_running() and process.status() != psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return False
