@@ -211,6 +211,11 @@ def telemetry_table(parts: list[TelemetryPart], schema: pa.Schema | None = None)
     return pa.Table.from_arrays(columns, schema=schema)
 
 
+# training files written before the outcome followed the contract: "success" for a finished
+# episode, and crash reason "none" when it did not crash
+LEGACY_OUTCOMES = {"success": "finished"}
+
+
 def training_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict] | pa.Table]:
     """A training file: a ``rollouts`` row per episode summary, ``laps`` rows for its lap times."""
     key = _rollout_key(data)
@@ -219,12 +224,13 @@ def training_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dic
     for episode in data.episodes:
         rollout_id = f"{key['rollout_id']}-ep{episode['episode_index']}"
         ep_key = {**key, "rollout_id": rollout_id}
-        outcome = episode["outcome"]
+        outcome = LEGACY_OUTCOMES.get(episode["outcome"], episode["outcome"])
+        crash_reason = episode["crash_reason"] if outcome == "crash" and episode["crash_reason"] not in ("", "none") else None
         rollouts.append({
             **ep_key, "kind": meta.get("kind", "train"), "drone": meta.get("drone", ""),
             "seed": int(meta["seed"]) if meta.get("seed", "").lstrip("-").isdigit() else None,
             "git_sha": meta.get("git_sha", ""), "path": str(data.path), "complete_file": data.complete,
-            "outcome": outcome, "crash_reason": episode["crash_reason"] or None, "success": outcome == "finished",
+            "outcome": outcome, "crash_reason": crash_reason, "success": outcome == "finished",
             "duration_s": None, "gates_passed": episode["gates_passed"], "laps_completed": len(episode["lap_times_s"]),
             "n_telemetry_rows": 0,
             "metadata_json": json.dumps({"episode_return": episode["episode_return"], "length_steps": episode["length_steps"],
@@ -401,6 +407,16 @@ def write_experiment(root: Path, index_dir: Path, experiment_id: str, log_times_
     _write_fragment(index_dir / "experiments" / f"experiment_id={experiment_id}" / "experiment.parquet", _to_table("experiments", [row]))
 
 
+def _experiment_stale(index_dir: Path, experiment_id: str) -> bool:
+    """Whether the experiment's row is missing or older than one of its runs' fragments (runs that
+    workers indexed themselves: the driver's index() then finds no stale run, yet has no row)."""
+    row = index_dir / "experiments" / f"experiment_id={experiment_id}" / "experiment.parquet"
+    if not row.exists():
+        return True
+    built = row.stat().st_mtime
+    return any(p.stat().st_mtime > built for p in (index_dir / "runs" / f"experiment_id={experiment_id}").glob("*.parquet"))
+
+
 def _stale(root: Path, index_dir: Path, experiment_id: str, run_id: str, compacted: dict[str, float]) -> bool:
     """Whether a run's logs changed since it was indexed (``compacted``: the experiment's compacted runs)."""
     fragment = fragment_path(index_dir, "runs", experiment_id, run_id)
@@ -471,7 +487,7 @@ def index(root: str | Path, *, experiments: Iterable[str] | None = None, rebuild
             touched = True
             for name in ("runs", "rollouts", "telemetry_rows", "errors"):
                 setattr(total, name, getattr(total, name) + getattr(report, name))
-        if touched or rebuild:
+        if touched or rebuild or _experiment_stale(target, exp_dir.name):
             write_experiment(root, target, exp_dir.name)
     if swap:
         old = root / f"index.old{os.getpid()}"

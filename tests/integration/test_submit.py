@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import REPO_ROOT
+from tests.processes import descendants, kill, titled, wait_gone
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
@@ -80,11 +81,30 @@ def test_a_small_experiment_end_to_end(tmp_path):
     assert by[("evaluate", "baseline")]["n"] == 6 and by[("evaluate", "baseline")]["ok"] == 6
     assert by[("evaluate", "ppo-best")]["n"] == 6
     assert by[("flight", "baseline")]["n"] == 1
+    # provenance: workers run from a copy without .git, yet every rollout, result and checkpoint names the code
+    import torch
+
+    from datasets.provenance import capture
+
+    code = capture().as_dict()
+    assert code["git_sha"]
+    plan = json.loads((storage / "experiments" / exp / "plan.json").read_text())
+    assert plan["code_version"] == code
+    shas = query(storage, f"SELECT DISTINCT kind, git_sha, json_extract_string(metadata_json, '$.git_dirty') AS dirty "
+                          f"FROM rollouts WHERE experiment_id = '{exp}' ORDER BY ALL")
+    assert shas == [{"kind": k, "git_sha": code["git_sha"], "dirty": str(code["git_dirty"]).lower()}
+                    for k in ("evaluate", "flight", "train")]
+    # the experiments row, without an index --rebuild
+    assert query(storage, f"SELECT n_runs > 0 AND n_rollouts > 0 AS ok FROM experiments WHERE experiment_id = '{exp}'") == [
+        {"ok": True}]
     for trial in ("ppo-000", "ppo-001"):
         assert (storage / "checkpoints" / exp / trial / "checkpoint.pt").is_file()
         assert (storage / "logs" / exp / trial / "train.mcap").is_file()
         result = json.loads((storage / "checkpoints" / exp / trial / "result.json").read_text())
         assert result["best_policy"].endswith(f"{trial}/best.pt") and "success_rate" in result["best_eval"]
+        assert result["code_version"] == code
+        saved = torch.load(storage / "checkpoints" / exp / trial / "checkpoint.pt", weights_only=True)
+        assert saved["code_version"] == code
     status = subprocess.run([sys.executable, "-m", "platform.status", "--storage", str(storage), exp], cwd=REPO_ROOT,
                             capture_output=True, text=True, timeout=120)
     assert status.returncode == 0 and "2/2" in status.stdout and "4/4" in status.stdout
@@ -112,8 +132,15 @@ def test_a_killed_worker_leaves_every_rollout_once(tmp_path):
     try:
         logs = storage / "logs"
         assert _wait_for(lambda: any(logs.glob("*/table-baseline-*/*.mcap")), 300), "no evaluation started"
-        killed = subprocess.run(["pkill", "-9", "-f", "ray::run_eval_task"], capture_output=True)
-        assert killed.returncode == 0, "no evaluation worker to kill"
+        # only this test's workers: the evaluation workers below the driver it started (never by name machine-wide)
+        workers: list = []
+
+        def running() -> bool:
+            workers[:] = titled(descendants(proc.pid), "ray::run_eval_task")
+            return bool(workers)
+
+        assert _wait_for(running, 120), "no evaluation worker to kill"
+        kill(workers)
         out, _ = proc.communicate(timeout=600)
     finally:
         proc.kill()
@@ -136,12 +163,13 @@ def test_a_killed_driver_resumes_without_losing_or_repeating_trials(tmp_path):
     try:
         assert _wait_for(lambda: any(checkpoints.glob("*/*/checkpoint.pt")), 300), "no checkpoint written"
         time.sleep(1.0)
-        os.killpg(proc.pid, signal.SIGKILL)  # the driver and the Ray it started
+        started = descendants(proc.pid)  # the Ray this driver started: gone with it, or killed below
+        os.killpg(proc.pid, signal.SIGKILL)  # the driver and its process group
         proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    subprocess.run([str(Path(sys.executable).parent / "ray"), "stop", "--force"], capture_output=True, check=False)
+    kill(wait_gone(started, timeout_s=10))  # any of them that left the group (never `ray stop`: other users' Ray)
     exp = experiment_id(storage)
     before = {p.parent.name: p.stat().st_mtime for p in checkpoints.glob(f"{exp}/*/result.json")}
     iterations = {}
@@ -159,6 +187,7 @@ def test_a_killed_driver_resumes_without_losing_or_repeating_trials(tmp_path):
         assert r["metrics"]["env_steps"] == 64 * 16 * 30
     # a trial interrupted mid-way resumed from its checkpoint: its log of the resumed part starts later
     interrupted = [t for t in iterations if t not in before]
+    assert interrupted, f"the kill interrupted no trial (checkpoints {iterations}, finished {sorted(before)})"
     for trial in interrupted:
         resumed_logs = sorted((storage / "logs" / exp / trial).glob("train-*.mcap"))
         assert resumed_logs, f"{trial} did not resume from its checkpoint"

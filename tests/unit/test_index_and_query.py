@@ -234,3 +234,48 @@ def test_telemetry_written_in_many_row_groups_is_the_same(indexed, tmp_path, mon
     sql = "SELECT * FROM telemetry ORDER BY ALL"
     assert _query(work, sql) == _query(root, sql)
     assert not list((work / "index").rglob("*.tmp*"))
+
+
+def test_a_compacted_index_reads_as_a_hive_dataset_in_pyarrow_and_polars(indexed, tmp_path):
+    """experiment_id lives in the folder name only, so hive readers other than DuckDB read the index too."""
+    import pyarrow.dataset as ds
+
+    from datasets.compaction import compact
+
+    root, _, _ = indexed
+    work = tmp_path / "store"
+    shutil.copytree(root / "logs", work / "logs")
+    shutil.copytree(root / "logs/exp-a", work / "logs/exp-b")  # one compacted experiment beside one that is not
+    index(work)
+    compact(work, "exp-a")
+    tables = ("rollouts", "laps", "gate_passes", "telemetry", "runs", "experiments")
+    for table in tables:
+        data = ds.dataset(str(work / "index" / table), format="parquet", partitioning="hive").to_table()
+        assert sorted(set(data["experiment_id"].to_pylist())) == ["exp-a", "exp-b"], table
+        counts = data.group_by("experiment_id").aggregate([([], "count_all")]).to_pylist()
+        assert len({c["count_all"] for c in counts}) == 1, (table, counts)  # the same rows in both
+    polars = pytest.importorskip("polars")
+    laps = polars.scan_parquet(str(work / "index/laps/**/*.parquet"), hive_partitioning=True).collect()
+    assert laps.group_by("experiment_id").len().sort("experiment_id")["len"].to_list() == [
+        _query(work, "SELECT count(*) AS n FROM laps WHERE experiment_id = 'exp-a'")[0]["n"]] * 2
+
+
+def test_an_experiment_whose_runs_the_workers_indexed_gets_its_row(indexed, tmp_path):
+    """As platform.submit runs it (embedded, --address, --detach): every task indexes its own run, then
+    the driver finalises the experiment; platform.status reads the experiments table."""
+    from datasets.indexer import index_run
+    from datasets.storage import Storage
+    from platform.storage import finalize_experiment
+
+    root, _, _ = indexed
+    work = tmp_path / "store"
+    shutil.copytree(root / "logs", work / "logs")
+    for run in ("baseline", "drop"):
+        index_run(work, "exp-a", run)
+    finalize_experiment(Storage.of(work), "exp-a")
+    assert _query(work, "SELECT experiment_id, n_runs, n_rollouts, kinds FROM experiments") == [
+        {"experiment_id": "exp-a", "n_runs": 2, "n_rollouts": 5, "kinds": "evaluate"}]
+    shutil.copytree(root / "logs/exp-a/drop", work / "logs/exp-a/drop2")  # a resumed experiment: one more run
+    index_run(work, "exp-a", "drop2")
+    finalize_experiment(Storage.of(work), "exp-a")
+    assert _query(work, "SELECT n_runs, n_rollouts FROM experiments") == [{"n_runs": 3, "n_rollouts": 7}]
