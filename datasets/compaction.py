@@ -47,8 +47,11 @@ def _write_manifest(index_dir: Path, experiment_id: str, runs: dict[str, float])
 def _read_partition_files(files: list[Path]) -> pa.Table:
     """The rows of some files of one partition, without the partition column: ``experiment_id`` lives
     in the folder name only (hive readers such as pyarrow.dataset and polars refuse a file that
-    also holds it; compacted files written before this fix did, as a dictionary column)."""
-    data = pq.read_table([str(f) for f in files], partitioning=None)
+    also holds it; compacted files written before this fix did, as a dictionary column). Files with
+    different columns (a source's own signals, fragments written before a column was added) are
+    merged by column name, NULL where a file lacks a column."""
+    tables = [pq.read_table(str(f), partitioning=None) for f in files]
+    data = tables[0] if len(tables) == 1 else pa.concat_tables(tables, promote_options="default")
     return data.drop_columns(["experiment_id"]) if "experiment_id" in data.column_names else data
 
 

@@ -283,3 +283,22 @@ def test_a_source_without_a_pose_writes_no_transforms_and_still_indexes(tmp_path
     assert sat["f"] == pytest.approx(0.5)
     row = run_query(con, "SELECT count(px_m) AS p, count(voltage_v) AS v, max(speed_mps) AS s FROM telemetry").to_pylist()[0]
     assert row == {"p": 0, "v": 1000, "s": None}
+
+
+def test_compaction_merges_runs_with_different_signals(tmp_path):
+    import pyarrow.dataset as ds
+
+    from datasets.compaction import compact
+
+    _write_test_source(tmp_path)  # run 'mocap' with its own signal
+    target = tmp_path / "logs" / "exp-sig" / "baseline" / "r000.mcap"  # run 'baseline': a file of 2026-12-15
+    target.parent.mkdir(parents=True)
+    shutil.copy(DATA / "legacy-2026-12-15-r000.mcap", target)
+    index(tmp_path)
+    compact(tmp_path, "exp-sig")
+    index(tmp_path)  # the catalog again
+    table = ds.dataset(tmp_path / "index" / "telemetry", format="parquet", partitioning="hive").to_table()
+    assert table.num_rows == 300 + 712
+    rows = run_query(connect(tmp_path), "SELECT run_id, count(rotor_temp0_c) AS t, count(px_m) AS p FROM telemetry "
+                                        "GROUP BY run_id ORDER BY run_id").to_pylist()
+    assert rows == [{"run_id": "baseline", "t": 0, "p": 712}, {"run_id": "mocap", "t": 300, "p": 300}]
