@@ -20,20 +20,34 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from datasets.storage import check_id, path_under
 from datasets.tables import TABLES
+from sim.errors import BadInputError
 
 COMPACTED = "compacted.parquet"
 ROW_GROUP_ROWS = 1 << 20
 
 
 def manifest_path(index_dir: Path, experiment_id: str) -> Path:
-    return index_dir / "_manifests" / f"experiment_id={experiment_id}.json"
+    return path_under(index_dir, "_manifests", f"experiment_id={check_id(experiment_id)}.json")
 
 
 def compacted_runs(index_dir: Path, experiment_id: str) -> dict[str, float]:
-    """run_id -> when it was compacted (Unix time), for the runs inside the compacted files."""
+    """run_id -> when it was compacted (Unix time), for the runs inside the compacted files.
+
+    A damaged manifest raises BadInputError (``python -m platform.index`` rebuilds the experiment's
+    compacted files from the logs, see datasets.indexer)."""
     path = manifest_path(index_dir, experiment_id)
-    return json.loads(path.read_text())["runs"] if path.exists() else {}
+    if not path.exists():
+        return {}
+    try:
+        runs = json.loads(path.read_bytes())["runs"]
+        if not isinstance(runs, dict) or not all(isinstance(t, int | float) for t in runs.values()):
+            raise ValueError("runs is not a mapping of run ids to times")
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise BadInputError(f"the compaction manifest is damaged ({type(exc).__name__}: {exc}); python -m platform.index "
+                            f"--experiment {experiment_id} rebuilds it from the logs", where=str(path)) from None
+    return runs
 
 
 def _write_manifest(index_dir: Path, experiment_id: str, runs: dict[str, float]) -> None:

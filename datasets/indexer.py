@@ -24,11 +24,12 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from datasets.compaction import compacted_runs, manifest_path, remove_compacted_run
+from datasets.compaction import COMPACTED, compacted_runs, manifest_path, remove_compacted_run
 from datasets.reader import RolloutData, read_rollout
-from datasets.storage import Storage
+from datasets.storage import Storage, check_id
 from datasets.tables import SCHEMAS, TABLES, TELEMETRY_RENAMES
 from datasets.training_log import TRAIN_TOPICS
+from sim.errors import BadInputError
 
 log = logging.getLogger(__name__)
 GRAVITY_MPS2 = 9.81
@@ -271,7 +272,7 @@ def _to_table(name: str, rows: list[dict]) -> pa.Table:
 
 
 def fragment_path(index_dir: Path, table: str, experiment_id: str, run_id: str) -> Path:
-    return index_dir / table / f"experiment_id={experiment_id}" / f"run-{run_id}.parquet"
+    return index_dir / table / f"experiment_id={check_id(experiment_id)}" / f"run-{check_id(run_id, 'run id')}.parquet"
 
 
 def publish_run(store: Storage, experiment_id: str, run_id: str) -> None:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,30 @@ from sim.errors import BadInputError
 
 REMOTE_SCHEMES = ("s3", "gs")
 DEFAULT_CACHE = Path("~/.cache/racing")
+ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
+"""Experiment, run, rollout and task ids: one path component each (no ``/``, no leading ``.``)."""
+
+
+def check_id(value: object, what: str = "experiment id", *, where: str | None = None) -> str:
+    """``value`` if it is an id (:data:`ID_PATTERN`), else BadInputError: every id that comes from a
+    command line or a file passes here before a path is built from it."""
+    if not isinstance(value, str) or not ID_PATTERN.fullmatch(value):
+        shown = repr(value) if not isinstance(value, str) or len(value) <= 80 else repr(value[:80] + "...")
+        raise BadInputError(f"{what} {shown} is not an id (1 to 128 letters, digits, _ . -, starting with a letter "
+                            "or digit)", where=where or what)
+    return value
+
+
+def path_under(root: Path, *parts: str) -> Path:
+    """``root / parts...``, refused (BadInputError) unless it lies inside ``root`` once resolved
+    (``..``, absolute parts and symbolic links out of the root included). The one check of every
+    path the platform builds from an id or reads from a file (an index, a manifest)."""
+    base = Path(root).resolve()
+    path = base.joinpath(*parts)
+    resolved = path.resolve()
+    if resolved != base and base not in resolved.parents:
+        raise BadInputError(f"{path} lies outside the storage root {base}", where="/".join(map(str, parts)) or str(root))
+    return path
 
 
 def is_remote(location: str | Path) -> bool:

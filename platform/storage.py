@@ -47,13 +47,19 @@ def indexed_root(option: str | None) -> Path:
 
 
 def log_file(store: Storage, experiment_id: str, run_id: str, indexed_path: str) -> Path:
-    """The local MCAP file of an indexed rollout: the path the index recorded if it exists here,
-    else the same name under this storage root (fetched from an object store; the index may have
-    been built on another node, or the root moved)."""
+    """The local MCAP file of an indexed rollout, always inside this storage root: the path the
+    index recorded if it lies under the root (or its mirror) and exists, else the same file name
+    under ``logs/<experiment_id>/<run_id>/`` (fetched from an object store; the index may have been
+    built on another node, or the root moved). An index is data, not a list of paths to follow: a
+    recorded path elsewhere (``/etc/...``, ``../``) is never opened."""
+    from datasets.storage import check_id, path_under
+
     path = Path(indexed_path)
-    if path.is_file():
-        return path
-    relative = f"logs/{experiment_id}/{run_id}/{path.name}"
+    name = check_id(path.stem, "rollout file name") + ".mcap"
+    relative = f"logs/{check_id(experiment_id)}/{check_id(run_id, 'run id')}/{name}"
+    inside = store.relative(path) if path.is_absolute() else None
+    if inside is not None and path.suffix == ".mcap" and path.is_file():
+        return path_under(store.local, inside)
     if store.remote:
         from sim.errors import BadInputError
 
@@ -61,7 +67,7 @@ def log_file(store: Storage, experiment_id: str, run_id: str, indexed_path: str)
             return store.fetch(relative)
         except BadInputError:
             pass  # not in the store either: the path returned does not exist, the caller reports it
-    return store.local / relative
+    return path_under(store.local, relative)
 
 
 def finalize_experiment(store: Storage, experiment_id: str) -> Path:
