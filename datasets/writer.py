@@ -99,8 +99,9 @@ class _RolloutFile:
                  options: MCAPWriteOptions) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
+        self.tmp = path.with_name(f".{path.name}.{os.getpid()}-{os.urandom(3).hex()}.part")  # not *.mcap: unseen until close renames it
         self.context = foxglove.Context()
-        self.writer = foxglove.open_mcap(str(path), allow_overwrite=True, context=self.context, writer_options=options)
+        self.writer = foxglove.open_mcap(str(self.tmp), allow_overwrite=True, context=self.context, writer_options=options)
         self.writer.write_metadata(RUN_METADATA, info.record())
         for name, (media_type, data) in attachments.items():
             self.writer.attach(log_time=0, create_time=0, name=name, media_type=media_type, data=data)
@@ -123,6 +124,7 @@ class _RolloutFile:
     def close(self) -> None:
         if self.open:
             self.writer.close()
+            os.replace(self.tmp, self.path)
             self.open = False
 
 

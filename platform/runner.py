@@ -7,19 +7,21 @@ excludes ``/platform/`` (see DESIGN.md, the name trap), so workers import the st
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import logging
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from datasets.storage import Storage, is_remote
+from datasets.storage import Storage, check_id, is_remote, path_under
 from platform.plan import EvalTaskPlan, FlightPlan, Plan, TrialPlan
 from platform.spec import EvaluateJob, FlightJob, Spec, TrainJob
-from sim.errors import BadInputError, InfrastructureError
+from sim.errors import BadInputError, InfrastructureError, RacingError
 
 log = logging.getLogger(__name__)
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -27,16 +29,55 @@ SHIP_EXCLUDES = ["/platform/", "/.venv/", "/.git/", "/runs/", "*.mcap", "*.parqu
                  "__pycache__/", "/.pytest_cache/", "/benchmarks/results/"]
 
 
+LOCK_FILE = ".driver.lock"  # a dot name: never published to an object store
+
+
+class JobFailedError(RacingError):
+    """Work of a job errored or never finished: the experiment is not done (exit 1)."""
+
+
+class ExperimentLockedError(BadInputError):
+    """Another driver runs this experiment now."""
+
+
 def experiment_dir(root: Path, experiment_id: str) -> Path:
-    return root / "experiments" / experiment_id
+    """``<root>/experiments/<id>``: the id checked, the folder inside the root."""
+    return path_under(root, "experiments", check_id(experiment_id))
 
 
 def done_dir(root: Path, experiment_id: str) -> Path:
     return experiment_dir(root, experiment_id) / "done"
 
 
+@contextlib.contextmanager
+def experiment_lock(root: Storage | Path, experiment_id: str) -> Iterator[Path]:
+    """Hold the experiment's driver lock (``experiments/<id>/.driver.lock``, fcntl.flock) while the
+    block runs: a second driver of the same experiment (``--resume`` while the first runs) is
+    refused with the holder's PID. The kernel drops the lock when its holder dies, so a crashed
+    driver never leaves the experiment locked. Only drivers on this machine (or on a shared
+    filesystem with working flock) see it; an object store's mirror is local to each machine."""
+    directory = experiment_dir(Storage.of(root).local, experiment_id)
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / LOCK_FILE
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            raise ExperimentLockedError(
+                f"experiment {experiment_id} is being run by another driver (PID {holder}); wait for it to end, "
+                f"or stop it and run --resume {experiment_id} again", where=str(path)) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield path
+    finally:
+        os.close(fd)  # releases the lock (the file stays: removing it would race with a new holder)
+
+
 def mark_done(root: Storage | Path, experiment_id: str, task_id: str, summary: dict[str, Any]) -> None:
     store = Storage.of(root)
+    check_id(task_id, "task id")
     directory = done_dir(store.local, experiment_id)
     directory.mkdir(parents=True, exist_ok=True)
     tmp = directory / f".{task_id}.json.tmp"
@@ -51,7 +92,17 @@ def done_summaries(root: Storage | Path, experiment_id: str) -> dict[str, dict[s
     directory = done_dir(store.local, experiment_id)
     if not directory.is_dir():
         return {}
-    return {p.stem: json.loads(p.read_text()) for p in sorted(directory.glob("*.json"))}
+    summaries = {}
+    for path in sorted(directory.glob("*.json")):
+        try:
+            summary = json.loads(path.read_bytes())
+            if not isinstance(summary, dict):
+                raise ValueError("not a JSON object")
+        except (OSError, ValueError) as exc:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+            raise BadInputError(f"the done marker of task {path.stem} is damaged ({exc}); delete it and the task "
+                                f"runs again at the next --resume {experiment_id}", where=str(path)) from None
+        summaries[path.stem] = summary
+    return summaries
 
 
 @dataclass
@@ -185,22 +236,48 @@ def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress:
                                       failure_config=tune.FailureConfig(max_failures=2)),
         )
         grid = tuner.fit()
-        for result in grid:
-            if result.error is not None:
-                log.warning("trial failed: %s", result.error)
-        for p in todo:
-            r = finished_result(p)
-            if r is not None:
-                results[p["trial_id"]] = r
-            else:
-                last = next((res.metrics for res in grid if res.metrics and res.metrics.get("trial") == p["trial_id"]), None)
-                if last is not None:  # stopped early by the scheduler or the budget: its last checkpoint counts
-                    results[p["trial_id"]] = {"trial_id": p["trial_id"], "stopped": True,
-                                              "checkpoint": store.uri_of(f"checkpoints/{plan.experiment_id}/{p['trial_id']}/checkpoint.pt"),
-                                              "metrics": {k: v for k, v in last.items() if isinstance(v, int | float)}}
+        checkpoint_of = lambda trial_id: store.uri_of(f"checkpoints/{plan.experiment_id}/{trial_id}/checkpoint.pt")  # noqa: E731
+        finished, failures = trial_outcomes([p["trial_id"] for p in todo], list(grid),
+                                            lambda trial_id: finished_result(by_id[trial_id]), checkpoint_of)
+        results.update(finished)
+    else:
+        failures = {}
     for trial_id, result in results.items():
         mark_done(store, plan.experiment_id, trial_id, {"kind": "train", "job": job.name, **result})
+    if failures:
+        raise JobFailedError(f"training job {job.name!r}: {len(failures)} of {len(trials)} trial(s) did not finish: "
+                             + "; ".join(f"{t} ({why})" for t, why in sorted(failures.items()))
+                             + f"; the finished ones are kept: fix the cause and run --resume {plan.experiment_id}")
     return results
+
+
+def trial_outcomes(trial_ids: list[str], grid: list[Any], finished_result: Callable[[str], dict[str, Any] | None],
+                   checkpoint_of: Callable[[str], str]) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
+    """What Tune left of each trial: ``(results, failures)``. A trial is a result when its worker wrote
+    its result, or when the scheduler or the budget stopped it after it reported (its last
+    checkpoint counts); a trial that errored, or never reported, is a failure with the reason."""
+    by_trial = {}
+    for result in grid:
+        metrics = result.metrics or {}
+        trial_id = metrics.get("trial") or (result.config or {}).get("trial", {}).get("trial_id")
+        if trial_id is not None:
+            by_trial[trial_id] = result
+    results, failures = {}, {}
+    for trial_id in trial_ids:
+        done = finished_result(trial_id)
+        result = by_trial.get(trial_id)
+        if done is not None:
+            results[trial_id] = done
+        elif result is not None and result.error is not None:
+            log.warning("trial %s failed: %s", trial_id, result.error)
+            lines = str(result.error).strip().splitlines()
+            failures[trial_id] = (lines[-1] if lines else type(result.error).__name__)[:300]
+        elif result is not None and result.metrics and result.metrics.get("trial") == trial_id:
+            results[trial_id] = {"trial_id": trial_id, "stopped": True, "checkpoint": checkpoint_of(trial_id),
+                                 "metrics": {k: v for k, v in result.metrics.items() if isinstance(v, int | float)}}
+        else:
+            failures[trial_id] = "never reported a result (not started, or stopped before its first report)"
+    return results, failures
 
 
 _PROGRESS: dict[str, Progress] = {}  # the driver's progress display, out of what Tune pickles

@@ -111,7 +111,7 @@ def test_a_killed_worker_leaves_every_rollout_once(tmp_path):
                             cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         logs = storage / "logs"
-        assert _wait_for(lambda: any(logs.glob("*/table-baseline-*/*.mcap")), 300), "no evaluation started"
+        assert _wait_for(lambda: any(logs.glob("*/table-baseline-*/.*.part")), 300), "no evaluation started"  # being written
         killed = subprocess.run(["pkill", "-9", "-f", "ray::run_eval_task"], capture_output=True)
         assert killed.returncode == 0, "no evaluation worker to kill"
         out, _ = proc.communicate(timeout=600)
