@@ -25,10 +25,15 @@ from controllers.rl.config import TrainConfig
 from platform.spec import EvaluateJob, FlightJob, Parameter, Spec, Sweep, TrainJob
 from sim.config import RacingConfig
 from sim.config_io import line_of
+from datasets.storage import check_id
 from sim.errors import BadInputError
 
 PLAN_FORMAT = "racing-plan/1"
 TRAIN_FIELDS = set(TrainConfig.model_fields)
+MAX_TASKS = 10_000
+"""The most trials + evaluation tasks + flights one spec may plan (``--max-tasks`` raises it)."""
+MAX_ROLLOUTS_PER_TASK = 10_000
+"""The most rollouts one evaluation task flies at once (one batched env of that many drones)."""
 
 
 @dataclass
@@ -88,16 +93,27 @@ class Plan:
         return json.dumps(asdict(self), indent=1, sort_keys=False)
 
     @classmethod
-    def from_json(cls, text: str) -> Plan:
-        data = json.loads(text)
-        if data.get("format") != PLAN_FORMAT:
+    def from_json(cls, text: str | bytes) -> Plan:
+        """A plan from its JSON; BadInputError if the text is not a whole plan (its ids checked too)."""
+        try:
+            data = json.loads(text)
+        except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+            raise BadInputError(f"not JSON ({exc})") from None
+        if not isinstance(data, dict) or data.get("format") != PLAN_FORMAT:
             raise BadInputError(f"not a {PLAN_FORMAT} file")
-        return cls(
-            experiment_id=data["experiment_id"], spec=data["spec"],
-            trials=[TrialPlan(**t) for t in data["trials"]],
-            evaluations=[EvalTaskPlan(**t) for t in data["evaluations"]],
-            flights=[FlightPlan(**f) for f in data["flights"]],
-        )
+        try:
+            plan = cls(
+                experiment_id=data["experiment_id"], spec=data["spec"],
+                trials=[TrialPlan(**t) for t in data["trials"]],
+                evaluations=[EvalTaskPlan(**t) for t in data["evaluations"]],
+                flights=[FlightPlan(**f) for f in data["flights"]],
+            )
+        except (KeyError, TypeError) as exc:
+            raise BadInputError(f"an incomplete {PLAN_FORMAT} file ({type(exc).__name__}: {exc})") from None
+        check_id(plan.experiment_id, "experiment_id")
+        for item in (*plan.trials, *plan.evaluations, *plan.flights):
+            check_id(getattr(item, "trial_id", None) or getattr(item, "task_id", None), "task id")
+        return plan
 
 
 def _set_path(tree: dict[str, Any], dotted: str, value: Any) -> None:
@@ -188,9 +204,57 @@ def _env_config(spec: Spec, job: EvaluateJob | FlightJob, **fields: Any) -> Raci
     return _validated(RacingConfig, tree, "the environment", f"job {job.name}: env")
 
 
-def make_plan(spec: Spec, experiment_id: str, *, data: Any = None, source: str = "spec") -> Plan:
+def planned_size(spec: Spec, job: TrainJob | EvaluateJob | FlightJob) -> tuple[int, str]:
+    """How many trials, tasks or flights a job expands to, and which fields make that many,
+    counted without expanding anything."""
+    if isinstance(job, TrainJob):
+        sweep = job.sweep
+        samples = sweep.num_samples if sweep else 1
+        if sweep is not None and sweep.parameters and sweep.method == "grid":
+            sizes = [len(p.values) if p.values is not None else 1 for p in sweep.parameters.values()]
+            points = math.prod(sizes) * samples
+            how = f"sweep grid {' x '.join(map(str, sizes))} x num_samples {samples} x {len(job.seeds)} seeds"
+        else:
+            points = samples
+            how = f"sweep.num_samples {samples} x {len(job.seeds)} seeds"
+        return points * len(job.seeds), f"{how} = {points * len(job.seeds):,} trials"
+    if isinstance(job, EvaluateJob):
+        chunks = -(-job.initial_states.count // job.rollouts_per_task)
+        n = len(job.controllers) * len(job.models) * len(job.delays_s) * chunks
+        return n, (f"{len(job.controllers)} controllers x {len(job.models)} models x {len(job.delays_s)} delays x "
+                   f"{chunks:,} chunks (initial_states.count {job.initial_states.count:,} / rollouts_per_task "
+                   f"{job.rollouts_per_task}) = {n:,} tasks")
+    return 1, "1 flight"
+
+
+def check_size(spec: Spec, max_tasks: int = MAX_TASKS, *, data: Any = None, source: str = "spec") -> int:
+    """Refuse a spec that plans more than ``max_tasks`` trials + tasks + flights, or an evaluation
+    task of more than MAX_ROLLOUTS_PER_TASK rollouts, before anything is expanded; returns the total."""
+    total = 0
+    for number, job in enumerate(spec.jobs):
+        line = line_of(data, ("jobs", number)) if data is not None else None
+        at = f"{source}:{line}: jobs.{number} ({job.name})" if line else f"{source}: jobs.{number} ({job.name})"
+        if isinstance(job, EvaluateJob):
+            per_task = min(job.rollouts_per_task, job.initial_states.count)
+            if per_task > MAX_ROLLOUTS_PER_TASK:
+                raise BadInputError(f"rollouts_per_task: {per_task:,} rollouts in one task is above the bound of "
+                                    f"{MAX_ROLLOUTS_PER_TASK:,} (one batched env per task); lower rollouts_per_task",
+                                    where=at)
+        n, how = planned_size(spec, job)
+        total += n
+        if total > max_tasks:
+            raise BadInputError(f"the spec plans too much work: {how}, {total:,} in all, above the bound of "
+                                f"{max_tasks:,} trials + tasks + flights; shrink it, or pass --max-tasks N to raise "
+                                "the bound", where=at)
+    return total
+
+
+def make_plan(spec: Spec, experiment_id: str, *, data: Any = None, source: str = "spec",
+              max_tasks: int = MAX_TASKS) -> Plan:
     """Every trial, task and flight of ``spec``; errors name ``source`` and, given the parsed
-    ``data``, the line of the job."""
+    ``data``, the line of the job. A spec that expands to more than ``max_tasks`` trials + tasks
+    + flights is refused before anything is expanded."""
+    check_size(spec, max_tasks, data=data, source=source)
     plan = Plan(experiment_id=experiment_id, spec=spec.model_dump(mode="json"))
     for number, job in enumerate(spec.jobs):
         line = line_of(data, ("jobs", number, "sweep")) if data is not None else None
@@ -231,11 +295,23 @@ def make_plan(spec: Spec, experiment_id: str, *, data: Any = None, source: str =
 
 
 def _check_checkpoints(controllers: list, at: str, number: int) -> None:  # noqa: ANN001 - ControllerSpec
+    """A checkpoint a controller names must exist and load as a policy (weights_only), at plan time:
+    before Ray starts and before a plan is written."""
     for controller in controllers:
         ref = controller.policy
-        if ref is not None and ref.checkpoint is not None and not Path(ref.checkpoint).is_file():
+        if ref is None or ref.checkpoint is None:
+            continue
+        if not Path(ref.checkpoint).is_file():
             raise BadInputError(f"controller {controller.name!r}: checkpoint file {ref.checkpoint} does not exist",
                                 where=f"{at}: jobs.{number}")
+        from controllers.rl.checkpoint import load_policy
+
+        try:
+            load_policy(ref.checkpoint)
+        except Exception as exc:  # noqa: BLE001 - whatever is wrong with the file, it is bad input
+            reason = str(exc) if isinstance(exc, BadInputError) else f"{type(exc).__name__}: {exc}"
+            raise BadInputError(f"controller {controller.name!r}: checkpoint {ref.checkpoint} is not a usable "
+                                f"policy: {reason}", where=f"{at}: jobs.{number}") from None
 
 
 def save_plan(plan: Plan, directory: Path) -> Path:
@@ -251,7 +327,12 @@ def load_plan(directory: Path) -> Plan:
     path = directory / "plan.json"
     if not path.is_file():
         raise BadInputError(f"no plan at {path}: is the experiment id right?", where=str(path))
-    return Plan.from_json(path.read_text())
+    try:
+        return Plan.from_json(path.read_bytes())
+    except BadInputError as exc:
+        raise BadInputError(f"the plan is damaged: {exc}. It cannot be resumed: restore the file, or submit the spec "
+                            f"again as a new experiment (the finished work of this one stays in the index)",
+                            where=str(path)) from None
 
 
 def describe(plan: Plan, spec: Spec) -> list[tuple[str, str, str, str]]:
