@@ -11,6 +11,7 @@ no file access outside the storage root, no extension loading, configuration loc
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import threading
@@ -22,6 +23,7 @@ import pyarrow as pa
 from datasets.tables import SCHEMAS
 from sim.errors import BadInputError
 
+log = logging.getLogger(__name__)
 CATALOG_FILE = "catalog.duckdb"
 _DUCK_TYPES = {pa.string(): "VARCHAR", pa.int64(): "BIGINT", pa.float64(): "DOUBLE", pa.float32(): "FLOAT",
                pa.bool_(): "BOOLEAN",
@@ -115,9 +117,16 @@ def connect(root: str | Path, *, threads: int = 2, memory_limit: str = "2GB") ->
         if cached is None or cached[0] != inode:
             if cached is not None:
                 cached[1].close()
-            con = duckdb.connect(str(path), read_only=True, config={
-                "autoload_known_extensions": False, "autoinstall_known_extensions": False,
-                "threads": threads, "memory_limit": memory_limit})
+            config = {"autoload_known_extensions": False, "autoinstall_known_extensions": False,
+                      "threads": threads, "memory_limit": memory_limit}
+            try:
+                con = duckdb.connect(str(path), read_only=True, config=config)
+                con.execute("SELECT count(*) FROM duckdb_views() WHERE NOT internal").fetchall()
+            except duckdb.Error as exc:  # a damaged catalog: it holds views only, so it is rebuilt
+                log.warning("the catalog %s is damaged (%s): rebuilding it", path, exc)
+                build_catalog(root)
+                inode = path.stat().st_ino
+                con = duckdb.connect(str(path), read_only=True, config=config)
             # order matters: allowed_directories before external access goes off, then lock everything
             con.execute(f"SET allowed_directories = [{_quote(str(root) + '/')}]")
             con.execute("SET enable_external_access = false")
@@ -165,6 +174,9 @@ def run_query(con: duckdb.DuckDBPyConnection, sql: str, *, timeout_s: float = 60
     except duckdb.InterruptException:
         raise BadInputError(f"query interrupted after the {timeout_s:g} s timeout") from None
     except duckdb.Error as exc:
-        raise BadInputError(str(exc)) from None
+        message = str(exc)
+        if not isinstance(exc, duckdb.PermissionException) and ".parquet" in message:
+            message += "\n(a damaged index file: python -m platform.index checks the index and rebuilds it from the logs)"
+        raise BadInputError(message) from None
     finally:
         timer.cancel()

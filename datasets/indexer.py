@@ -16,7 +16,7 @@ import os
 import shutil
 from collections.abc import Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +45,8 @@ class IndexReport:
     rollouts: int = 0
     telemetry_rows: int = 0
     errors: int = 0
+    repaired: list[str] = field(default_factory=list)
+    """Index files found damaged or missing (against the logs) and rebuilt: one line each."""
 
 
 def _rollout_key(data: RolloutData) -> dict[str, str]:
@@ -340,6 +342,14 @@ def _read_run(run_dir: Path, experiment_id: str, run_id: str, rows: dict[str, li
     return report
 
 
+def _experiment_readable(index_dir: Path, experiment_id: str) -> bool:
+    path = index_dir / "experiments" / f"experiment_id={experiment_id}" / "experiment.parquet"
+    try:
+        return pq.read_metadata(path).num_rows == 1
+    except (OSError, pa.ArrowException):
+        return False
+
+
 def write_experiment(root: Path, index_dir: Path, experiment_id: str, log_times_s: list[float] | None = None) -> None:
     """The experiment's row from its runs' fragments; ``log_times_s``: its log files' modification
     times (by default those of the files under ``root/logs``)."""
@@ -368,6 +378,81 @@ def _stale(root: Path, index_dir: Path, experiment_id: str, run_id: str, compact
         return True
     run_dir = root / "logs" / experiment_id / run_id
     return run_dir.stat().st_mtime > built or any(p.stat().st_mtime > built for p in run_dir.glob("*.mcap"))
+
+
+def _expected_rows(rollouts: pa.Table) -> dict[str, int]:
+    """The rows the other tables must hold for these ``rollouts`` rows (at least, for laps)."""
+    kinds = rollouts["kind"].to_pylist()
+    telemetry = rollouts["n_telemetry_rows"].to_pylist()
+    gates = rollouts["gates_passed"].to_pylist()
+    laps = rollouts["laps_completed"].to_pylist()
+    simulated = [k != "train" for k in kinds]
+    return {"telemetry": sum(n or 0 for n in telemetry),
+            "gate_passes": sum(g or 0 for g, s in zip(gates, simulated, strict=True) if s),
+            "laps": sum(1 if s and (n or 0) > 0 else (0 if s else (lap or 0))
+                        for n, lap, s in zip(telemetry, laps, simulated, strict=True))}
+
+
+def _check_fragments(files: dict[str, Path], n_rollouts: int | None = None) -> str | None:
+    """Why the index files of a run (or of an experiment's compacted partitions) do not match what
+    their ``rollouts`` rows claim, or None: a missing or unreadable file, a table short of rows."""
+    try:
+        if "runs" in files:
+            runs = pq.read_table(files["runs"], columns=["n_rollouts"])
+            n_rollouts = int(pc.sum(runs["n_rollouts"]).as_py() or 0)
+        if not n_rollouts:
+            return None
+        if not files["rollouts"].exists():
+            return f"{files['rollouts'].name} of rollouts is missing while runs counts {n_rollouts} rollout(s)"
+        rollouts = pq.read_table(files["rollouts"], columns=["kind", "n_telemetry_rows", "gates_passed", "laps_completed"])
+        if rollouts.num_rows != n_rollouts:
+            return f"rollouts holds {rollouts.num_rows} rows, runs counts {n_rollouts}"
+        for table, expected in _expected_rows(rollouts).items():
+            path = files[table]
+            if not path.exists():
+                if expected:
+                    return f"{path.name} of {table} is missing while the rollouts claim {expected} row(s)"
+                continue
+            rows = pq.read_metadata(path).num_rows
+            if rows < expected or (table != "laps" and rows != expected):
+                return f"{table} holds {rows} rows, the rollouts claim {expected}"
+        if files["index_errors"].exists():
+            pq.read_metadata(files["index_errors"])
+    except (OSError, pa.ArrowException, KeyError) as exc:  # ArrowInvalid: a damaged Parquet file
+        return f"unreadable: {type(exc).__name__}: {str(exc)[:200]}"
+    return None
+
+
+def _damaged_run(index_dir: Path, experiment_id: str, run_id: str) -> str | None:
+    """Why a run's fragments are damaged (its ``runs`` fragment exists), or None."""
+    files = {table: fragment_path(index_dir, table, experiment_id, run_id) for table in TABLES if table != "experiments"}
+    problem = _check_fragments(files)
+    return None if problem is None else f"run {experiment_id}/{run_id}: {problem}"
+
+
+def _checked_compaction(index_dir: Path, experiment_id: str, report: IndexReport) -> dict[str, float]:
+    """The experiment's compacted runs, after checking the manifest and the compacted files; when
+    either is damaged both are removed (the caller re-indexes those runs from their logs)."""
+    problem = None
+    try:
+        runs = compacted_runs(index_dir, experiment_id)
+    except BadInputError as exc:
+        runs, problem = {}, str(exc)
+    if runs:
+        files = {table: index_dir / table / f"experiment_id={experiment_id}" / COMPACTED
+                 for table in TABLES if table != "experiments"}
+        reason = _check_fragments(files) if files["runs"].exists() else "the compacted runs file is missing"
+        if reason is None and pq.read_metadata(files["runs"]).num_rows != len(runs):
+            reason = f"the compacted runs file does not hold the {len(runs)} run(s) of the manifest"
+        problem = None if reason is None else f"compacted files of {experiment_id}: {reason}"
+    if problem is None:
+        return runs
+    for table in TABLES:
+        (index_dir / table / f"experiment_id={experiment_id}" / COMPACTED).unlink(missing_ok=True)
+    manifest_path(index_dir, experiment_id).unlink(missing_ok=True)
+    report.repaired.append(problem)
+    log.warning("rebuilding from the logs: %s", problem)
+    return {}
 
 
 def _prune(index_dir: Path, logs: Path, wanted: set[str] | None) -> None:
@@ -418,16 +503,23 @@ def index(root: str | Path, *, experiments: Iterable[str] | None = None, rebuild
             for table in TABLES:
                 shutil.rmtree(index_dir / table / f"experiment_id={exp_dir.name}", ignore_errors=True)
             manifest_path(index_dir, exp_dir.name).unlink(missing_ok=True)
-        touched = False
-        compacted = compacted_runs(index_dir, exp_dir.name)
+        repaired = len(total.repaired)
+        compacted = {} if rebuild else _checked_compaction(index_dir, exp_dir.name, total)
+        touched = len(total.repaired) > repaired
         for run_dir in sorted(p for p in exp_dir.glob("*") if p.is_dir()):
-            if not rebuild and not _stale(root, index_dir, exp_dir.name, run_dir.name, compacted):
-                continue
+            if not rebuild:
+                if _stale(root, index_dir, exp_dir.name, run_dir.name, compacted):
+                    pass
+                elif run_dir.name in compacted or (problem := _damaged_run(index_dir, exp_dir.name, run_dir.name)) is None:
+                    continue
+                else:
+                    total.repaired.append(problem)
+                    log.warning("re-indexing: %s", problem)
             report = index_run(root, exp_dir.name, run_dir.name, index_dir=target)
             touched = True
             for name in ("runs", "rollouts", "telemetry_rows", "errors"):
                 setattr(total, name, getattr(total, name) + getattr(report, name))
-        if touched or rebuild:
+        if touched or rebuild or not _experiment_readable(target, exp_dir.name):
             write_experiment(root, target, exp_dir.name)
     if swap:
         old = root / f"index.old{os.getpid()}"
