@@ -17,6 +17,8 @@ from rich.console import Console
 from datasets.catalog import build_catalog
 from datasets.compaction import compact
 from datasets.indexer import index
+from datasets.storage import check_id, path_under
+from platform import cli
 from platform.storage import open_storage
 from sim.errors import BadInputError
 
@@ -30,38 +32,39 @@ def main(argv: list[str] | None = None) -> int:
                         help="after indexing, compact this experiment's fragments (repeatable)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
-    console = Console()
-    try:
-        store = open_storage(args.storage)
-    except BadInputError as exc:
-        Console(stderr=True).print(f"[red]error:[/red] {exc}", highlight=False)
-        return 2
+    return cli.run(lambda: _main(args, cli.console()), cli.console(stderr=True))
+
+
+def _main(args: argparse.Namespace, console: Console) -> int:
+    for option, ids in (("--experiment", args.experiment), ("--compact", args.compact)):
+        for experiment in ids or []:
+            check_id(experiment, option)
+    store = open_storage(args.storage)
     root = store.local
     if store.remote:  # index in the mirror: the logs (of the chosen experiments) and the index they update
         store.pull(*([f"logs/{e}" for e in args.experiment] if args.experiment else ["logs"]))
         store.pull("index", delete=True)
     if not (root / "logs").is_dir():
-        Console(stderr=True).print(f"[red]error:[/red] no logs under {store.uri_of('logs')}", highlight=False)
-        return 2
-    unknown = [e for e in args.compact or [] if not (root / "logs" / e).is_dir()]
+        raise BadInputError(f"no logs under {store.uri_of('logs')}")
+    unknown = [e for e in args.compact or [] if not path_under(root, "logs", e).is_dir()]
     if unknown:  # refused before anything is indexed
-        Console(stderr=True).print(f"[red]error:[/red] --compact: no experiment {unknown[0]!r} under {root}/logs",
-                                   highlight=False)
-        return 2
+        raise BadInputError(f"no experiment {unknown[0]!r} under {root}/logs", where="--compact")
     started = time.perf_counter()
     report = index(root, experiments=args.experiment, rebuild=args.rebuild)
     for experiment in args.compact or []:
         files = compact(root, experiment)
-        console.print(f"compacted {experiment}: {files} fragment(s) merged into one file per table", highlight=False)
+        console.print(f"compacted {experiment}: {files} fragment(s) merged into one file per table")
     if args.compact:
         build_catalog(root)
     if store.remote:  # publish the index; the catalog stays in the mirror
         store.push("index", delete=True)
+    for line in report.repaired:
+        console.print(f"repaired: {line}")
     console.print(
         f"indexed {report.runs} run(s), {report.rollouts} rollout(s), {report.telemetry_rows} telemetry rows"
-        f" in {time.perf_counter() - started:.1f} s; {report.errors} file(s) in index_errors; catalog {root / 'catalog.duckdb'}",
-        highlight=False,
-    )
+        f" in {time.perf_counter() - started:.1f} s; {report.errors} file(s) in index_errors"
+        + (f"; {len(report.repaired)} damaged or missing index file(s) rebuilt from the logs" if report.repaired else "")
+        + f"; catalog {root / 'catalog.duckdb'}")
     return 0
 
 

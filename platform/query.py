@@ -17,10 +17,11 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
-from rich.console import Console
 from rich.table import Table
+from rich.text import Text
 
 from datasets.catalog import connect, run_query
+from platform import cli
 from platform.storage import open_storage, sync_index
 from sim.errors import BadInputError
 
@@ -33,39 +34,39 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--format", choices=["table", "csv", "json", "parquet"], default="table")
     parser.add_argument("--out", type=Path, help="write the result here instead of standard output")
     parser.add_argument("--timeout-s", type=float, default=60.0)
-    parser.add_argument("--max-rows", type=int, default=100, help="rows shown by --format table (default 100)")
+    parser.add_argument("--max-rows", type=cli.positive_int, default=100, help="rows shown by --format table (default 100)")
     return parser
 
 
 def _render_table(result: pa.Table, max_rows: int) -> Table:
+    """The result as a rich table; every header and value a Text, never read as markup."""
     table = Table(show_lines=False)
     for name in result.column_names:
-        table.add_column(name, overflow="fold")
+        table.add_column(Text(name), overflow="fold")
     for row in result.slice(0, max_rows).to_pylist():
-        table.add_row(*("NULL" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v) for v in row.values()))
+        table.add_row(*(Text("NULL" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)) for v in row.values()))
     return table
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    console, errors = Console(), Console(stderr=True)
-    try:
-        if (args.sql is None) == (args.file is None):
-            raise BadInputError("give the SQL as an argument or with --file, not both")
-        if args.file is not None:
-            try:
-                sql = args.file.read_text()
-            except OSError as exc:
-                raise BadInputError(f"cannot read {args.file}: {exc.strerror}") from None
-        else:
-            sql = args.sql
-        if args.format == "parquet" and args.out is None:
-            raise BadInputError("--format parquet needs --out FILE")
-        con = connect(sync_index(open_storage(args.storage)))
-        result = run_query(con, sql, timeout_s=args.timeout_s)
-    except BadInputError as exc:
-        errors.print(f"[red]error:[/red] {exc}", highlight=False, markup=True)
-        return 2
+    return cli.run(lambda: _main(args), cli.console(stderr=True))
+
+
+def _main(args: argparse.Namespace) -> int:
+    if (args.sql is None) == (args.file is None):
+        raise BadInputError("give the SQL as an argument or with --file, not both")
+    if args.file is not None:
+        try:
+            sql = args.file.read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise BadInputError(f"cannot read {args.file}: {getattr(exc, 'strerror', None) or exc}") from None
+    else:
+        sql = args.sql
+    if args.format == "parquet" and args.out is None:
+        raise BadInputError("--format parquet needs --out FILE")
+    con = connect(sync_index(open_storage(args.storage)))
+    result = run_query(con, sql, timeout_s=args.timeout_s)
     if result is None:
         return 0
     if args.format == "parquet":
@@ -86,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             sys.stdout.write(text)
     else:
-        target = Console(file=args.out.open("w"), width=200) if args.out else console
+        target = cli.console(file=args.out.open("w"), width=200) if args.out else cli.console()
         target.print(_render_table(result, args.max_rows))
         if result.num_rows > args.max_rows:
             target.print(f"... {result.num_rows - args.max_rows} more rows (use --format csv --out FILE for all)")

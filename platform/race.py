@@ -22,6 +22,8 @@ from controllers.baseline import BaselinePilot
 from datasets.indexer import index, publish_run
 from datasets.storage import Storage
 from datasets.writer import RolloutLogger
+from datasets.storage import check_id
+from platform import cli
 from platform.storage import finalize_experiment, open_storage
 from sim.config import RacingConfig
 from sim.env import RacingEnv
@@ -68,10 +70,16 @@ def _logger(args: argparse.Namespace, config: RacingConfig, env: RacingEnv, pilo
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    console = Console()
+    console = cli.console()
+    return cli.run(lambda: _main(args, console), console)
+
+
+def _main(args: argparse.Namespace, console: Console) -> int:
     try:
         if args.races < 1:
             raise BadInputError("--races must be at least 1")
+        if args.experiment is not None:
+            check_id(args.experiment, "--experiment")
         config = RacingConfig.model_validate(
             {
                 "track": args.track,
@@ -83,9 +91,10 @@ def main(argv: list[str] | None = None) -> int:
             }
         )
         env = RacingEnv(config, num_envs=args.races, seed=args.seed)
-    except (BadInputError, ValueError) as exc:
-        console.print(f"[red]error:[/red] {exc}", highlight=False)
-        return 2
+    except BadInputError:
+        raise
+    except ValueError as exc:  # pydantic's ValidationError of the config
+        raise BadInputError(str(exc)) from None
     pilot = BaselinePilot(env.track, env.drone)
     logger, store, experiment = (None, None, None) if args.no_log else _logger(args, config, env, pilot)
     started = time.perf_counter()

@@ -30,6 +30,7 @@ from datasets.catalog import QueryRefusedError, connect, run_query
 from datasets.contract import TOPICS
 from datasets.reader import decode_block, iter_raw, read_track
 from datasets.storage import Storage
+from platform import cli
 from platform.storage import indexed_root, log_file, open_storage
 from sim.errors import BadInputError
 from sim.track import TrackSpec
@@ -102,14 +103,24 @@ def find_laps(root: Path, lap_ids: list[str] | None, sql: str | None, store: Sto
     return laps
 
 
+def _damaged(lap: Lap, exc: Exception) -> BadInputError:
+    return BadInputError(f"the MCAP file of lap {lap.lap_id} cannot be read ({type(exc).__name__}: {exc}); it is "
+                         "truncated or damaged: python -m platform.index records it in index_errors", where=str(lap.path))
+
+
 def lap_telemetry(lap: Lap) -> dict[str, np.ndarray]:
     """The telemetry columns of one lap, read from the chunks that overlap it."""
-    messages, _, attachments, _ = iter_raw(lap.path, [TOPICS["block"]], time_range_ns=(lap.t_start_ns, lap.t_end_ns))
     parts, times, names = [], [], None
-    for message in messages:
-        names, t_ns, matrix = decode_block(message.data)
-        parts.append(matrix)
-        times.append(t_ns)
+    try:
+        messages, _, attachments, _ = iter_raw(lap.path, [TOPICS["block"]], time_range_ns=(lap.t_start_ns, lap.t_end_ns))
+        for message in messages:
+            names, t_ns, matrix = decode_block(message.data)
+            parts.append(matrix)
+            times.append(t_ns)
+        if parts and any(m.shape[0] != len(names) or m.shape[1] != len(t) for m, t in zip(parts, times, strict=True)):
+            raise ValueError("a telemetry block whose columns and rows disagree")
+    except Exception as exc:  # noqa: BLE001 - a truncated or bit-flipped file: whatever the decoder raised
+        raise _damaged(lap, exc) from None
     if not parts or names is None:
         raise BadInputError(f"lap {lap.lap_id} has no telemetry in {lap.path}", where=str(lap.path))
     columns = dict(zip(names, np.concatenate(parts, axis=1).astype(np.float64), strict=True))
@@ -119,7 +130,12 @@ def lap_telemetry(lap: Lap) -> dict[str, np.ndarray]:
 
 
 def track_of(laps: list[Lap]) -> TrackSpec | None:
-    return read_track(laps[0].path, laps[0].track)
+    try:
+        return read_track(laps[0].path, laps[0].track)
+    except BadInputError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a truncated or bit-flipped file
+        raise _damaged(laps[0], exc) from None
 
 
 def speed_colours(speed: np.ndarray) -> np.ndarray:
@@ -175,16 +191,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (default 9090)")
     out.add_argument("--spawn", action="store_true", help="open the desktop viewer (needs a display)")
     args = parser.parse_args(argv)
-    console = Console()
-    try:
-        root = indexed_root(args.storage)
-        if args.spawn and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-            raise BadInputError("--spawn needs a display (neither DISPLAY nor WAYLAND_DISPLAY is set); use --save or --web")
-        laps = find_laps(root, args.laps, args.sql, open_storage(args.storage))
-        track = track_of(laps)
-    except BadInputError as exc:
-        console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
-        return 2
+    console = cli.console()
+    return cli.run(lambda: _main(args, console), console)
+
+
+def _main(args: argparse.Namespace, console: Console) -> int:
+    root = indexed_root(args.storage)
+    if args.spawn and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise BadInputError("--spawn needs a display (neither DISPLAY nor WAYLAND_DISPLAY is set); use --save or --web")
+    laps = find_laps(root, args.laps, args.sql, open_storage(args.storage))
+    track = track_of(laps)
     import rerun as rr
 
     rec = rr.RecordingStream("drone_racing_replay", recording_id="-".join(lap.lap_id for lap in laps)[:200])
@@ -198,18 +214,14 @@ def main(argv: list[str] | None = None) -> int:
         rec.save(str(save))
     elif args.spawn:
         rec.spawn()
-    try:
-        rows = log_laps(rec, laps, track)
-    except BadInputError as exc:
-        console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
-        return 2
+    rows = log_laps(rec, laps, track)
     for entity, n in rows.items():
-        console.print(f"{entity}: {n} samples", highlight=False)
+        console.print(f"{entity}: {n} samples")
     rec.flush()
     if args.web:
         return _serve_web(console, save, args.web_port)
     if save is not None:
-        console.print(f"wrote {save}", highlight=False)
+        console.print(f"wrote {save}")
     return 0
 
 
@@ -220,7 +232,7 @@ def _serve_web(console: Console, recording: Path, web_port: int) -> int:
     exe = Path(sys.executable).with_name("rerun")
     command = [str(exe) if exe.exists() else "rerun", "--web-viewer", "--bind", "127.0.0.1",
                "--web-viewer-port", str(web_port), "--port", str(web_port + 1), str(recording)]
-    console.print(f"web viewer: http://127.0.0.1:{web_port} (Ctrl-C to stop)", highlight=False)
+    console.print(f"web viewer: http://127.0.0.1:{web_port} (Ctrl-C to stop)")
     try:
         return subprocess.run(command, check=False).returncode
     except KeyboardInterrupt:

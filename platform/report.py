@@ -23,6 +23,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field
+from html import escape as html_escape
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,8 @@ from rich.console import Console
 
 from datasets.catalog import connect, run_query
 from datasets.reader import read_track
+from datasets.storage import check_id
+from platform import cli
 from platform.storage import indexed_root, log_file, open_storage
 from sim.errors import BadInputError
 from sim.track import TrackSpec
@@ -271,23 +274,30 @@ def _fmt(value: object) -> str:
     return "-" if value is None else str(value)
 
 
+def _md(text: object) -> str:
+    """A value in a Markdown table cell or line: pipes, HTML and newlines made inert."""
+    return html_escape(str(text), quote=False).replace("|", "\\|").replace("\n", " ")
+
+
 def write_pages(report: Report, exp: str) -> tuple[Path, Path]:
-    md = [f"# Experiment {exp}", "", f"Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.", ""]
-    html = [f"<html><head><meta charset='utf-8'><title>{exp}</title><style>body{{font-family:sans-serif;max-width:1200px;"
+    """``report.md`` and ``report.html``; every logged value (names, ids, notes) escaped."""
+    e = lambda text: html_escape(str(text), quote=True)  # noqa: E731
+    md = [f"# Experiment {_md(exp)}", "", f"Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.", ""]
+    html = [f"<html><head><meta charset='utf-8'><title>{e(exp)}</title><style>body{{font-family:sans-serif;max-width:1200px;"
             "margin:auto}} table{{border-collapse:collapse}} td,th{{border:1px solid #999;padding:3px 8px}}</style>"
-            f"</head><body><h1>Experiment {exp}</h1>"]
+            f"</head><body><h1>Experiment {e(exp)}</h1>"]
     for title, header, rows in report.tables:
-        md += [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-        md += ["| " + " | ".join(r) + " |" for r in rows] + [""]
-        html.append(f"<h2>{title}</h2><table><tr>" + "".join(f"<th>{h}</th>" for h in header) + "</tr>"
-                    + "".join("<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>" for r in rows) + "</table>")
+        md += [f"## {_md(title)}", "", "| " + " | ".join(map(_md, header)) + " |", "|" + "---|" * len(header)]
+        md += ["| " + " | ".join(map(_md, r)) + " |" for r in rows] + [""]
+        html.append(f"<h2>{e(title)}</h2><table><tr>" + "".join(f"<th>{e(h)}</th>" for h in header) + "</tr>"
+                    + "".join("<tr>" + "".join(f"<td>{e(c)}</td>" for c in r) + "</tr>" for r in rows) + "</table>")
     for title, caption, path in report.figures:
-        md += [f"## {title}", "", caption, "", f"![{title}]({path.name})", ""]
+        md += [f"## {_md(title)}", "", _md(caption), "", f"![{_md(title)}]({path.name})", ""]
         data = base64.b64encode(path.read_bytes()).decode()
-        html.append(f"<h2>{title}</h2><p>{caption}</p><img style='max-width:100%' src='data:image/png;base64,{data}'>")
+        html.append(f"<h2>{e(title)}</h2><p>{e(caption)}</p><img style='max-width:100%' src='data:image/png;base64,{data}'>")
     if report.notes:
-        md += ["## Notes", ""] + [f"- {n}" for n in report.notes]
-        html.append("<h2>Notes</h2><ul>" + "".join(f"<li>{n}</li>" for n in report.notes) + "</ul>")
+        md += ["## Notes", ""] + [f"- {_md(n)}" for n in report.notes]
+        html.append("<h2>Notes</h2><ul>" + "".join(f"<li>{e(n)}</li>" for n in report.notes) + "</ul>")
     html.append("</body></html>")
     md_path, html_path = report.out / "report.md", report.out / "report.html"
     md_path.write_text("\n".join(md))
@@ -305,16 +315,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--value-gate", type=int, default=0, help="gate (0-based) of the value sweep (default 0)")
     parser.add_argument("--stride", type=int, default=5, help="plot every k-th telemetry sample (default 5)")
     args = parser.parse_args(argv)
-    console = Console()
-    try:
-        root = indexed_root(args.storage)
-        con = connect(root)
-        found = run_query(con, f"SELECT count(*) AS n FROM rollouts WHERE experiment_id = {_q(args.experiment)}")
-        if found.column("n")[0].as_py() == 0:
-            raise BadInputError(f"no rollouts of experiment {args.experiment!r} in the index", where="EXPERIMENT_ID")
-    except BadInputError as exc:
-        console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
-        return 2
+    console = cli.console()
+    return cli.run(lambda: _main(args, console), console)
+
+
+def _main(args: argparse.Namespace, console: Console) -> int:
+    check_id(args.experiment, "EXPERIMENT_ID")
+    root = indexed_root(args.storage)
+    con = connect(root)
+    found = run_query(con, f"SELECT count(*) AS n FROM rollouts WHERE experiment_id = {_q(args.experiment)}")
+    if found.column("n")[0].as_py() == 0:
+        raise BadInputError(f"no rollouts of experiment {args.experiment!r} in the index", where="EXPERIMENT_ID")
     started = time.perf_counter()
     args.out.mkdir(parents=True, exist_ok=True)
     report = Report(args.out)
@@ -322,7 +333,11 @@ def main(argv: list[str] | None = None) -> int:
     first = run_query(con, "SELECT run_id, path, track FROM rollouts WHERE experiment_id = "
                            f"{_q(args.experiment)} LIMIT 1").to_pylist()[0]
     track_log = log_file(store, args.experiment, first["run_id"], first["path"])
-    track = read_track(track_log, first["track"]) if track_log.is_file() else None
+    try:
+        track = read_track(track_log, first["track"]) if track_log.is_file() else None
+    except Exception as exc:  # noqa: BLE001 - a damaged log: the figures go without gates
+        report.notes.append(f"the track could not be read from {track_log} ({type(exc).__name__}): no gates drawn.")
+        track = None
     store.pull(f"checkpoints/{args.experiment}")  # the trained policies of the value sweep (object stores)
     comparison_table(report, con, args.experiment)
     pilot_table(report, con, args.experiment)
@@ -330,8 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     signals(report, con, args.experiment, args.rollouts)
     value_figure(report, root, args.experiment, args.value_gate)
     md, html = write_pages(report, args.experiment)
-    console.print(f"wrote {len(report.figures)} figures, {md} and {html} in {time.perf_counter() - started:.1f} s",
-                  highlight=False)
+    console.print(f"wrote {len(report.figures)} figures, {md} and {html} in {time.perf_counter() - started:.1f} s")
     return 0
 
 

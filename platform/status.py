@@ -13,6 +13,8 @@ from rich.console import Console
 from rich.table import Table
 
 from datasets.catalog import connect, run_query
+from datasets.storage import check_id
+from platform import cli
 from platform.plan import load_plan
 from platform.runner import done_summaries, experiment_dir
 from platform.storage import open_storage, sync_index
@@ -24,19 +26,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("experiment", nargs="?", help="an experiment id (default: list them all)")
     parser.add_argument("--storage", help="storage root (default $RACING_STORAGE or ./runs)")
     args = parser.parse_args(argv)
-    console = Console()
-    try:
-        store = open_storage(args.storage)
-        if store.remote:  # plans, done markers and the index, into the mirror
-            store.pull("experiments")
-            sync_index(store)
-        root = store.local
-        if args.experiment is None:
-            return _list(console, root, store.uri)
-        return _one(console, root, args.experiment, store.uri)
-    except BadInputError as exc:
-        console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
-        return 2
+    console = cli.console()
+    return cli.run(lambda: _main(args, console), console)
+
+
+def _main(args: argparse.Namespace, console: Console) -> int:
+    store = open_storage(args.storage)
+    if args.experiment is not None:
+        check_id(args.experiment, "EXPERIMENT_ID")
+    if store.remote:  # plans, done markers and the index, into the mirror
+        store.pull("experiments")
+        sync_index(store)
+    root = store.local
+    if args.experiment is None:
+        return _list(console, root, store.uri)
+    return _one(console, root, args.experiment, store.uri)
 
 
 def _indexed(root, experiment_id: str | None = None) -> dict[str, dict]:  # noqa: ANN001
@@ -50,11 +54,13 @@ def _indexed(root, experiment_id: str | None = None) -> dict[str, dict]:  # noqa
 
 def _list(console: Console, root, name: str) -> int:  # noqa: ANN001
     indexed = _indexed(root)
-    planned = sorted(p.name for p in (root / "experiments").iterdir()) if (root / "experiments").is_dir() else []
+    planned = sorted(p.name for p in (root / "experiments").iterdir() if p.is_dir() and (p / "plan.json").exists()
+                     ) if (root / "experiments").is_dir() else []
     names = sorted(set(indexed) | set(planned))
     if not names:
         console.print(f"no experiments under {name}", highlight=False)
         return 0
+    damaged: list[str] = []
     table = Table(title=f"experiments in {name}")
     for column in ("experiment", "runs", "rollouts", "kinds", "planned work done"):
         table.add_column(column)
@@ -62,12 +68,18 @@ def _list(console: Console, root, name: str) -> int:  # noqa: ANN001
         row = indexed.get(name, {})
         progress = "-"
         if name in planned:
-            plan = load_plan(experiment_dir(root, name))
-            total = len(plan.trials) + len(plan.evaluations) + len(plan.flights)
-            progress = f"{len(done_summaries(root, name))}/{total}"
+            try:
+                plan = load_plan(experiment_dir(root, name))
+                total = len(plan.trials) + len(plan.evaluations) + len(plan.flights)
+                progress = f"{len(done_summaries(root, name))}/{total}"
+            except BadInputError as exc:  # one damaged experiment does not hide the others
+                progress = "damaged (below)"
+                damaged.append(str(exc))
         table.add_row(name, str(row.get("n_runs", 0)), str(row.get("n_rollouts", 0)), row.get("kinds", "") or "", progress)
     console.print(table)
-    return 0
+    for problem in damaged:
+        cli.error(console, problem)
+    return 2 if damaged else 0
 
 
 def _one(console: Console, root, experiment_id: str, name: str) -> int:  # noqa: ANN001

@@ -30,21 +30,25 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from datasets.storage import Storage, is_remote
-from platform.plan import describe, load_plan, make_plan, save_plan
+from datasets.storage import Storage, check_id, is_remote
+from platform import cli
+from platform.plan import MAX_TASKS, describe, load_plan, make_plan, save_plan
 from platform.runner import (
     SHIP_EXCLUDES,
     RunSettings,
     check_storage,
     done_summaries,
     experiment_dir,
+    experiment_lock,
     run_plan,
     start_ray,
 )
 from platform.runner import Progress as RunProgress
 from platform.spec import FlightJob, Spec, TrainJob, load_spec, validate
 from platform.storage import finalize_experiment, open_storage
-from sim.errors import BadInputError, RacingError
+from sim.errors import BadInputError
+
+CONNECT_TIMEOUT_S = 15.0
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -57,7 +61,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--dry-run", action="store_true", help="print the plan and exit; starts and writes nothing")
     parser.add_argument("--resume", metavar="EXPERIMENT_ID", help="continue an experiment: finished work is kept")
     parser.add_argument("--detach", action="store_true", help="submit through the Ray Jobs API and return")
-    parser.add_argument("--num-cpus", type=int, help="CPUs of the embedded Ray (default: all)")
+    parser.add_argument("--num-cpus", type=cli.positive_int, help="CPUs of the embedded Ray (default: all)")
+    parser.add_argument("--max-tasks", type=cli.positive_int, default=MAX_TASKS,
+                        help=f"the most trials, evaluation tasks and flights a spec may plan (default {MAX_TASKS:,})")
     parser.add_argument("--dashboard", action="store_true", help="start the embedded Ray's dashboard (on 127.0.0.1)")
     return parser
 
@@ -76,7 +82,7 @@ def _print_plan(console: Console, plan, spec: Spec, experiment_id: str) -> None:
     for trial in plan.trials:
         if trial.parameters or len(plan.trials) > 1:
             params = ", ".join(f"{k}={v}" for k, v in trial.parameters.items())
-            console.print(f"  {trial.trial_id}: seed {trial.seed}" + (f", {params}" if params else ""), highlight=False)
+            console.print(f"  {trial.trial_id}: seed {trial.seed}" + (f", {params}" if params else ""))
 
 
 def _summary_table(spec: Spec, summaries: dict[str, dict[str, Any]]) -> Table | None:
@@ -134,65 +140,98 @@ def _detach(args: argparse.Namespace, console: Console, store: Storage, experime
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    console = Console(stderr=False, width=None if sys.stdout.isatty() else 160)
-    try:
-        store = open_storage(args.storage)
-        root = store.local
-        spec_path = Path(args.spec)
-        if is_remote(args.spec):  # a spec kept in the object store (a detached job's)
-            spec_path = store.fetch(args.spec)
-        spec, data = load_spec(spec_path, overrides=args.overrides)
-        if args.resume:
-            store.pull(f"experiments/{args.resume}")
-            plan = load_plan(experiment_dir(root, args.resume))
-            stored = validate(Spec, plan.spec, source=str(experiment_dir(root, args.resume) / "plan.json"))
-            if stored != spec:
-                raise BadInputError(f"the spec differs from the one experiment {args.resume} was planned with",
-                                    where=str(args.spec))
-            experiment_id = args.resume
-        else:
-            experiment_id = _experiment_id(spec)
-            plan = make_plan(spec, experiment_id, data=data, source=str(args.spec))
-    except BadInputError as exc:
-        console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
-        return 2
+    console = cli.console(width=None if sys.stdout.isatty() else 160)
+    return cli.run(lambda: _main(args, console), console)
+
+
+def _main(args: argparse.Namespace, console: Console) -> int:
+    store = open_storage(args.storage)
+    root = store.local
+    spec_path = Path(args.spec)
+    if is_remote(args.spec):  # a spec kept in the object store (a detached job's)
+        spec_path = store.fetch(args.spec)
+    spec, data = load_spec(spec_path, overrides=args.overrides)
+    if args.resume is not None:  # "" too (an unset shell variable): refused, never a fresh experiment
+        experiment_id = check_id(args.resume, "--resume")
+        store.pull(f"experiments/{experiment_id}")
+        directory = experiment_dir(root, experiment_id)
+        plan = load_plan(directory)
+        if plan.experiment_id != experiment_id:
+            raise BadInputError(f"the plan is experiment {plan.experiment_id!r}'s, not {experiment_id!r}",
+                                where=str(directory / "plan.json"))
+        stored = validate(Spec, plan.spec, source=str(directory / "plan.json"))
+        if stored != spec:
+            raise BadInputError(f"the spec differs from the one experiment {experiment_id} was planned with",
+                                where=str(args.spec))
+    else:
+        experiment_id = _experiment_id(spec)
+        plan = make_plan(spec, experiment_id, data=data, source=str(args.spec), max_tasks=args.max_tasks)
     _print_plan(console, plan, spec, experiment_id)
     if args.dry_run:
         return 0
+    address = args.address or os.environ.get("RAY_ADDRESS")
     if args.detach:
-        try:
-            _store(plan, store, experiment_id)
-            return _detach(args, console, store, experiment_id)
-        except BadInputError as exc:
-            console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
-            return 2
+        _store(plan, store, experiment_id)
+        return _detach(args, console, store, experiment_id)
+    if address:
+        check_reachable(address)
+    with experiment_lock(store, experiment_id):  # a second driver of this experiment exits 2 here
+        if args.resume is None and (experiment_dir(root, experiment_id) / "plan.json").exists():
+            raise BadInputError(f"experiment {experiment_id} exists already (submitted twice in one second?): "
+                                "submit again, or --resume it")
+        results = _run(args, console, plan, spec, store, experiment_id, address)
+        if isinstance(results, int):
+            return results
+        return _finish(console, store, spec, experiment_id, results)
+
+
+def check_reachable(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    """Refuse a cluster address whose host does not answer within ``timeout_s`` (ray.init would hang)."""
+    import socket
+    from urllib.parse import urlsplit
+
+    if address in ("auto", "local"):
+        return
+    parts = urlsplit(address if "://" in address else f"ray://{address}")
+    default_port = {"ray": 10001, "http": 80, "https": 443}.get(parts.scheme, 6379)
+    try:
+        host, port = parts.hostname, parts.port or default_port
+    except ValueError as exc:
+        raise BadInputError(f"{address!r} is not a HOST:PORT address ({exc})", where="--address") from None
+    if not host:
+        raise BadInputError(f"{address!r} names no host", where="--address")
+    try:
+        socket.create_connection((host, port), timeout=timeout_s).close()
+    except OSError as exc:
+        raise BadInputError(f"cannot reach the Ray cluster at {address} ({host}:{port}) within {timeout_s:g} s: "
+                            f"{exc.strerror or exc}", where="--address") from None
+
+
+def _run(args: argparse.Namespace, console: Console, plan, spec: Spec, store: Storage, experiment_id: str,  # noqa: ANN001
+         address: str | None) -> dict[str, Any] | int:
+    """The plan on Ray: its results, or an exit code."""
     logging.basicConfig(level=logging.WARNING)
-    if args.address or os.environ.get("RAY_ADDRESS"):
+    if address:
         os.environ.setdefault("RAY_AUTH_MODE", "token")  # read when ray is imported: clusters use token auth
     import ray
 
     try:
         resources = start_ray(RunSettings(root=store, address=args.address, num_cpus=args.num_cpus, dashboard=args.dashboard))
-        check_storage(store, args.address or os.environ.get("RAY_ADDRESS"))
-        if not args.resume:
+        check_storage(store, address)
+        if args.resume is None:
             _store(plan, store, experiment_id)
         console.print(f"experiment {experiment_id} on Ray ({resources.get('CPU', 0):g} CPUs, "
-                      f"arena {resources.get('arena', 0):g})", highlight=False)
-        results = _run_with_progress(console, plan, spec, store)
-    except BadInputError as exc:
-        console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
-        return 2
+                      f"arena {resources.get('arena', 0):g})")
+        return _run_with_progress(console, plan, spec, store)
     except KeyboardInterrupt:
-        console.print(f"interrupted; continue with --resume {experiment_id}", highlight=False)
+        console.print(f"interrupted; continue with --resume {experiment_id}")
         return 130
-    except (RacingError, ray.exceptions.RayError) as exc:
-        console.print(f"[red]failed:[/red] {exc}", highlight=False, soft_wrap=True)
+    except ray.exceptions.RayError as exc:
+        cli.error(console, exc, label="failed")
         return 1
     finally:
         if ray.is_initialized():
             ray.shutdown()
-    _finish(console, store, spec, experiment_id, results)
-    return 0
 
 
 def _run_with_progress(console: Console, plan, spec: Spec, store: Storage) -> dict[str, Any]:  # noqa: ANN001
@@ -226,7 +265,7 @@ def _run_with_progress(console: Console, plan, spec: Spec, store: Storage) -> di
         return run_plan(plan, spec, RunSettings(root=store), RunProgress(on_trial, on_rollouts, on_job))
 
 
-def _finish(console: Console, store: Storage, spec: Spec, experiment_id: str, results: dict[str, Any]) -> None:
+def _finish(console: Console, store: Storage, spec: Spec, experiment_id: str, results: dict[str, Any]) -> int:
     catalog = finalize_experiment(store, experiment_id)
     summaries = done_summaries(store, experiment_id)
     for job in spec.jobs:
@@ -252,7 +291,8 @@ def _finish(console: Console, store: Storage, spec: Spec, experiment_id: str, re
     console.print(f"experiment {experiment_id} done in {results.get('_wall_s', 0):.0f} s\n"
                   f"  logs:    {store.uri_of(f'logs/{experiment_id}')}\n  catalog: {catalog}\n"
                   f"  query:   python -m platform.query --storage {store.uri} "
-                  f"\"SELECT * FROM lap_times WHERE experiment_id = '{experiment_id}'\"", highlight=False)
+                  f"\"SELECT * FROM lap_times WHERE experiment_id = '{experiment_id}'\"")
+    return 0
 
 
 if __name__ == "__main__":
