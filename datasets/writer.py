@@ -134,8 +134,9 @@ class _RolloutFile:
                  attachments: dict[str, tuple[str, bytes]], options: MCAPWriteOptions, has_pose: bool) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
+        self.tmp = path.with_name(f".{path.name}.{os.getpid()}-{os.urandom(3).hex()}.part")  # not *.mcap: unseen until close renames it
         self.context = foxglove.Context()
-        self.writer = foxglove.open_mcap(str(path), allow_overwrite=True, context=self.context, writer_options=options)
+        self.writer = foxglove.open_mcap(str(self.tmp), allow_overwrite=True, context=self.context, writer_options=options)
         self.writer.write_metadata(RUN_METADATA, info.record())
         self.writer.write_metadata(SIGNALS_METADATA, {s.name: json.dumps(s.declaration()) for s in signals})
         for name, (media_type, data) in attachments.items():
@@ -161,6 +162,7 @@ class _RolloutFile:
     def close(self) -> None:
         if self.open:
             self.writer.close()
+            os.replace(self.tmp, self.path)
             self.open = False
 
 

@@ -131,7 +131,7 @@ def test_a_killed_worker_leaves_every_rollout_once(tmp_path):
                             cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         logs = storage / "logs"
-        assert _wait_for(lambda: any(logs.glob("*/table-baseline-*/*.mcap")), 300), "no evaluation started"
+        assert _wait_for(lambda: any(logs.glob("*/table-baseline-*/.*.part")), 300), "no evaluation started"  # being written
         # only this test's workers: the evaluation workers below the driver it started (never by name machine-wide)
         workers: list = []
 
