@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from datasets.storage import Storage, is_remote
+from platform import local_ray
 from platform.plan import EvalTaskPlan, FlightPlan, Plan, TrialPlan
 from platform.spec import EvaluateJob, FlightJob, Spec, TrainJob
 from sim.errors import BadInputError, InfrastructureError
@@ -99,10 +100,12 @@ def start_ray(settings: RunSettings) -> dict[str, Any]:
             ray.init(address=address, runtime_env=runtime_env, log_to_driver=False, logging_level=logging.WARNING)
         except ConnectionError as exc:
             raise InfrastructureError(f"cannot connect to the Ray cluster at {address}: {exc}") from exc
-    else:
-        ray.init(num_cpus=settings.num_cpus or os.cpu_count(), resources={"arena": 1}, include_dashboard=settings.dashboard,
-                 dashboard_host="127.0.0.1", runtime_env=runtime_env, log_to_driver=False,
-                 logging_level=logging.WARNING, configure_logging=True)
+    else:  # on loopback only (see platform/local_ray.py)
+        local_ray.prepare_environment()
+        ray.init(num_cpus=settings.num_cpus or os.cpu_count(), resources={"arena": 1},
+                 include_dashboard=settings.dashboard, dashboard_host=local_ray.LOOPBACK,
+                 _node_ip_address=local_ray.LOOPBACK,
+                 runtime_env=runtime_env, log_to_driver=False, logging_level=logging.WARNING, configure_logging=True)
     return ray.cluster_resources()
 
 

@@ -1,0 +1,76 @@
+"""The embedded Ray of ``platform.submit`` (``start_ray`` without an address), as its processes really
+run: every listener on loopback.
+
+Each run is a fresh process (tests/integration/embedded_probe.py): Ray reads its settings from the
+environment when it is imported, so the probe's environment is the user's environment under test.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import psutil
+import pytest
+
+from tests.conftest import REPO_ROOT
+
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
+def _short_tmp() -> Path:
+    """A short base dir like /tmp, sticky and open to all (pytest's tmp_path is too long for Ray's Unix
+    sockets under it, and private already)."""
+    path = Path(tempfile.mkdtemp(prefix="rt-", dir="/tmp"))
+    path.chmod(0o1777)
+    return path
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_probe(storage: Path, env: dict[str, str]) -> tuple[subprocess.CompletedProcess, dict | None]:
+    done = subprocess.run([sys.executable, "-m", "tests.integration.embedded_probe", str(storage)], cwd=REPO_ROOT,
+                          env={**os.environ, **env}, capture_output=True, text=True, timeout=400)
+    line = next((ln for ln in done.stdout.splitlines() if ln.startswith("PROBE ")), None)
+    return done, (json.loads(line.removeprefix("PROBE ")) if line else None)
+
+
+def is_loopback(ip: str) -> bool:
+    address = ipaddress.ip_address(ip.split("%")[0])
+    mapped = getattr(address, "ipv4_mapped", None)
+    return address.is_loopback or (mapped is not None and mapped.is_loopback)
+
+
+@pytest.fixture(scope="module")
+def embedded(tmp_path_factory):
+    """One embedded run."""
+    base = _short_tmp()
+    try:
+        done, report = run_probe(tmp_path_factory.mktemp("storage"), {"RAY_TMPDIR": str(base)})
+        assert report is not None, done.stdout[-3000:] + done.stderr[-3000:]
+        gone = not any(psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+                       for pid in report["pids"])
+        yield {**report, "base": str(base), "rc": done.returncode, "all_gone": gone}
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
+
+
+def test_every_process_of_the_embedded_ray_listens_on_loopback_only(embedded):
+    sockets = embedded["sockets"]
+    processes = {s["process"] for s in sockets}
+    assert {"gcs_server", "raylet", "ray::DashboardAgent", "ray::RuntimeEnvAgent"} <= processes, sockets
+    assert any(s["process"].startswith("ray::IDLE") or s["process"] == "default_worker.py" for s in sockets), sockets
+    exposed = [s for s in sockets if not is_loopback(s["ip"])]
+    assert exposed == [], f"listening beyond loopback: {exposed}"
+    assert is_loopback(embedded["node_ip"]) and is_loopback(embedded["gcs_address"].rsplit(":", 1)[0])
+    assert embedded["rc"] == 0 and embedded["all_gone"]
