@@ -1,4 +1,4 @@
-"""The embedded local Ray of ``platform.submit`` (driver side): what it binds.
+"""The embedded local Ray of ``platform.submit`` (driver side): what it binds and where it keeps its files.
 
 - **Loopback only.** Ray binds its listeners by the node's address: on ``127.0.0.1`` every process
   (GCS, raylet, workers, driver, dashboard and its agent, runtime-env agent, monitor) listens on
@@ -8,15 +8,31 @@
   ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` says (read when ``ray`` is imported, so set it early and
   in the environment the Ray processes inherit; see :func:`prepare_environment`). There is no
   ``RAY_NODE_IP_ADDRESS`` in Ray 2.60.
+- **A private temp dir.** Ray's default ``/tmp/ray`` is world-writable without the sticky bit, and
+  Ray makes every dir it creates there mode 0777 (``try_make_directory_shared``), its ``_temp_dir``
+  too; so the embedded Ray's temp dir is ``<base>/racing-ray-<uid>/ray`` inside a dir of mode 0700
+  owned by the user (``base`` is ``$RAY_TMPDIR``, ``$TMPDIR`` or ``/tmp``, as for Ray), short
+  enough for Ray's Unix sockets (107 bytes). Not ``$XDG_RUNTIME_DIR``: a small tmpfs that systemd
+  empties at logout, under a training left running.
 """
 
 from __future__ import annotations
 
+import logging
 import os
+import stat
 import sys
+from pathlib import Path
+
+from sim.errors import InfrastructureError
+
+log = logging.getLogger(__name__)
 
 LOOPBACK = "127.0.0.1"
 CLUSTER_MODE_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+# sun_path holds 107 bytes; Ray's longest socket is <temp>/session_<date>_<time>_<us>_<pid>/sockets/plasma_store
+_SOCKET_SUFFIX_LEN = len("/ray/session_2026-12-16_16-07-46_862415_4194304/sockets/plasma_store")
+UNIX_SOCKET_PATH_MAX = 107
 
 
 def prepare_environment() -> None:
@@ -33,3 +49,36 @@ def _refresh_ray_flags() -> None:
     from ray._private import ray_constants
 
     ray_constants.ENABLE_RAY_CLUSTER = False  # read by services.get_node_ip_address at each call
+
+
+def ray_temp_dir() -> Path:
+    """The embedded Ray's ``_temp_dir``: ``ray/`` inside :func:`private_dir` (Ray creates it, mode 0777)."""
+    return private_dir() / "ray"
+
+
+def private_dir_path() -> Path:
+    """``<base>/racing-ray-<uid>``, or under ``/tmp`` where ``base`` is too long for Ray's Unix sockets."""
+    base = os.environ.get("RAY_TMPDIR") or os.environ.get("TMPDIR") or "/tmp"
+    path = Path(base) / f"racing-ray-{os.getuid()}"
+    if len(str(path)) + _SOCKET_SUFFIX_LEN > UNIX_SOCKET_PATH_MAX:
+        log.warning("%s is too long for Ray's Unix sockets; using /tmp instead", path)
+        path = Path("/tmp") / f"racing-ray-{os.getuid()}"
+    return path
+
+
+def private_dir() -> Path:
+    """:func:`private_dir_path`, created mode 0700; refused if it exists and is not a private dir of ours."""
+    path = private_dir_path()
+    try:
+        path.mkdir(mode=0o700, parents=False)
+    except FileExistsError:
+        pass
+    except OSError as exc:
+        raise InfrastructureError(f"cannot create Ray's temp dir {path}: {exc}") from exc
+    info = path.lstat()
+    if not stat.S_ISDIR(info.st_mode) or info.st_uid != os.getuid():
+        raise InfrastructureError(f"{path} exists but is not a directory owned by you (uid {os.getuid()}); "
+                                  "remove it, or set RAY_TMPDIR to another base directory")
+    if stat.S_IMODE(info.st_mode) != 0o700:
+        path.chmod(0o700)  # umask, or an older run's mode
+    return path

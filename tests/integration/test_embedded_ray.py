@@ -1,5 +1,5 @@
 """The embedded Ray of ``platform.submit`` (``start_ray`` without an address), as its processes really
-run: every listener on loopback.
+run: every listener on loopback, a private temp dir.
 
 Each run is a fresh process (tests/integration/embedded_probe.py): Ray reads its settings from the
 environment when it is imported, so the probe's environment is the user's environment under test.
@@ -12,6 +12,7 @@ import json
 import os
 import shutil
 import socket
+import stat
 import subprocess
 import sys
 import tempfile
@@ -23,6 +24,8 @@ import pytest
 from tests.conftest import REPO_ROOT
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
+UNIX_SOCKET_PATH_MAX = 107  # sun_path is 108 bytes on Linux, NUL included
 
 def _short_tmp() -> Path:
     """A short base dir like /tmp, sticky and open to all (pytest's tmp_path is too long for Ray's Unix
@@ -74,3 +77,18 @@ def test_every_process_of_the_embedded_ray_listens_on_loopback_only(embedded):
     assert exposed == [], f"listening beyond loopback: {exposed}"
     assert is_loopback(embedded["node_ip"]) and is_loopback(embedded["gcs_address"].rsplit(":", 1)[0])
     assert embedded["rc"] == 0 and embedded["all_gone"]
+
+
+def test_the_embedded_ray_keeps_its_files_in_a_private_temp_dir(embedded):
+    """Ray makes its own dirs mode 0777: what keeps other users out is a private dir above them."""
+    temp_dir = Path(embedded["temp_dir"])
+    assert Path(embedded["session_dir"]).parent == temp_dir
+    private = [d for d in (temp_dir, *temp_dir.parents) if d.exists() and d.lstat().st_uid == os.getuid()
+               and stat.S_ISDIR(d.lstat().st_mode) and stat.S_IMODE(d.lstat().st_mode) == 0o700]
+    assert private, f"no directory of mode 0700 owned by uid {os.getuid()} above {temp_dir}"
+    assert Path(embedded["base"]) in private[0].parents  # below the base the user chose (RAY_TMPDIR)
+    for d in (temp_dir, *temp_dir.parents):  # and nothing between it and the session is replaceable by others
+        if d == private[0]:
+            break
+        assert d.lstat().st_uid == os.getuid() and not stat.S_ISLNK(d.lstat().st_mode)
+    assert len(str(Path(embedded["session_dir"]) / "sockets" / "plasma_store")) < UNIX_SOCKET_PATH_MAX
