@@ -1,4 +1,5 @@
-"""The embedded local Ray of ``platform.submit`` (driver side): what it binds and where it keeps its files.
+"""The embedded local Ray of ``platform.submit`` (driver side): what it binds, where it keeps its files,
+and that it is always an instance of its own.
 
 - **Loopback only.** Ray binds its listeners by the node's address: on ``127.0.0.1`` every process
   (GCS, raylet, workers, driver, dashboard and its agent, runtime-env agent, monitor) listens on
@@ -14,6 +15,9 @@
   owned by the user (``base`` is ``$RAY_TMPDIR``, ``$TMPDIR`` or ``/tmp``, as for Ray), short
   enough for Ray's Unix sockets (107 bytes). Not ``$XDG_RUNTIME_DIR``: a small tmpfs that systemd
   empties at logout, under a training left running.
+- **Its own instance.** ``ray.init(address="local")``: without it Ray reads ``ray_current_cluster``
+  in its temp dir and attaches to the cluster a ``ray start`` on this machine recorded there, or
+  fails with a traceback when that cluster has died and left the file behind.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The embedded Ray of ``platform.submit`` (``start_ray`` without an address), as its processes really
-run: every listener on loopback, a private temp dir.
+run: every listener on loopback, a private temp dir, and always an instance of its own.
 
 Each run is a fresh process (tests/integration/embedded_probe.py): Ray reads its settings from the
 environment when it is imported, so the probe's environment is the user's environment under test.
@@ -92,3 +92,20 @@ def test_the_embedded_ray_keeps_its_files_in_a_private_temp_dir(embedded):
             break
         assert d.lstat().st_uid == os.getuid() and not stat.S_ISLNK(d.lstat().st_mode)
     assert len(str(Path(embedded["session_dir"]) / "sockets" / "plasma_store")) < UNIX_SOCKET_PATH_MAX
+
+
+def test_the_embedded_ray_starts_its_own_instance_despite_a_stale_address_file(tmp_path):
+    """A Ray that died left ``ray_current_cluster`` behind (in Ray's default temp dir for this base and in
+    the platform's own): the embedded run neither reads it nor fails; it starts a fresh instance."""
+    base = _short_tmp()
+    try:
+        stale = f"127.0.0.1:{_free_port()}"  # nothing listens there
+        for directory in (base / "ray", base / f"racing-ray-{os.getuid()}" / "ray"):
+            directory.mkdir(mode=0o700, parents=True)
+            (directory / "ray_current_cluster").write_text(stale)
+        done, report = run_probe(tmp_path / "storage", {"RAY_TMPDIR": str(base)})
+        assert done.returncode == 0 and report is not None, done.stdout[-3000:] + done.stderr[-3000:]
+        assert report["gcs_address"].rsplit(":", 1)[1] != stale.rsplit(":", 1)[1]
+        assert "Traceback" not in done.stderr
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
