@@ -1,5 +1,5 @@
-"""The embedded local Ray of ``platform.submit`` (driver side): what it binds, where it keeps its files,
-and that it is always an instance of its own.
+"""The embedded local Ray of ``platform.submit`` (driver side): what it binds, how it authenticates,
+where it keeps its files, and that it is always an instance of its own.
 
 - **Loopback only.** Ray binds its listeners by the node's address: on ``127.0.0.1`` every process
   (GCS, raylet, workers, driver, dashboard and its agent, runtime-env agent, monitor) listens on
@@ -9,6 +9,10 @@ and that it is always an instance of its own.
   ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` says (read when ``ray`` is imported, so set it early and
   in the environment the Ray processes inherit; see :func:`prepare_environment`). There is no
   ``RAY_NODE_IP_ADDRESS`` in Ray 2.60.
+- **Token authentication, always.** ``RAY_AUTH_MODE=disabled`` in the user's environment started it
+  open to any client that reaches a port (a task ran, the Jobs API answered); the embedded Ray
+  forces ``token`` (Ray's token file, ``~/.ray/auth_token`` unless ``RAY_AUTH_TOKEN_PATH`` says
+  otherwise, created on first use with mode 0600) and refuses to start if Ray still has it off.
 - **A private temp dir.** Ray's default ``/tmp/ray`` is world-writable without the sticky bit, and
   Ray makes every dir it creates there mode 0777 (``try_make_directory_shared``), its ``_temp_dir``
   too; so the embedded Ray's temp dir is ``<base>/racing-ray-<uid>/ray`` inside a dir of mode 0700
@@ -28,12 +32,13 @@ import stat
 import sys
 from pathlib import Path
 
-from sim.errors import InfrastructureError
+from sim.errors import BadInputError, InfrastructureError
 
 log = logging.getLogger(__name__)
 
 LOOPBACK = "127.0.0.1"
 CLUSTER_MODE_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+AUTH_MODE_ENV = "RAY_AUTH_MODE"
 # sun_path holds 107 bytes; Ray's longest socket is <temp>/session_<date>_<time>_<us>_<pid>/sockets/plasma_store
 _SOCKET_SUFFIX_LEN = len("/ray/session_2026-12-16_16-07-46_862415_4194304/sockets/plasma_store")
 UNIX_SOCKET_PATH_MAX = 107
@@ -45,14 +50,29 @@ def prepare_environment() -> None:
     Safe after the import too: the flags Ray caches at import time are refreshed.
     """
     os.environ[CLUSTER_MODE_ENV] = "0"
+    given = os.environ.get(AUTH_MODE_ENV)
+    if given is not None and given.lower() != "token":
+        log.warning("%s=%s ignored: the embedded Ray always uses token authentication", AUTH_MODE_ENV, given)
+    os.environ[AUTH_MODE_ENV] = "token"
     if "ray" in sys.modules:
         _refresh_ray_flags()
 
 
 def _refresh_ray_flags() -> None:
     from ray._private import ray_constants
+    from ray._raylet import Config
 
     ray_constants.ENABLE_RAY_CLUSTER = False  # read by services.get_node_ip_address at each call
+    Config.initialize("")  # Ray's C++ config re-reads RAY_AUTH_MODE (what Ray itself does to turn auth on)
+
+
+def check_token_auth() -> None:
+    """Refuse to go on without token authentication (exit 2, naming the variable)."""
+    from ray._private.authentication.authentication_utils import is_token_auth_enabled
+
+    if not is_token_auth_enabled():
+        raise BadInputError("token authentication could not be turned on for the embedded Ray; unset it or set it "
+                            "to 'token'", where=AUTH_MODE_ENV)
 
 
 def ray_temp_dir() -> Path:

@@ -100,8 +100,9 @@ def start_ray(settings: RunSettings) -> dict[str, Any]:
             ray.init(address=address, runtime_env=runtime_env, log_to_driver=False, logging_level=logging.WARNING)
         except ConnectionError as exc:
             raise InfrastructureError(f"cannot connect to the Ray cluster at {address}: {exc}") from exc
-    else:  # an instance of its own, on loopback only, a private temp dir (see platform/local_ray.py)
+    else:  # an instance of its own, on loopback only, token auth, a private temp dir (see platform/local_ray.py)
         local_ray.prepare_environment()
+        local_ray.check_token_auth()
         ray.init(address="local", num_cpus=settings.num_cpus or os.cpu_count(), resources={"arena": 1},
                  include_dashboard=settings.dashboard, dashboard_host=local_ray.LOOPBACK,
                  _node_ip_address=local_ray.LOOPBACK, _temp_dir=str(local_ray.ray_temp_dir()),

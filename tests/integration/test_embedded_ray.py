@@ -1,5 +1,6 @@
 """The embedded Ray of ``platform.submit`` (``start_ray`` without an address), as its processes really
-run: every listener on loopback, a private temp dir, and always an instance of its own.
+run: every listener on loopback, token authentication whatever the environment says, a private temp
+dir, and always an instance of its own.
 
 Each run is a fresh process (tests/integration/embedded_probe.py): Ray reads its settings from the
 environment when it is imported, so the probe's environment is the user's environment under test.
@@ -26,6 +27,7 @@ from tests.conftest import REPO_ROOT
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 UNIX_SOCKET_PATH_MAX = 107  # sun_path is 108 bytes on Linux, NUL included
+
 
 def _short_tmp() -> Path:
     """A short base dir like /tmp, sticky and open to all (pytest's tmp_path is too long for Ray's Unix
@@ -56,10 +58,10 @@ def is_loopback(ip: str) -> bool:
 
 @pytest.fixture(scope="module")
 def embedded(tmp_path_factory):
-    """One embedded run."""
+    """One embedded run in a hostile environment: the user's shell says ``RAY_AUTH_MODE=disabled``."""
     base = _short_tmp()
     try:
-        done, report = run_probe(tmp_path_factory.mktemp("storage"), {"RAY_TMPDIR": str(base)})
+        done, report = run_probe(tmp_path_factory.mktemp("storage"), {"RAY_AUTH_MODE": "disabled", "RAY_TMPDIR": str(base)})
         assert report is not None, done.stdout[-3000:] + done.stderr[-3000:]
         gone = not any(psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
                        for pid in report["pids"])
@@ -77,6 +79,13 @@ def test_every_process_of_the_embedded_ray_listens_on_loopback_only(embedded):
     assert exposed == [], f"listening beyond loopback: {exposed}"
     assert is_loopback(embedded["node_ip"]) and is_loopback(embedded["gcs_address"].rsplit(":", 1)[0])
     assert embedded["rc"] == 0 and embedded["all_gone"]
+
+
+def test_token_auth_cannot_be_switched_off_from_the_environment(embedded):
+    client = embedded["unauthenticated_client"]
+    assert not client["ran_task"], client["tail"]
+    assert embedded["agent_jobs_api_status"] == 401  # the Jobs API of the dashboard agent wants the token
+    assert embedded["auth_mode_env"] == "token"
 
 
 def test_the_embedded_ray_keeps_its_files_in_a_private_temp_dir(embedded):

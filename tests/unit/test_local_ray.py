@@ -62,3 +62,23 @@ def test_a_base_too_long_for_rays_unix_sockets_falls_back_to_tmp(monkeypatch, tm
     assert local_ray.private_dir_path() == Path("/tmp") / f"racing-ray-{os.getuid()}"
     monkeypatch.setenv("RAY_TMPDIR", "/var/tmp")
     assert local_ray.private_dir_path() == Path("/var/tmp") / f"racing-ray-{os.getuid()}"
+
+
+def test_token_auth_and_loopback_are_forced_even_after_ray_was_imported():
+    """Ray caches both at import (torchrl may import it before start_ray runs): they are refreshed."""
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO_ROOT
+
+    script = ("import ray\nfrom ray._private import services\n"
+              "from ray._private.authentication.authentication_utils import is_token_auth_enabled as on\n"
+              "assert not on()\nfrom platform import local_ray\nlocal_ray.prepare_environment()\n"
+              "local_ray.check_token_auth()\nprint(on(), services.get_node_ip_address())\n")
+    env = {**os.environ, "RAY_AUTH_MODE": "disabled"}
+    env.pop("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", None)
+    done = subprocess.run([sys.executable, "-c", script], cwd=REPO_ROOT, env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["True", "127.0.0.1"]
+    assert "RAY_AUTH_MODE=disabled ignored" in done.stderr
