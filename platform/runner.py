@@ -170,6 +170,9 @@ def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress:
                                       reduction_factor=sweep.early_stop.reduction_factor,
                                       max_t=iterations + 1)  # past the end: a trial that runs its budget finishes itself
         os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "1")
+        # Ctrl-C must reach us as KeyboardInterrupt: Tune's own handler ends fit() "gracefully", and its
+        # cut-short trials then looked like trials the scheduler stopped (recorded done, never resumed)
+        os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
         by_id = {p["trial_id"]: p for p in todo}
         _PROGRESS["current"] = progress
         tune_path, tune_filesystem = store.tune_storage("tune")
@@ -188,7 +191,14 @@ def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress:
                                       storage_filesystem=tune_filesystem, verbose=0, callbacks=[_progress_callback()],
                                       failure_config=tune.FailureConfig(max_failures=2)),
         )
-        grid = tuner.fit()
+        try:
+            grid = tuner.fit()
+        except KeyboardInterrupt:
+            for p in todo:  # the trials that finished before the interrupt are kept
+                r = finished_result(p)
+                if r is not None:
+                    mark_done(store, plan.experiment_id, p["trial_id"], {"kind": "train", "job": job.name, **r})
+            raise
         for result in grid:
             if result.error is not None:
                 log.warning("trial failed: %s", result.error)

@@ -25,6 +25,8 @@ else:  # the embedded Ray: what Ray reads from the environment at import (loopba
 
 import argparse  # noqa: E402
 import logging  # noqa: E402
+import shlex  # noqa: E402
+import signal  # noqa: E402
 import statistics  # noqa: E402
 from datetime import UTC, datetime
 from pathlib import Path
@@ -175,11 +177,13 @@ def main(argv: list[str] | None = None) -> int:
         os.environ.setdefault("RAY_AUTH_MODE", "token")  # read when ray is imported: clusters use token auth
     import ray
 
+    stored = bool(args.resume)
     try:
         resources = start_ray(RunSettings(root=store, address=args.address, num_cpus=args.num_cpus, dashboard=args.dashboard))
         check_storage(store, args.address or os.environ.get("RAY_ADDRESS"))
         if not args.resume:
             _store(plan, store, experiment_id)
+            stored = True
         console.print(f"experiment {experiment_id} on Ray ({resources.get('CPU', 0):g} CPUs, "
                       f"arena {resources.get('arena', 0):g})", highlight=False)
         results = _run_with_progress(console, plan, spec, store)
@@ -187,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
         console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
         return 2
     except KeyboardInterrupt:
-        console.print(f"interrupted; continue with --resume {experiment_id}", highlight=False)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # let the shutdown below finish: a second Ctrl-C broke it
+        _interrupted(console, args, store, plan, experiment_id, stored)
         return 130
     except (RacingError, ray.exceptions.RayError) as exc:
         console.print(f"[red]failed:[/red] {exc}", highlight=False, soft_wrap=True)
@@ -197,6 +202,35 @@ def main(argv: list[str] | None = None) -> int:
             ray.shutdown()
     _finish(console, store, spec, experiment_id, results)
     return 0
+
+
+def resume_command(args: argparse.Namespace, store: Storage, experiment_id: str) -> str:
+    """The command that continues ``experiment_id``, to print: the stored spec (overrides applied, so no
+    ``--set``), the storage and the cluster spelled out, the interpreter as this one was started."""
+    python = sys.executable
+    if Path(python).is_relative_to(Path.cwd()):
+        python = os.path.relpath(python)
+    command = [python, "-m", "platform.submit", store.uri_of(f"experiments/{experiment_id}/spec.yaml"),
+               "--storage", store.uri, "--resume", experiment_id]
+    if args.address:
+        command += ["--address", args.address]
+    if args.num_cpus:
+        command += ["--num-cpus", str(args.num_cpus)]
+    return shlex.join(command)
+
+
+def _interrupted(console: Console, args: argparse.Namespace, store: Storage, plan, experiment_id: str,  # noqa: ANN001
+                 stored: bool) -> None:
+    if not stored:
+        console.print(f"interrupted before experiment {experiment_id} started; nothing was run", highlight=False)
+        return
+    kept = ""
+    if not store.remote:
+        total = len(plan.trials) + len(plan.evaluations) + len(plan.flights)
+        kept = f" ({len(done_summaries(store, experiment_id))} of {total} trials and tasks finished and kept)"
+    console.print(f"interrupted: experiment {experiment_id} stopped{kept}; trials resume from their last "
+                  f"checkpoint.\ncontinue with: {resume_command(args, store, experiment_id)}", highlight=False,
+                  soft_wrap=True)
 
 
 def _run_with_progress(console: Console, plan, spec: Spec, store: Storage) -> dict[str, Any]:  # noqa: ANN001
