@@ -31,10 +31,41 @@ def test_kuberay_cluster_has_an_arena_group_token_auth_and_an_idle_head():
     assert arena["replicas"] == arena["maxReplicas"] == 1
     assert json.loads(json.loads(arena["rayStartParams"]["resources"])) == {"arena": 1}
     assert "arena" not in groups["sim"]["rayStartParams"].get("resources", "")
+
+
+def test_kuberay_job_entrypoint_can_import_platform_and_its_workers_cannot():
+    """The entrypoint (``python -m platform.submit``) runs in the job's runtime env, so that one keeps
+    platform/; the workers run in the env the driver passes to ray.init, which excludes it (the name
+    trap) and wins over the job's (RAY_OVERRIDE_JOB_RUNTIME_ENV=1)."""
+    import fnmatch
+
+    from platform.runner import SHIP_EXCLUDES
+
     job = yaml.safe_load((DEPLOY / "kuberay" / "rayjob.yaml").read_text())
-    assert job["kind"] == "RayJob" and "platform.submit" in job["spec"]["entrypoint"]
-    runtime_env = yaml.safe_load(job["spec"]["runtimeEnvYAML"])
-    assert "/platform/" in runtime_env["excludes"] and runtime_env["env_vars"]["RAY_AUTH_MODE"] == "token"
+    assert job["kind"] == "RayJob" and "python -m platform.submit " in job["spec"]["entrypoint"]
+    assert "--address auto" in job["spec"]["entrypoint"]
+    job_env = yaml.safe_load(job["spec"]["runtimeEnvYAML"])
+    assert job_env["working_dir"] == "/app"  # the image's checkout (deploy/Containerfile: WORKDIR /app)
+    assert "WORKDIR /app" in (DEPLOY / "Containerfile").read_text()
+
+    def shipped(path: str, excludes: list[str]) -> bool:  # gitignore-style, as Ray's excludes (enough for these)
+        for pattern in excludes:
+            anchored = pattern.startswith("/")
+            bare = pattern.strip("/")
+            parts = path.split("/")
+            if anchored and (path == bare or path.startswith(bare + "/")):
+                return False
+            if not anchored and any(fnmatch.fnmatch(part, bare) for part in parts):
+                return False
+        return True
+
+    assert shipped("platform/submit.py", job_env["excludes"]), "the entrypoint could not import platform.submit"
+    assert shipped("workers/tune_trial.py", job_env["excludes"])
+    assert not shipped(".venv/bin/python", job_env["excludes"]) and not shipped(".git/HEAD", job_env["excludes"])
+    assert not shipped("platform/submit.py", SHIP_EXCLUDES), "the workers' env must not ship platform/"
+    assert shipped("workers/tune_trial.py", SHIP_EXCLUDES)
+    assert job_env["env_vars"]["RAY_AUTH_MODE"] == "token"
+    assert job_env["env_vars"]["RAY_OVERRIDE_JOB_RUNTIME_ENV"] == "1"
 
 
 def test_local_cluster_script_and_container_file():
