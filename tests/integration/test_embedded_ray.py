@@ -8,6 +8,7 @@ environment when it is imported, so the probe's environment is the user's enviro
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import json
 import os
@@ -117,4 +118,28 @@ def test_the_embedded_ray_starts_its_own_instance_despite_a_stale_address_file(t
         assert report["gcs_address"].rsplit(":", 1)[1] != stale.rsplit(":", 1)[1]
         assert "Traceback" not in done.stderr
     finally:
+        shutil.rmtree(base, ignore_errors=True)
+
+
+def test_the_embedded_ray_starts_its_own_instance_beside_a_ray_started_on_this_machine(tmp_path):
+    """A ``ray start --head`` on this machine (free ports) recorded its address where Ray looks by default
+    (``<RAY_TMPDIR>/ray/ray_current_cluster``): the embedded run does not attach to it."""
+    base = _short_tmp()
+    ray_cli = str(Path(sys.executable).parent / "ray")
+    port = _free_port()
+    env = {**os.environ, "RAY_TMPDIR": str(base), "RAY_AUTH_MODE": "token"}
+    try:
+        started = subprocess.run([ray_cli, "start", "--head", f"--port={port}", "--num-cpus=0", "--include-dashboard=false",
+                                  f"--dashboard-agent-listen-port={_free_port()}", "--disable-usage-stats",
+                                  f"--temp-dir={base / 'ray'}"], env=env, capture_output=True, text=True, timeout=240)
+        assert started.returncode == 0, started.stdout[-2000:] + started.stderr[-2000:]
+        assert (base / "ray" / "ray_current_cluster").read_text().strip().endswith(f":{port}")
+        done, report = run_probe(tmp_path / "storage", {"RAY_TMPDIR": str(base)})
+        assert done.returncode == 0 and report is not None, done.stdout[-3000:] + done.stderr[-3000:]
+        assert report["gcs_address"].rsplit(":", 1)[1] != str(port)
+    finally:  # only the processes of that Ray (their command lines name its temp dir); never `ray stop`
+        for proc in psutil.process_iter(["cmdline"]):
+            if any(str(base) in part for part in proc.info["cmdline"] or []):
+                with contextlib.suppress(psutil.Error):
+                    proc.kill()
         shutil.rmtree(base, ignore_errors=True)
