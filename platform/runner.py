@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from datasets.storage import Storage, check_id, is_remote, path_under
+from platform import local_ray
 from platform.plan import EvalTaskPlan, FlightPlan, Plan, TrialPlan
 from platform.spec import EvaluateJob, FlightJob, Spec, TrainJob
 from sim.errors import BadInputError, InfrastructureError, RacingError
@@ -150,10 +151,13 @@ def start_ray(settings: RunSettings) -> dict[str, Any]:
             ray.init(address=address, runtime_env=runtime_env, log_to_driver=False, logging_level=logging.WARNING)
         except ConnectionError as exc:
             raise InfrastructureError(f"cannot connect to the Ray cluster at {address}: {exc}") from exc
-    else:
-        ray.init(num_cpus=settings.num_cpus or os.cpu_count(), resources={"arena": 1}, include_dashboard=settings.dashboard,
-                 dashboard_host="127.0.0.1", runtime_env=runtime_env, log_to_driver=False,
-                 logging_level=logging.WARNING, configure_logging=True)
+    else:  # an instance of its own, on loopback only, token auth, a private temp dir (see platform/local_ray.py)
+        local_ray.prepare_environment()
+        local_ray.check_token_auth()
+        ray.init(address="local", num_cpus=settings.num_cpus or os.cpu_count(), resources={"arena": 1},
+                 include_dashboard=settings.dashboard, dashboard_host=local_ray.LOOPBACK,
+                 _node_ip_address=local_ray.LOOPBACK, _temp_dir=str(local_ray.ray_temp_dir()),
+                 runtime_env=runtime_env, log_to_driver=False, logging_level=logging.WARNING, configure_logging=True)
     return ray.cluster_resources()
 
 
@@ -217,6 +221,9 @@ def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress:
                                       reduction_factor=sweep.early_stop.reduction_factor,
                                       max_t=iterations + 1)  # past the end: a trial that runs its budget finishes itself
         os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "1")
+        # Ctrl-C must reach us as KeyboardInterrupt: Tune's own handler ends fit() "gracefully", and its
+        # cut-short trials then looked like trials the scheduler stopped (recorded done, never resumed)
+        os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
         by_id = {p["trial_id"]: p for p in todo}
         _PROGRESS["current"] = progress
         tune_path, tune_filesystem = store.tune_storage("tune")
@@ -235,7 +242,14 @@ def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress:
                                       storage_filesystem=tune_filesystem, verbose=0, callbacks=[_progress_callback()],
                                       failure_config=tune.FailureConfig(max_failures=2)),
         )
-        grid = tuner.fit()
+        try:
+            grid = tuner.fit()
+        except KeyboardInterrupt:
+            for p in todo:  # the trials that finished before the interrupt are kept
+                r = finished_result(p)
+                if r is not None:
+                    mark_done(store, plan.experiment_id, p["trial_id"], {"kind": "train", "job": job.name, **r})
+            raise
         checkpoint_of = lambda trial_id: store.uri_of(f"checkpoints/{plan.experiment_id}/{trial_id}/checkpoint.pt")  # noqa: E731
         finished, failures = trial_outcomes([p["trial_id"] for p in todo], list(grid),
                                             lambda trial_id: finished_result(by_id[trial_id]), checkpoint_of)

@@ -18,10 +18,16 @@ import sys
 # client of a cluster, which runs with token authentication, must set it before anything else.
 if os.environ.get("RAY_ADDRESS") or any(arg == "--address" or arg.startswith("--address=") for arg in sys.argv):
     os.environ.setdefault("RAY_AUTH_MODE", "token")
+else:  # the embedded Ray: what Ray reads from the environment at import (loopback only, ...)
+    from platform import local_ray
+
+    local_ray.prepare_environment()
 
 import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
+import shlex  # noqa: E402
+import signal  # noqa: E402
 import statistics  # noqa: E402
 from datetime import UTC, datetime
 from pathlib import Path
@@ -232,17 +238,20 @@ def _run(args: argparse.Namespace, console: Console, plan, spec: Spec, store: St
         os.environ.setdefault("RAY_AUTH_MODE", "token")  # read when ray is imported: clusters use token auth
     import ray
 
+    stored = args.resume is not None
     try:
         resources = start_ray(RunSettings(root=store, address=args.address, num_cpus=args.num_cpus, dashboard=args.dashboard,
                                           extra_env={PROVENANCE_ENV: json.dumps(plan.code_version)}))
         check_storage(store, address)
         if args.resume is None:
             _store(plan, store, experiment_id)
+            stored = True
         console.print(f"experiment {experiment_id} on Ray ({resources.get('CPU', 0):g} CPUs, "
                       f"arena {resources.get('arena', 0):g})")
         return _run_with_progress(console, plan, spec, store)
     except KeyboardInterrupt:
-        console.print(f"interrupted; continue with --resume {experiment_id}")
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # let the shutdown below finish: a second Ctrl-C broke it
+        _interrupted(console, args, store, plan, experiment_id, stored)
         return 130
     except ray.exceptions.RayError as exc:
         cli.error(console, exc, label="failed")
@@ -250,6 +259,35 @@ def _run(args: argparse.Namespace, console: Console, plan, spec: Spec, store: St
     finally:
         if ray.is_initialized():
             ray.shutdown()
+
+
+def resume_command(args: argparse.Namespace, store: Storage, experiment_id: str) -> str:
+    """The command that continues ``experiment_id``, to print: the stored spec (overrides applied, so no
+    ``--set``), the storage and the cluster spelled out, the interpreter as this one was started."""
+    python = sys.executable
+    if Path(python).is_relative_to(Path.cwd()):
+        python = os.path.relpath(python)
+    command = [python, "-m", "platform.submit", store.uri_of(f"experiments/{experiment_id}/spec.yaml"),
+               "--storage", store.uri, "--resume", experiment_id]
+    if args.address:
+        command += ["--address", args.address]
+    if args.num_cpus:
+        command += ["--num-cpus", str(args.num_cpus)]
+    return shlex.join(command)
+
+
+def _interrupted(console: Console, args: argparse.Namespace, store: Storage, plan, experiment_id: str,  # noqa: ANN001
+                 stored: bool) -> None:
+    if not stored:
+        console.print(f"interrupted before experiment {experiment_id} started; nothing was run", highlight=False)
+        return
+    kept = ""
+    if not store.remote:
+        total = len(plan.trials) + len(plan.evaluations) + len(plan.flights)
+        kept = f" ({len(done_summaries(store, experiment_id))} of {total} trials and tasks finished and kept)"
+    console.print(f"interrupted: experiment {experiment_id} stopped{kept}; trials resume from their last "
+                  f"checkpoint.\ncontinue with: {resume_command(args, store, experiment_id)}", highlight=False,
+                  soft_wrap=True)
 
 
 def _run_with_progress(console: Console, plan, spec: Spec, store: Storage) -> dict[str, Any]:  # noqa: ANN001
