@@ -29,3 +29,9 @@ class Controller(Protocol):
 
     def act(self, inputs: ControllerInput) -> Tensor:
         """Actions [N, 4] in [-1, 1]."""
+
+
+# Optional: a controller whose type declares diagnostic signals (controllers.registry.ControllerType
+# .signals, e.g. solve_time_ms, solver_iterations, tracking_error_m) exposes their values of the last
+# ``act`` as ``diagnostics: dict[str, numpy [N] array]``; the evaluation and flight loops log them
+# into the rollout's telemetry (NaN, NULL in the index, where it has none).

@@ -49,6 +49,9 @@ class ControllerRequest:
     name: str
     params: BaseModel
     policy_path: str | None = None
+    references_dir: str | None = None
+    """Where planned reference trajectories are cached (``<storage root>/references``), for the
+    types that track one; None: the type's own default."""
 
 
 def _same(config: RacingConfig) -> RacingConfig:
@@ -159,7 +162,7 @@ def validate_params(kind: str, params: Mapping[str, Any] | None) -> BaseModel:
 
 
 def prepare_controller(kind: str, *, name: str, params: Mapping[str, Any] | None = None,
-                       policy_path: str | None = None) -> PreparedController:
+                       policy_path: str | None = None, references_dir: str | None = None) -> PreparedController:
     """Validate and prepare one controller entry (raises BadInputError on bad params)."""
     controller_type = CONTROLLERS.get(kind)
     try:
@@ -169,7 +172,7 @@ def prepare_controller(kind: str, *, name: str, params: Mapping[str, Any] | None
         raise BadInputError(f"controller {name!r} ({kind}): {problems}") from None
     if controller_type.takes_policy and policy_path is None:
         raise BadInputError(f"controller {name!r} ({kind}) needs a policy checkpoint and none was resolved")
-    return controller_type.prepare_fn()(ControllerRequest(name, config, policy_path))
+    return controller_type.prepare_fn()(ControllerRequest(name, config, policy_path, references_dir))
 
 
 def entry_type(type_name: str | None, *, has_policy: bool) -> str:

@@ -36,10 +36,12 @@ class RolloutLogger:
     """
 
     def __init__(self, paths: list[Path], infos: list[RolloutInfo], track: TrackSpec, *, control_dt_s: float,
-                 model: str = "nominal", attachments: dict[str, tuple[str, bytes]] | None = None,
+                 model: str = "nominal", diagnostics: tuple[str, ...] = (), attachments: dict[str, tuple[str, bytes]] | None = None,
                  flush_every_s: float = 1.0, compression: str = "lz4") -> None:
         self.model = MODELS.get(model)
-        self.writer = RolloutWriter(paths, infos, track, produces=(*self.model.signals, *RACE_SIGNALS),
+        self.diagnostics = tuple(diagnostics)
+        """The controller's per-step diagnostics (signal names: solve time, iterations, errors) to log."""
+        self.writer = RolloutWriter(paths, infos, track, produces=(*self.model.signals, *RACE_SIGNALS, *self.diagnostics),
                                     period_s=control_dt_s, attachments=attachments, flush_every_s=flush_every_s,
                                     compression=compression)
         self.n = self.writer.n
@@ -55,12 +57,15 @@ class RolloutLogger:
         zero = torch.zeros(self.n, dtype=command.dtype)
         self._log(state, params, command, zero, None)
 
-    def log_step(self, state: object, params: object, command: torch.Tensor, reward: torch.Tensor, info: StepInfo) -> None:
-        """Log the state after a step for every active rollout, and its race events."""
+    def log_step(self, state: object, params: object, command: torch.Tensor, reward: torch.Tensor, info: StepInfo,
+                 diagnostics: dict[str, np.ndarray] | None = None) -> None:
+        """Log the state after a step for every active rollout, and its race events; ``diagnostics``:
+        the controller's values of the step ([N] arrays by signal name; NaN where it has none)."""
         self.step += 1
-        self._log(state, params, command, reward, info)
+        self._log(state, params, command, reward, info, diagnostics)
 
-    def _log(self, state: object, params: object, command: torch.Tensor, reward: torch.Tensor, info: StepInfo | None) -> None:
+    def _log(self, state: object, params: object, command: torch.Tensor, reward: torch.Tensor, info: StepInfo | None,
+             diagnostics: dict[str, np.ndarray] | None = None) -> None:
         if info is None:
             flags = torch.full((self.n, 4), -1.0, dtype=command.dtype)  # target gate -1, no events
         else:
@@ -78,6 +83,9 @@ class RolloutLogger:
         out["collective_thrust_cmd_mps2"] = command_np[:, 0]
         out["body_rates_cmd_radps"] = command_np[:, 1:4]
         out["target_gate"] = flags_np[:, 0]
+        for name in self.diagnostics:  # NaN (NULL) where the controller reported nothing
+            value = None if diagnostics is None else diagnostics.get(name)
+            out[name] = np.full(self.n, np.nan) if value is None else np.asarray(value, dtype=np.float64).reshape(self.n)
         if info is not None and flags_np[:, 1:].any():  # gate passed, finished, crash reason
             self._events(info)
         self.writer.log(self.step * self.dt_ns, out)

@@ -167,6 +167,12 @@ TELEMETRY = SignalSet([
     Signal("lap_index", ("lap_index",), "", dtype="int64", nullable=False,
            description="laps completed before this row (the writer counts lap_completed events)"),
     Signal("speed_mps", ("speed_mps",), "m/s", "world", description="|velocity| (the writer derives it from velocity_mps)"),
+    # controller diagnostics (model-based controllers report them; NULL for the others)
+    Signal("solve_time_ms", ("solve_time_ms",), "ms", description="wall time of the controller's solve in this step"),
+    Signal("solver_iterations", ("solver_iterations",), "", dtype="int64", description="iterations of that solve"),
+    Signal("tracking_error_m", ("tracking_error_m",), "m", "world", description="distance to the tracked reference point"),
+    Signal("contouring_error_m", ("contouring_error_m",), "m", "world", description="MPCC: distance normal to the path"),
+    Signal("lag_error_m", ("lag_error_m",), "m", "world", description="MPCC: distance along the path behind the progress"),
 ])  # fmt: skip
 """The standard telemetry signals (the ``telemetry`` table's columns, in this order)."""
 

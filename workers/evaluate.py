@@ -69,15 +69,16 @@ def git_sha() -> str:
 ControllerFactory = Callable[[RacingEnv], Controller]
 
 
-def make_controller(spec: dict[str, Any], env_config: RacingConfig,
-                    policies: dict[str, str]) -> tuple[ControllerFactory, RacingConfig]:
+def make_controller(spec: dict[str, Any], env_config: RacingConfig, policies: dict[str, str],
+                    references_dir: Path | None = None) -> tuple[ControllerFactory, RacingConfig]:
     """How to build the controller of a plan entry for an env, and the env config it must fly
     (an rl policy's observation and command rate): through the controller registry."""
     kind = controller_type(spec)
     policy = policies.get(spec["name"])
     if CONTROLLERS.get(kind).takes_policy and policy is None:
         raise BadInputError(f"no policy checkpoint resolved for controller {spec['name']!r}")
-    prepared = prepare_controller(kind, name=spec["name"], params=spec.get("params"), policy_path=policy)
+    prepared = prepare_controller(kind, name=spec["name"], params=spec.get("params"), policy_path=policy,
+                                  references_dir=None if references_dir is None else str(references_dir))
     return prepared.build, prepared.fly_config(env_config)
 
 
@@ -108,7 +109,7 @@ def rollout_logger(root: Path, experiment_id: str, run_id: str, rollout_ids: lis
     ]
     return RolloutLogger(
         [rollout_path(root, experiment_id, run_id, info.rollout_id) for info in infos], infos, track,
-        control_dt_s=env.control_dt_s, model=env.config.model,
+        control_dt_s=env.control_dt_s, model=env.config.model, diagnostics=CONTROLLERS.get(controller_type).signals,
         attachments={"spec.json": ("application/json", attachments_json.encode()),
                      "track.yaml": ("text/yaml", track_file(env.config).read_bytes())},
     )
@@ -121,7 +122,7 @@ def run_eval_task(task: dict[str, Any], storage_root: str, experiment_id: str, p
     store = Storage.open(storage_root)
     root = store.local
     env_config = RacingConfig.model_validate(task["env"])
-    build, env_config = make_controller(task["controller"], env_config, local_policies(store, policies))
+    build, env_config = make_controller(task["controller"], env_config, local_policies(store, policies), root / "references")
     # the chunk's initial states depend only on the start seed and the chunk, so every controller
     # and model of the job flies the same starts
     env = RacingEnv(env_config, num_envs=task["count"], seed=task["start_seed"] * 1_000_003 + task["first_start"])

@@ -32,7 +32,7 @@ def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, po
     store = Storage.open(storage_root)
     root = store.local
     env_config = RacingConfig.model_validate(flight["env"])
-    build, env_config = make_controller(flight["controller"], env_config, local_policies(store, policies))
+    build, env_config = make_controller(flight["controller"], env_config, local_policies(store, policies), root / "references")
     env = RacingEnv(env_config, num_envs=1, seed=flight["seed"])
     controller = build(env)
     logger = rollout_logger(root, experiment_id, flight["task_id"], ["session"], env, controller, kind="flight",
@@ -51,7 +51,8 @@ def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, po
         while True:
             action = controller.act(ControllerInput(obs, env.state, env.next_gate, env.t_s))
             result = env.step(action)
-            logger.log_step(env.state, env.params, result.command, result.reward, result.info)
+            logger.log_step(env.state, env.params, result.command, result.reward, result.info,
+                            getattr(controller, "diagnostics", None))
             obs, info = result.observation, result.info
             steps += 1
             if bool(info.lap_completed[0] & info.lap_timed[0]):

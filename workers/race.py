@@ -55,7 +55,7 @@ def fly_races(
         result = env.step(action)
         obs, info, live = result.observation, result.info, ~done
         if logger is not None:
-            logger.log_step(env.state, env.params, result.command, result.reward, info)
+            logger.log_step(env.state, env.params, result.command, result.reward, info, getattr(controller, "diagnostics", None))
         speed = env.state.v_world_mps.norm(dim=-1)
         max_speed = torch.where(live, torch.maximum(max_speed, speed), max_speed)
         margin = torch.where(info.gate_passed & live, info.pass_margin_m, torch.full_like(min_margin, math.inf))

@@ -302,3 +302,28 @@ def test_compaction_merges_runs_with_different_signals(tmp_path):
     rows = run_query(connect(tmp_path), "SELECT run_id, count(rotor_temp0_c) AS t, count(px_m) AS p FROM telemetry "
                                         "GROUP BY run_id ORDER BY run_id").to_pylist()
     assert rows == [{"run_id": "baseline", "t": 0, "p": 712}, {"run_id": "mocap", "t": 300, "p": 300}]
+
+
+def test_controller_diagnostics_reach_the_telemetry(tmp_path):
+    from datasets.sim_source import RolloutLogger
+    from sim.config import RacingConfig
+    from sim.env import RacingEnv
+    from workers.race import fly_races
+
+    class Timed(HoverPilot):
+        def act(self, inputs) -> torch.Tensor:
+            n = inputs.observation.shape[0]
+            self.diagnostics = {"solve_time_ms": np.full(n, 1.25), "solver_iterations": np.arange(n) + 3}
+            return super().act(inputs)
+
+    env = RacingEnv(RacingConfig(track=str(DATA / "tiny_loop.yaml"), max_time_s=0.5), num_envs=2, seed=0)
+    infos = [RolloutInfo("exp-diag", "mpc", f"r{i}", controller="timed") for i in range(2)]
+    logger = RolloutLogger([rollout_path(tmp_path, "exp-diag", "mpc", i.rollout_id) for i in infos], infos, TRACK,
+                           control_dt_s=env.control_dt_s, diagnostics=("solve_time_ms", "solver_iterations"))
+    fly_races(env, Timed("timed", HoverConfig(collective_action=0.0)), seed=0, logger=logger)
+    index(tmp_path)
+    rows = run_query(connect(tmp_path), "SELECT rollout_id, count(*) AS n, count(solve_time_ms) AS timed, "
+                                        "max(solve_time_ms) AS t, max(solver_iterations) AS k, count(tracking_error_m) AS e "
+                                        "FROM telemetry GROUP BY rollout_id ORDER BY rollout_id").to_pylist()
+    assert [r["n"] - r["timed"] for r in rows] == [1, 1]  # the initial row has no solve
+    assert [(r["t"], r["k"], r["e"]) for r in rows] == [(1.25, 3, 0), (1.25, 4, 0)]
