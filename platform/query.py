@@ -31,7 +31,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("sql", nargs="?", help="the SQL (or use --file)")
     parser.add_argument("--file", type=Path, help="read the SQL from this file")
     parser.add_argument("--storage", help="storage root (default $RACING_STORAGE or ./runs)")
-    parser.add_argument("--format", choices=["table", "csv", "json", "parquet"], default="table")
+    parser.add_argument("--format", choices=["table", "csv", "json", "jsonl", "parquet"], default="table",
+                        help="table (default), csv, json (one array), jsonl (one object per line), parquet (needs --out)")
     parser.add_argument("--out", type=Path, help="write the result here instead of standard output")
     parser.add_argument("--timeout-s", type=float, default=60.0)
     parser.add_argument("--max-rows", type=cli.positive_int, default=100, help="rows shown by --format table (default 100)")
@@ -78,10 +79,14 @@ def _main(args: argparse.Namespace) -> int:
             sink = pa.BufferOutputStream()
             pacsv.write_csv(result, sink)
             sys.stdout.write(sink.getvalue().to_pybytes().decode())
-    elif args.format == "json":
+    elif args.format in ("json", "jsonl"):
         import json
 
-        text = "\n".join(json.dumps(row, default=str) for row in result.to_pylist()) + ("\n" if result.num_rows else "")
+        rows = result.to_pylist()
+        if args.format == "json":  # one JSON array: what json.load and jq read
+            text = json.dumps(rows, default=str) + "\n"
+        else:  # JSON lines: one object per row
+            text = "\n".join(json.dumps(row, default=str) for row in rows) + ("\n" if rows else "")
         if args.out:
             args.out.write_text(text)
         else:

@@ -34,14 +34,14 @@ def test_query_formats(storage, tmp_path):
     assert table.returncode == 0 and "r000" in table.stdout and "lap_time_s" in table.stdout
     csv = _run("platform.query", "--storage", str(storage), "--format", "csv", sql)
     assert csv.stdout.splitlines()[0] == '"rollout_id","lap_index","lap_time_s"' and len(csv.stdout.splitlines()) == 10
-    rows = [json.loads(line) for line in _run("platform.query", "--storage", str(storage), "--format", "json", sql).stdout.splitlines()]
+    rows = [json.loads(line) for line in _run("platform.query", "--storage", str(storage), "--format", "jsonl", sql).stdout.splitlines()]
     assert len(rows) == 9 and rows[0]["rollout_id"] == "r000"
     out = tmp_path / "laps.parquet"
     assert _run("platform.query", "--storage", str(storage), "--format", "parquet", "--out", str(out), sql).returncode == 0
     assert pq.read_table(out).num_rows == 9
     query_file = tmp_path / "q.sql"
     query_file.write_text("SELECT count(*) AS n FROM rollouts")
-    assert _run("platform.query", "--storage", str(storage), "--file", str(query_file), "--format", "json").stdout.strip() == '{"n": 5}'
+    assert _run("platform.query", "--storage", str(storage), "--file", str(query_file), "--format", "json").stdout.strip() == '[{"n": 5}]'
 
 
 @pytest.mark.parametrize(
@@ -78,7 +78,7 @@ def test_index_compact(storage, tmp_path):
     done = _run("platform.index", "--storage", str(work), "--compact", "exp-a")
     assert done.returncode == 0 and "compacted exp-a" in done.stdout
     count = _run("platform.query", "--storage", str(work), "--format", "json", "SELECT count(*) AS n FROM lap_times")
-    assert count.stdout.strip() == '{"n": 9}'
+    assert count.stdout.strip() == '[{"n": 9}]'
     assert _run("platform.index", "--storage", str(work), "--compact", "nope").returncode == 2
     fresh = tmp_path / "fresh"
     shutil.copytree(storage / "logs", fresh / "logs")

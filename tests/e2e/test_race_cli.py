@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -25,7 +26,7 @@ def test_race_cli_flies_logs_and_indexes(tmp_path):
     query = subprocess.run([sys.executable, "-m", "platform.query", "--storage", str(tmp_path), "--format", "json",
                             "SELECT count(*) AS n FROM lap_times WHERE experiment_id = 'demo'"],
                            capture_output=True, text=True, cwd=REPO_ROOT, check=True)
-    assert query.stdout.strip() == '{"n": 2}'
+    assert json.loads(query.stdout) == [{"n": 2}]  # --format json: one array
 
 
 

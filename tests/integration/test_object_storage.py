@@ -128,7 +128,7 @@ def test_an_experiment_on_object_storage(s3_endpoint, tmp_path):
     shutil.rmtree(tmp_path / "driver")
     sql = (f"SELECT r.kind, r.run_id, count(o.rollout_id) AS n, count(DISTINCT o.rollout_id) AS ids FROM runs r "
            f"LEFT JOIN rollouts o USING (experiment_id, run_id) WHERE experiment_id = '{exp}' GROUP BY ALL ORDER BY ALL")
-    out = cli("platform.query", "--storage", uri, "--format", "json", sql, cache="reader", timeout=120)
+    out = cli("platform.query", "--storage", uri, "--format", "jsonl", sql, cache="reader", timeout=120)
     assert out.returncode == 0, out.stderr
     by = {r["run_id"]: (r["kind"], r["n"], r["ids"]) for r in map(json.loads, out.stdout.splitlines())}
     assert {"ppo-000", "ppo-001", "session-000"} <= set(by)  # the trials indexed their own training logs

@@ -57,7 +57,7 @@ def submit(args: list[str], **kwargs) -> subprocess.CompletedProcess:
 
 
 def query(storage: Path, sql: str) -> list[dict]:
-    out = subprocess.run([sys.executable, "-m", "platform.query", "--storage", str(storage), "--format", "json", sql],
+    out = subprocess.run([sys.executable, "-m", "platform.query", "--storage", str(storage), "--format", "jsonl", sql],
                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=120, check=True).stdout
     return [json.loads(line) for line in out.splitlines() if line.strip()]
 
