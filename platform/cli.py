@@ -21,11 +21,17 @@ from rich.text import Text
 from sim.errors import BadInputError, RacingError
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+PIPED_WIDTH = 400  # columns when not a terminal: rich tables size to their content, nothing folds
 
 
 def console(*, stderr: bool = False, **options: object) -> Console:
-    """A console that prints every string literally (no markup, no highlighting)."""
-    return Console(stderr=stderr, markup=False, highlight=False, **options)
+    """A console that prints every string literally (no markup, no highlighting). When it does not
+    write to a terminal, lines are never wrapped (ids and suggested commands are copy-pasted from
+    logs) and tables get room for their widest row."""
+    out = Console(stderr=stderr, markup=False, highlight=False, **options)
+    if out.is_terminal or "width" in options:
+        return out
+    return Console(stderr=stderr, markup=False, highlight=False, soft_wrap=True, width=PIPED_WIDTH, **options)
 
 
 def error(out: Console, message: object, *, label: str = "error") -> None:

@@ -29,6 +29,7 @@ import logging  # noqa: E402
 import shlex  # noqa: E402
 import signal  # noqa: E402
 import statistics  # noqa: E402
+import time  # noqa: E402
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -162,7 +163,7 @@ def _detach(args: argparse.Namespace, console: Console, store: Storage, experime
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    console = cli.console(width=None if sys.stdout.isatty() else 160)
+    console = cli.console()
     return cli.run(lambda: _main(args, console), console)
 
 
@@ -290,10 +291,23 @@ def _interrupted(console: Console, args: argparse.Namespace, store: Storage, pla
                   soft_wrap=True)
 
 
+PIPED_PROGRESS_S = 30.0
+"""When stdout is not a terminal, a progress line per trial or job at most this often (silence looks like a hang)."""
+
+
 def _run_with_progress(console: Console, plan, spec: Spec, store: Storage) -> dict[str, Any]:  # noqa: ANN001
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                TimeElapsedColumn())
-    with Progress(*columns, console=console, transient=False, disable=not console.is_terminal) as bars:
+    piped = not console.is_terminal
+    last_line: dict[str, float] = {}
+
+    def now_and_then(key: str, text: str, *, force: bool = False) -> None:
+        """When output is piped, a plain progress line per job or trial every PIPED_PROGRESS_S at most."""
+        if piped and (force or time.monotonic() - last_line.get(key, -PIPED_PROGRESS_S) >= PIPED_PROGRESS_S):
+            last_line[key] = time.monotonic()
+            console.print(f"{datetime.now(UTC):%H:%M:%S} {text}", soft_wrap=True)
+
+    with Progress(*columns, console=console, transient=False, disable=piped) as bars:
         tasks: dict[str, Any] = {}
 
         def on_trial(trial: str, metrics: dict[str, Any]) -> None:
@@ -305,18 +319,17 @@ def _run_with_progress(console: Console, plan, spec: Spec, store: Storage) -> di
             if key not in tasks:
                 tasks[key] = bars.add_task(f"train {trial}", total=total or steps or 1, info=info)
             bars.update(tasks[key], completed=steps, info=info)
-            if not console.is_terminal:
-                logging.getLogger("platform.submit").info("%s: %d steps, %s", trial, steps, info)
+            now_and_then(key, f"train {trial}: {steps:,}" + (f" of {total:,}" if total else "") + f" env steps, {info}")
 
         def on_rollouts(job: str, done: int, total: int) -> None:
             key = f"eval:{job}"
             if key not in tasks:
                 tasks[key] = bars.add_task(f"evaluate {job}", total=total, info="rollouts")
             bars.update(tasks[key], completed=done)
+            now_and_then(key, f"evaluate {job}: {done} of {total} rollouts", force=done == total)
 
         def on_job(job: str, state: str) -> None:
-            if not console.is_terminal:
-                console.print(f"job {job}: {state}", highlight=False)
+            now_and_then(f"job:{job}", f"job {job}: {state}", force=True)
 
         return run_plan(plan, spec, RunSettings(root=store), RunProgress(on_trial, on_rollouts, on_job))
 
