@@ -154,10 +154,16 @@ def start_ray(settings: RunSettings) -> dict[str, Any]:
     else:  # an instance of its own, on loopback only, token auth, a private temp dir (see platform/local_ray.py)
         local_ray.prepare_environment()
         local_ray.check_token_auth()
-        ray.init(address="local", num_cpus=settings.num_cpus or os.cpu_count(), resources={"arena": 1},
-                 include_dashboard=settings.dashboard, dashboard_host=local_ray.LOOPBACK,
-                 _node_ip_address=local_ray.LOOPBACK, _temp_dir=str(local_ray.ray_temp_dir()),
-                 runtime_env=runtime_env, log_to_driver=False, logging_level=logging.WARNING, configure_logging=True)
+        try:
+            ray.init(address="local", num_cpus=settings.num_cpus or os.cpu_count(), resources={"arena": 1},
+                     include_dashboard=settings.dashboard, dashboard_host=local_ray.LOOPBACK,
+                     _node_ip_address=local_ray.LOOPBACK, _temp_dir=str(local_ray.ray_temp_dir()),
+                     runtime_env=runtime_env, log_to_driver=False, logging_level=logging.WARNING, configure_logging=True)
+        except Exception as exc:  # Ray raises a bare Exception when its raylet does not register in 30 s
+            ray.shutdown()  # the processes it did start
+            load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+            raise InfrastructureError(f"the embedded Ray did not start ({exc}); load average {load:.1f} on "
+                                      f"{os.cpu_count()} cores: run it again when the machine is less busy") from exc
     return ray.cluster_resources()
 
 
