@@ -135,7 +135,8 @@ def connect(root: str | Path, *, threads: int = 2, memory_limit: str = "2GB") ->
         return _SANDBOXES[path][1].cursor()
 
 
-_EXPLAIN = re.compile(r"^\s*EXPLAIN\s+(ANALY[SZ]E\s+)?", re.IGNORECASE)
+_EXPLAIN = re.compile(r"^\s*EXPLAIN\s+(ANALY[SZ]E\s+)?(\([^()]*\)\s*)?", re.IGNORECASE)
+_READ_KEYWORDS = {"PIVOT", "PIVOT_WIDER", "UNPIVOT", "PIVOT_LONGER"}
 
 
 def check_read_only(con: duckdb.DuckDBPyConnection, sql: str) -> None:
@@ -149,11 +150,29 @@ def check_read_only(con: duckdb.DuckDBPyConnection, sql: str) -> None:
     for number, statement in enumerate(statements, start=1):
         kind = statement.type
         if kind == duckdb.StatementType.EXPLAIN:
-            check_read_only(con, _EXPLAIN.sub("", statement.query, count=1))
+            inner = _EXPLAIN.sub("", _without_comments(statement.query), count=1)
+            if inner.lstrip().upper().startswith("EXPLAIN"):
+                raise QueryRefusedError(f"statement {number}: EXPLAIN of an EXPLAIN")
+            check_read_only(con, inner)
+        elif kind == duckdb.StatementType.MULTI and _first_keyword(statement.query) in _READ_KEYWORDS:
+            continue  # a PIVOT whose columns DuckDB finds first: it plans it as a temporary type and a SELECT
         elif kind != duckdb.StatementType.SELECT:
             raise QueryRefusedError(
                 f"statement {number} is {kind.name}: only read statements (SELECT, WITH, DESCRIBE, SHOW, SUMMARIZE,"
                 " EXPLAIN) may run")
+
+
+def _without_comments(sql: str) -> str:
+    """``sql`` from its first token on (leading comments and blanks dropped), by DuckDB's tokenizer."""
+    tokens = duckdb.tokenize(sql)
+    first = next((at for at, kind in tokens if kind != duckdb.token_type.comment), len(sql))
+    return sql[first:]
+
+
+def _first_keyword(sql: str) -> str:
+    text = _without_comments(sql)
+    match = re.match(r"[A-Za-z_]+", text)
+    return match.group().upper() if match else ""
 
 
 def run_query(con: duckdb.DuckDBPyConnection, sql: str, *, timeout_s: float = 60.0) -> pa.Table:
