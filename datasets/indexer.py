@@ -317,11 +317,17 @@ def index_run(root: Path, experiment_id: str, run_id: str, *, index_dir: Path | 
     return report
 
 
+def log_files(run_dir: Path) -> list[Path]:
+    """The finished rollout files of a run: ``*.mcap`` but no dot names (files being written are
+    ``.<name>.mcap.<pid>-<rand>.part``, downloads ``.<name>.pull<pid>``; pathlib's glob matches dot names)."""
+    return sorted(p for p in run_dir.glob("*.mcap") if not p.name.startswith(".") and p.is_file())
+
+
 def _read_run(run_dir: Path, experiment_id: str, run_id: str, rows: dict[str, list],
               telemetry: _TelemetryFragment) -> IndexReport:
     """Every file of one run into ``rows`` and ``telemetry``; unreadable files into ``index_errors``."""
     report = IndexReport(runs=1)
-    for path in sorted(run_dir.glob("*.mcap")):
+    for path in log_files(run_dir):
         try:
             data = read_rollout(path)
             if not data.metadata:
@@ -356,7 +362,7 @@ def write_experiment(root: Path, index_dir: Path, experiment_id: str, log_times_
     runs_dir = index_dir / "runs" / f"experiment_id={experiment_id}"
     runs = pq.read_table(sorted(runs_dir.glob("*.parquet"))) if runs_dir.exists() and any(runs_dir.glob("*.parquet")) else None
     times = log_times_s if log_times_s is not None else [
-        p.stat().st_mtime for p in sorted((root / "logs" / experiment_id).glob("*/*.mcap"))]
+        p.stat().st_mtime for run_dir in sorted((root / "logs" / experiment_id).glob("*")) for p in log_files(run_dir)]
     row = {
         "n_runs": 0 if runs is None else runs.num_rows,
         "n_rollouts": 0 if runs is None else int(pc.sum(runs["n_rollouts"]).as_py() or 0),
@@ -377,7 +383,7 @@ def _stale(root: Path, index_dir: Path, experiment_id: str, run_id: str, compact
     else:
         return True
     run_dir = root / "logs" / experiment_id / run_id
-    return run_dir.stat().st_mtime > built or any(p.stat().st_mtime > built for p in run_dir.glob("*.mcap"))
+    return run_dir.stat().st_mtime > built or any(p.stat().st_mtime > built for p in log_files(run_dir))
 
 
 def _expected_rows(rollouts: pa.Table) -> dict[str, int]:

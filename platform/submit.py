@@ -163,6 +163,7 @@ def _main(args: argparse.Namespace, console: Console) -> int:
         if stored != spec:
             raise BadInputError(f"the spec differs from the one experiment {experiment_id} was planned with",
                                 where=str(args.spec))
+        done_summaries(store, experiment_id)  # a damaged done marker is reported now, before Ray starts
     else:
         experiment_id = _experiment_id(spec)
         plan = make_plan(spec, experiment_id, data=data, source=str(args.spec), max_tasks=args.max_tasks)
@@ -170,11 +171,11 @@ def _main(args: argparse.Namespace, console: Console) -> int:
     if args.dry_run:
         return 0
     address = args.address or os.environ.get("RAY_ADDRESS")
+    if address:
+        check_reachable(address)
     if args.detach:
         _store(plan, store, experiment_id)
         return _detach(args, console, store, experiment_id)
-    if address:
-        check_reachable(address)
     with experiment_lock(store, experiment_id):  # a second driver of this experiment exits 2 here
         if args.resume is None and (experiment_dir(root, experiment_id) / "plan.json").exists():
             raise BadInputError(f"experiment {experiment_id} exists already (submitted twice in one second?): "
