@@ -10,13 +10,14 @@ Files that cannot be read go to ``index_errors`` with the reason; the indexer ne
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
 import shutil
 from collections.abc import Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +46,7 @@ class IndexReport:
     rollouts: int = 0
     telemetry_rows: int = 0
     errors: int = 0
-    repaired: list[str] = field(default_factory=list)
+    repaired: list[str] = dataclasses.field(default_factory=list)
     """Index files found damaged or missing (against the logs) and rebuilt: one line each."""
 
 

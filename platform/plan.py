@@ -22,10 +22,10 @@ import numpy as np
 import pydantic
 
 from controllers.rl.config import TrainConfig
+from datasets.storage import check_id
 from platform.spec import EvaluateJob, FlightJob, Parameter, Spec, Sweep, TrainJob
 from sim.config import RacingConfig
 from sim.config_io import line_of
-from datasets.storage import check_id
 from sim.errors import BadInputError
 
 PLAN_FORMAT = "racing-plan/1"

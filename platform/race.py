@@ -20,9 +20,8 @@ from rich.table import Table
 
 from controllers.baseline import BaselinePilot
 from datasets.indexer import index, publish_run
-from datasets.storage import Storage
+from datasets.storage import Storage, check_id
 from datasets.writer import RolloutLogger
-from datasets.storage import check_id
 from platform import cli
 from platform.storage import finalize_experiment, open_storage
 from sim.config import RacingConfig

@@ -96,9 +96,10 @@ def done_summaries(root: Storage | Path, experiment_id: str) -> dict[str, dict[s
     for path in sorted(directory.glob("*.json")):
         try:
             summary = json.loads(path.read_bytes())
-            if not isinstance(summary, dict):
-                raise ValueError("not a JSON object")
         except (OSError, ValueError) as exc:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+            summary = exc
+        if not isinstance(summary, dict):
+            exc = summary if isinstance(summary, Exception) else f"not a JSON object: {type(summary).__name__}"
             raise BadInputError(f"the done marker of task {path.stem} is damaged ({exc}); delete it and the task "
                                 f"runs again at the next --resume {experiment_id}", where=str(path)) from None
         summaries[path.stem] = summary
@@ -236,7 +237,9 @@ def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress:
                                       failure_config=tune.FailureConfig(max_failures=2)),
         )
         grid = tuner.fit()
-        checkpoint_of = lambda trial_id: store.uri_of(f"checkpoints/{plan.experiment_id}/{trial_id}/checkpoint.pt")  # noqa: E731
+        def checkpoint_of(trial_id: str) -> str:
+            return store.uri_of(f"checkpoints/{plan.experiment_id}/{trial_id}/checkpoint.pt")
+
         finished, failures = trial_outcomes([p["trial_id"] for p in todo], list(grid),
                                             lambda trial_id: finished_result(by_id[trial_id]), checkpoint_of)
         results.update(finished)

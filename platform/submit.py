@@ -208,7 +208,7 @@ def check_reachable(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
                             f"{exc.strerror or exc}", where="--address") from None
 
 
-def _run(args: argparse.Namespace, console: Console, plan, spec: Spec, store: Storage, experiment_id: str,  # noqa: ANN001
+def _run(args: argparse.Namespace, console: Console, plan, spec: Spec, store: Storage, experiment_id: str,
          address: str | None) -> dict[str, Any] | int:
     """The plan on Ray: its results, or an exit code."""
     logging.basicConfig(level=logging.WARNING)

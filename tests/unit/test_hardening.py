@@ -134,9 +134,8 @@ def test_a_second_driver_of_one_experiment_exits_2_naming_the_holder(tmp_path, c
     root = tmp_path / "s"
     spec_path = planned(tmp_path, root)
     with experiment_lock(root, "hard-1"):
-        with pytest.raises(ExperimentLockedError, match=f"PID {os.getpid()}"):
-            with experiment_lock(root, "hard-1"):
-                pass
+        with pytest.raises(ExperimentLockedError, match=f"PID {os.getpid()}"), experiment_lock(root, "hard-1"):
+            pass
         assert submit.main([str(spec_path), "--storage", str(root), "--resume", "hard-1"]) == 2  # before Ray starts
         assert f"another driver (PID {os.getpid()})" in capsys.readouterr().out
     with experiment_lock(root, "hard-1"):  # released when its holder is done
@@ -183,7 +182,7 @@ def test_a_training_job_whose_trials_all_failed_is_a_failure(tmp_path, monkeypat
 
     spec, _ = load_spec(write(tmp_path, TRAIN))
     plan = make_plan(spec, "hardt-1")
-    errored = lambda payloads: [types.SimpleNamespace(error=RuntimeError("boom\nValueError: the env diverged"),  # noqa: E731
+    errored = lambda payloads: [types.SimpleNamespace(error=RuntimeError("boom\nValueError: the env diverged"),
                                                       metrics={}, config={"trial": p}) for p in payloads]
     import ray
 
@@ -284,8 +283,8 @@ def test_evaluations_are_bounded(tmp_path, capsys, old, new, expected):
 
 
 @pytest.mark.parametrize(("sweep", "expected"), [
-    ("{method: random, num_samples: 1000000000, parameters: {ppo.learning_rate: {distribution: uniform, low: 0.001, "
-     "high: 0.01}}}", "sweep.num_samples 1000000000 x 2 seeds"),
+    (("{method: random, num_samples: 1000000000, parameters: {ppo.learning_rate: {distribution: uniform, low: 0.001, "
+      "high: 0.01}}}"), "sweep.num_samples 1000000000 x 2 seeds"),
     ("{parameters: {ppo.learning_rate: {values: [%s]}, ppo.gamma: {values: [%s]}, seed: {values: [%s]}}}"
      % ((",".join(str(0.001 * (i + 1)) for i in range(100)),) * 2 + (",".join(map(str, range(100))),)),
      "sweep grid 100 x 100 x 100"),
