@@ -73,6 +73,15 @@ stop_node() {
   rm -f "$file"
 }
 
+# `ray start` records the head's address for ray.init() to find: a stale one would send every
+# embedded ray.init() on the machine to a dead cluster (`ray stop` removes it; so does this)
+forget_address() {
+  local current="${RAY_TMPDIR:-/tmp}/ray/ray_current_cluster"
+  if [ -f "$current" ] && grep -q ":$PORT\$" "$current"; then
+    rm -f "$current"
+  fi
+}
+
 case "${1:-}" in
   start)
     if [ -f "$STATE_DIR/head.pid" ] && kill -0 "$(cat "$STATE_DIR/head.pid")" 2>/dev/null; then
@@ -85,6 +94,7 @@ case "${1:-}" in
         --dashboard-host=127.0.0.1 --dashboard-port="$DASHBOARD_PORT" --ray-client-server-port="$CLIENT_PORT" \
         --dashboard-agent-listen-port="$AGENT_PORT_HEAD" --disable-usage-stats; then
       stop_node head
+      forget_address
       exit 1
     fi
     # the second node: its own raylet on the same machine, carrying the arena
@@ -92,6 +102,7 @@ case "${1:-}" in
         --resources='{"arena": 1}' --dashboard-agent-listen-port="$AGENT_PORT_ARENA" --disable-usage-stats; then
       stop_node arena
       stop_node head
+      forget_address
       exit 1
     fi
     echo "cluster up: --address 127.0.0.1:$PORT (dashboard http://127.0.0.1:$DASHBOARD_PORT)"
@@ -99,6 +110,7 @@ case "${1:-}" in
   stop)
     stop_node arena
     stop_node head
+    forget_address
     echo "stopped the nodes recorded in $STATE_DIR"
     ;;
   *)
