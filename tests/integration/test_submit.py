@@ -90,10 +90,12 @@ def test_a_small_experiment_end_to_end(tmp_path):
     assert code["git_sha"]
     plan = json.loads((storage / "experiments" / exp / "plan.json").read_text())
     assert plan["code_version"] == code
-    shas = query(storage, f"SELECT DISTINCT kind, git_sha, json_extract_string(metadata_json, '$.git_dirty') AS dirty "
-                          f"FROM rollouts WHERE experiment_id = '{exp}' ORDER BY ALL")
-    assert shas == [{"kind": k, "git_sha": code["git_sha"], "dirty": str(code["git_dirty"]).lower()}
-                    for k in ("evaluate", "flight", "train")]
+    shas = query(storage, f"SELECT DISTINCT kind, git_sha FROM rollouts WHERE experiment_id = '{exp}' ORDER BY ALL")
+    assert shas == [{"kind": k, "git_sha": code["git_sha"]} for k in ("evaluate", "flight", "train")]
+    dirty = query(storage, f"SELECT DISTINCT json_extract_string(metadata_json, '$.git_dirty') AS dirty, "
+                           f"json_extract_string(metadata_json, '$.git_diff_sha256') AS diff FROM rollouts "
+                           f"WHERE experiment_id = '{exp}' AND kind <> 'train'")  # (train rows: episode metadata)
+    assert dirty == [{"dirty": str(code["git_dirty"]).lower(), "diff": code["git_diff_sha256"]}]
     # the experiments row, without an index --rebuild
     assert query(storage, f"SELECT n_runs > 0 AND n_rollouts > 0 AS ok FROM experiments WHERE experiment_id = '{exp}'") == [
         {"ok": True}]
