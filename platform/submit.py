@@ -133,9 +133,26 @@ def _detach(args: argparse.Namespace, console: Console, store: Storage, experime
                             runtime_env={"working_dir": str(Path(__file__).resolve().parents[1]),
                                          "excludes": [e for e in SHIP_EXCLUDES if e != "/platform/"]},
                             metadata={"experiment_id": experiment_id})
-    console.print(f"submitted job {job} to {address}; follow it with: ray job logs --address {address} --follow {job}",
-                  highlight=False)
+    follow = ray_command(["job", "logs", "--address", address, "--follow", job])
+    console.print(f"submitted job {job} to {address}; follow it with: {follow}", highlight=False, soft_wrap=True)
     return 0
+
+
+def _interpreter_dir_command(name: str) -> str:
+    """A command installed next to this interpreter (the venv's), as a user in this directory types it."""
+    path = Path(sys.executable).parent / name
+    if not path.exists():
+        return name
+    return os.path.relpath(path) if path.is_relative_to(Path.cwd()) else str(path)
+
+
+def ray_command(arguments: list[str]) -> str:
+    """A ``ray`` CLI command to print for later: runnable as printed against a cluster with token auth
+    (``RAY_AUTH_MODE=token``, and the token's path where the user keeps it elsewhere; never the token)."""
+    env = ["RAY_AUTH_MODE=token"]
+    if os.environ.get("RAY_AUTH_TOKEN_PATH"):
+        env.append(f"RAY_AUTH_TOKEN_PATH={shlex.quote(os.environ['RAY_AUTH_TOKEN_PATH'])}")
+    return " ".join([*env, shlex.join([_interpreter_dir_command("ray"), *arguments])])
 
 
 def main(argv: list[str] | None = None) -> int:

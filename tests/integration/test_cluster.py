@@ -15,7 +15,19 @@ from tests.conftest import REPO_ROOT
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
-PORT = 6391
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+PORT, DASHBOARD_PORT = _free_port(), _free_port()
+DASHBOARD = f"http://127.0.0.1:{DASHBOARD_PORT}"
+STARTED: dict[str, str] = {}  # what local-cluster.sh start printed
 SPEC = """\
 experiment: {name}
 track: tests/data/tiny_loop.yaml
@@ -35,16 +47,35 @@ jobs:
 """
 
 
+def _without_auth_env() -> dict[str, str]:
+    """The environment of a fresh shell: nothing says token auth (a printed command must say it itself)."""
+    return {k: v for k, v in os.environ.items() if k not in ("RAY_AUTH_MODE", "RAY_ADDRESS")}
+
+
 @pytest.fixture(scope="module")
 def cluster():
-    env = {**os.environ, "RAY_PORT": str(PORT), "RAY_DASHBOARD_PORT": "8267", "RAY": str(Path(sys.executable).parent / "ray")}
+    env = {**os.environ, "RAY_PORT": str(PORT), "RAY_DASHBOARD_PORT": str(DASHBOARD_PORT),
+           "RAY": str(Path(sys.executable).parent / "ray")}
     script = REPO_ROOT / "deploy" / "local-cluster.sh"
     started = subprocess.run([str(script), "start"], env=env, capture_output=True, text=True, timeout=180)
-    assert started.returncode == 0, started.stdout + started.stderr
+    STARTED["stdout"] = started.stdout
+    temp_dir = f"{os.environ.get('RAY_TMPDIR', '/tmp')}/racing-ray-{os.getuid()}/cluster-{PORT}/"
     try:
+        assert started.returncode == 0, started.stdout + started.stderr
         yield f"127.0.0.1:{PORT}"
     finally:
-        subprocess.run([str(script), "stop"], env=env, capture_output=True, timeout=120)
+        # stops this cluster's processes only (it once ran `ray stop`, which ends every Ray on the machine)
+        stopped = subprocess.run([str(script), "stop"], env=env, capture_output=True, text=True, timeout=120)
+        left = subprocess.run(["pgrep", "-f", "--", temp_dir], capture_output=True, text=True).stdout.split()
+        assert stopped.returncode == 0 and left == [], stopped.stdout + stopped.stderr + f" left: {left}"
+
+
+def test_the_status_command_printed_by_local_cluster_works_as_printed(cluster):
+    (line,) = [ln for ln in STARTED["stdout"].splitlines() if ln.startswith("status:")]
+    status = subprocess.run(["bash", "-c", line.removeprefix("status:").strip()], cwd=REPO_ROOT,
+                            env=_without_auth_env(), capture_output=True, text=True, timeout=120)
+    assert status.returncode == 0, line + "\n" + status.stdout + status.stderr
+    assert "arena" in status.stdout and "Active:" in status.stdout
 
 
 def test_flights_hold_the_arena_and_evaluations_spread(cluster, tmp_path):
@@ -81,19 +112,27 @@ def test_detach_submits_through_the_jobs_api(cluster, tmp_path):
     spec = tmp_path / "detached.yaml"
     spec.write_text(SPEC.format(name="detached").split("  - kind: flight")[0].replace("count: 8", "count: 2"))
     storage = tmp_path / "storage"
-    submitted = subprocess.run([sys.executable, "-m", "platform.submit", str(spec), "--address", "http://127.0.0.1:8267",
+    submitted = subprocess.run([sys.executable, "-m", "platform.submit", str(spec), "--address", DASHBOARD,
                                 "--storage", str(storage), "--detach", "--set", "jobs.mc.laps=1"],
                                cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
     assert submitted.returncode == 0, submitted.stdout + submitted.stderr
     (exp,) = [p.name for p in (storage / "experiments").iterdir()]
     assert f"submitted job {exp}" in submitted.stdout
     wait = ("import sys, time\nfrom ray.job_submission import JobSubmissionClient, JobStatus\n"
-            "c = JobSubmissionClient('http://127.0.0.1:8267')\n"
+            f"c = JobSubmissionClient({DASHBOARD!r})\n"
             f"for _ in range(600):\n    s = c.get_job_status({exp!r})\n"
             "    if s in (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.STOPPED): break\n    time.sleep(0.5)\n"
             f"print(s); print(c.get_job_logs({exp!r})[-3000:])\n")
     status = subprocess.run([sys.executable, "-c", wait], env={**os.environ, "RAY_AUTH_MODE": "token"}, cwd=tmp_path,
                             capture_output=True, text=True, timeout=400)
     assert status.stdout.startswith("SUCCEEDED"), status.stdout + status.stderr
+    # the follow-up command it printed works as printed, in a shell that says nothing of token auth
+    (line,) = [ln for ln in submitted.stdout.splitlines() if "follow it with:" in ln]
+    printed = line.split("follow it with:", 1)[1].strip()
+    assert printed.startswith("RAY_AUTH_MODE=token ")
+    logs = subprocess.run(["bash", "-c", printed], cwd=REPO_ROOT, env=_without_auth_env(), capture_output=True,
+                          text=True, timeout=120)
+    assert logs.returncode == 0, printed + "\n" + logs.stdout + logs.stderr
+    assert f"experiment {exp}" in logs.stdout
     done = sorted(p.stem for p in (storage / "experiments" / exp / "done").glob("*.json"))
     assert done == ["mc-baseline-nominal-000", "mc-baseline-nominal-001"]

@@ -71,6 +71,10 @@ def test_kuberay_job_entrypoint_can_import_platform_and_its_workers_cannot():
 def test_local_cluster_script_and_container_file():
     script = (DEPLOY / "local-cluster.sh").read_text()
     assert '"arena": 1' in script and "RAY_AUTH_MODE=token" in script and "--dashboard-host=127.0.0.1" in script
+    # `ray stop` ends every Ray on the machine (other users', embedded runs'): stop ends this cluster's only
+    commands = [line.split("#")[0] for line in script.splitlines()]
+    assert not any('"$RAY" stop' in c or "ray stop" in c for c in commands)
+    assert script.count('--temp-dir="$TEMP_DIR"') == 2 and 'pgrep -f -- "$TEMP_DIR/"' in script
     assert subprocess.run(["bash", "-n", str(DEPLOY / "local-cluster.sh")]).returncode == 0
     usage = subprocess.run(["bash", str(DEPLOY / "local-cluster.sh")], capture_output=True, text=True)
     assert usage.returncode == 2 and "usage" in usage.stderr
