@@ -18,10 +18,6 @@ import sys
 # client of a cluster, which runs with token authentication, must set it before anything else.
 if os.environ.get("RAY_ADDRESS") or any(arg == "--address" or arg.startswith("--address=") for arg in sys.argv):
     os.environ.setdefault("RAY_AUTH_MODE", "token")
-else:  # the embedded Ray: what Ray reads from the environment at import (loopback only, ...)
-    from platform import local_ray
-
-    local_ray.prepare_environment()
 
 import argparse  # noqa: E402
 import logging  # noqa: E402

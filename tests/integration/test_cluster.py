@@ -56,6 +56,7 @@ def _without_auth_env() -> dict[str, str]:
 def cluster():
     env = {**os.environ, "RAY_PORT": str(PORT), "RAY_DASHBOARD_PORT": str(DASHBOARD_PORT),
            "RAY": str(Path(sys.executable).parent / "ray")}
+    env.pop("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", None)  # set by an embedded run in this process: no second node
     script = REPO_ROOT / "deploy" / "local-cluster.sh"
     started = subprocess.run([str(script), "start"], env=env, capture_output=True, text=True, timeout=180)
     STARTED["stdout"] = started.stdout

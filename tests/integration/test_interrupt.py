@@ -16,6 +16,7 @@ import psutil
 import pytest
 
 from tests.conftest import REPO_ROOT
+from tests.integration.test_embedded_ray import is_loopback
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
@@ -52,6 +53,13 @@ def _wait_for(predicate, timeout_s: float) -> bool:
     return False
 
 
+def _listening(pid: int) -> list:
+    try:
+        return [c for c in psutil.Process(pid).net_connections(kind="inet") if c.status == psutil.CONN_LISTEN]
+    except psutil.Error:
+        return []
+
+
 def _alive(pids: set[int]) -> list[str]:
     alive = []
     for pid in pids:
@@ -80,6 +88,9 @@ def test_ctrl_c_during_training_exits_130_with_a_resume_command_that_works(tmp_p
         assert proc.poll() is None, output.join()
         ray_pids = {p.pid for p in psutil.Process(proc.pid).children(recursive=True)}
         assert ray_pids, "no Ray process under the driver"
+        # the CLI's own embedded Ray (ray is imported before start_ray runs) also listens on loopback only
+        exposed = [(pid, c.laddr) for pid in {proc.pid, *ray_pids} for c in _listening(pid) if not is_loopback(c.laddr.ip)]
+        assert exposed == [], exposed
         if to_group:  # what a terminal does on Ctrl-C: the whole foreground process group
             os.killpg(proc.pid, signal.SIGINT)
         else:
