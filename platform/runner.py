@@ -103,10 +103,17 @@ def start_ray(settings: RunSettings) -> dict[str, Any]:
     else:  # an instance of its own, on loopback only, token auth, a private temp dir (see platform/local_ray.py)
         local_ray.prepare_environment()
         local_ray.check_token_auth()
-        ray.init(address="local", num_cpus=settings.num_cpus or os.cpu_count(), resources={"arena": 1},
-                 include_dashboard=settings.dashboard, dashboard_host=local_ray.LOOPBACK,
-                 _node_ip_address=local_ray.LOOPBACK, _temp_dir=str(local_ray.ray_temp_dir()),
-                 runtime_env=runtime_env, log_to_driver=False, logging_level=logging.WARNING, configure_logging=True)
+        temp_dir = local_ray.ray_temp_dir()
+        try:
+            ray.init(address="local", num_cpus=settings.num_cpus or os.cpu_count(), resources={"arena": 1},
+                     include_dashboard=settings.dashboard, dashboard_host=local_ray.LOOPBACK,
+                     _node_ip_address=local_ray.LOOPBACK, _temp_dir=str(temp_dir), runtime_env=runtime_env,
+                     log_to_driver=False, logging_level=logging.WARNING, configure_logging=True)
+        except Exception as exc:  # Ray raises bare Exceptions ("The current node timed out during startup")
+            if ray.is_initialized():
+                ray.shutdown()
+            raise InfrastructureError(f"the embedded Ray did not start: {exc} (its logs: "
+                                      f"{temp_dir}/session_latest/logs)") from exc
     return ray.cluster_resources()
 
 

@@ -82,3 +82,19 @@ def test_token_auth_and_loopback_are_forced_even_after_ray_was_imported():
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["True", "127.0.0.1"]
     assert "RAY_AUTH_MODE=disabled ignored" in done.stderr
+
+
+def test_an_embedded_ray_that_does_not_start_is_a_failure_not_a_traceback(base, monkeypatch, tmp_path):
+    import ray
+
+    from platform.runner import RunSettings, start_ray
+
+    def timed_out(**kwargs):  # noqa: ANN003, ARG001
+        raise Exception("The current node timed out during startup.")  # noqa: TRY002 - what Ray raises
+
+    monkeypatch.setattr(ray, "init", timed_out)
+    # what they set lasts for the process (test_token_auth_... covers them in one of its own)
+    monkeypatch.setattr(local_ray, "prepare_environment", lambda: None)
+    monkeypatch.setattr(local_ray, "check_token_auth", lambda: None)
+    with pytest.raises(InfrastructureError, match="the embedded Ray did not start: The current node timed out"):
+        start_ray(RunSettings(root=tmp_path / "storage", num_cpus=1))
