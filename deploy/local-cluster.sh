@@ -16,6 +16,11 @@
 # $STATE_DIR (default /tmp/racing-local-cluster-<port>), and `stop` sends SIGTERM to exactly
 # those (a blocking `ray start` stops the processes of its node when it is terminated). It never
 # runs `ray stop`, which would stop every Ray node of every user on the machine.
+# Bound: the dashboard on 127.0.0.1; everything else (GCS, raylets, agents, workers) on all
+# interfaces: Ray swaps --node-ip-address=127.0.0.1 for the machine's address, and a second node
+# cannot start with Ray's cluster mode off. Keep the machine behind a firewall; the token is on.
+# Ray's files live in a private temp dir (<RAY_TMPDIR or /tmp>/racing-ray-<uid>/cluster-<port>,
+# the parent mode 0700).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RAY="${RAY:-.venv/bin/ray}"
@@ -29,6 +34,8 @@ ARENA_CPUS="${ARENA_CPUS:-1}"
 STATE_DIR="${STATE_DIR:-/tmp/racing-local-cluster-$PORT}"
 START_TIMEOUT_S="${START_TIMEOUT_S:-120}"
 export RAY_AUTH_MODE=token
+PRIVATE="${RAY_TMPDIR:-/tmp}/racing-ray-$(id -u)"
+TEMP_DIR="$PRIVATE/cluster-$PORT"
 # jobs submitted with --detach run `python -m platform.submit` on the head: the project's venv first
 [ -d .venv/bin ] && export PATH="$PWD/.venv/bin:$PATH"
 
@@ -76,10 +83,12 @@ stop_node() {
 # `ray start` records the head's address for ray.init() to find: a stale one would send every
 # embedded ray.init() on the machine to a dead cluster (`ray stop` removes it; so does this)
 forget_address() {
-  local current="${RAY_TMPDIR:-/tmp}/ray/ray_current_cluster"
-  if [ -f "$current" ] && grep -q ":$PORT\$" "$current"; then
-    rm -f "$current"
-  fi
+  local current
+  for current in "${RAY_TMPDIR:-/tmp}/ray/ray_current_cluster" "$TEMP_DIR/ray_current_cluster"; do
+    if [ -f "$current" ] && grep -q ":$PORT\$" "$current"; then
+      rm -f "$current"
+    fi
+  done
 }
 
 case "${1:-}" in
@@ -89,27 +98,37 @@ case "${1:-}" in
       exit 1
     fi
     mkdir -p "$STATE_DIR"
-    [ -f "$HOME/.ray/auth_token" ] || "$RAY" get-auth-token --generate >/dev/null
+    [ -n "${RAY_AUTH_TOKEN:-}${RAY_AUTH_TOKEN_PATH:-}" ] || [ -f "$HOME/.ray/auth_token" ] \
+      || "$RAY" get-auth-token --generate >/dev/null
+    mkdir -p -m 700 "$PRIVATE"
+    if [ ! -O "$PRIVATE" ] || [ -L "$PRIVATE" ]; then echo "$PRIVATE is not a directory of yours" >&2; exit 2; fi
+    chmod 700 "$PRIVATE"
     if ! start_node head --head --node-ip-address=127.0.0.1 --port="$PORT" --num-cpus="$HEAD_CPUS" \
         --dashboard-host=127.0.0.1 --dashboard-port="$DASHBOARD_PORT" --ray-client-server-port="$CLIENT_PORT" \
-        --dashboard-agent-listen-port="$AGENT_PORT_HEAD" --disable-usage-stats; then
+        --dashboard-agent-listen-port="$AGENT_PORT_HEAD" --disable-usage-stats --temp-dir="$TEMP_DIR"; then
       stop_node head
       forget_address
       exit 1
     fi
     # the second node: its own raylet on the same machine, carrying the arena
     if ! start_node arena --address="127.0.0.1:$PORT" --node-ip-address=127.0.0.1 --num-cpus="$ARENA_CPUS" \
-        --resources='{"arena": 1}' --dashboard-agent-listen-port="$AGENT_PORT_ARENA" --disable-usage-stats; then
+        --resources='{"arena": 1}' --dashboard-agent-listen-port="$AGENT_PORT_ARENA" --disable-usage-stats \
+        --temp-dir="$TEMP_DIR"; then
       stop_node arena
       stop_node head
       forget_address
       exit 1
     fi
+    token_env="RAY_AUTH_MODE=token${RAY_AUTH_TOKEN_PATH:+ RAY_AUTH_TOKEN_PATH=$RAY_AUTH_TOKEN_PATH}"
     echo "cluster up: --address 127.0.0.1:$PORT (dashboard http://127.0.0.1:$DASHBOARD_PORT)"
+    echo "status:     $token_env $RAY status --address 127.0.0.1:$PORT"
     ;;
   stop)
     stop_node arena
     stop_node head
+    # and any process left of this cluster: only those whose command line names its private temp dir
+    pids=$(pgrep -f -- "$TEMP_DIR/" || true)
+    [ -n "$pids" ] && kill $pids 2>/dev/null || true
     forget_address
     echo "stopped the nodes recorded in $STATE_DIR"
     ;;

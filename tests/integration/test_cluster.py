@@ -17,6 +17,7 @@ from tests.processes import free_ports
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
+STARTED: dict[str, str] = {}  # what local-cluster.sh start printed
 SPEC = """\
 experiment: {name}
 track: tests/data/tiny_loop.yaml
@@ -49,14 +50,29 @@ def cluster(tmp_path_factory):
     env = {**os.environ, "RAY_PORT": str(gcs), "RAY_DASHBOARD_PORT": str(dashboard), "RAY_CLIENT_PORT": str(client),
            "RAY_AGENT_PORT_HEAD": str(agent_head), "RAY_AGENT_PORT_ARENA": str(agent_arena),
            "STATE_DIR": str(tmp_path_factory.mktemp("cluster-state")), "RAY": str(Path(sys.executable).parent / "ray")}
+    env.pop("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", None)  # set by an embedded run in this process: no second node
     script = REPO_ROOT / "deploy" / "local-cluster.sh"
     started = subprocess.run([str(script), "start"], env=env, capture_output=True, text=True, timeout=300)
+    STARTED["stdout"] = started.stdout
     try:
         assert started.returncode == 0, started.stdout + started.stderr
         yield Cluster(f"127.0.0.1:{gcs}", f"http://127.0.0.1:{dashboard}")
     finally:
         stopped = subprocess.run([str(script), "stop"], env=env, capture_output=True, text=True, timeout=120)
         assert stopped.returncode == 0, stopped.stdout + stopped.stderr
+
+
+def _without_auth_env() -> dict[str, str]:
+    """The environment of a fresh shell: nothing says token auth (a printed command must say it itself)."""
+    return {k: v for k, v in os.environ.items() if k not in ("RAY_AUTH_MODE", "RAY_ADDRESS")}
+
+
+def test_the_status_command_printed_by_local_cluster_works_as_printed(cluster):
+    (line,) = [ln for ln in STARTED["stdout"].splitlines() if ln.startswith("status:")]
+    status = subprocess.run(["bash", "-c", line.removeprefix("status:").strip()], cwd=REPO_ROOT,
+                            env=_without_auth_env(), capture_output=True, text=True, timeout=120)
+    assert status.returncode == 0, line + "\n" + status.stdout + status.stderr
+    assert "arena" in status.stdout and "Active:" in status.stdout
 
 
 def test_flights_hold_the_arena_and_evaluations_spread(cluster, tmp_path):
@@ -107,5 +123,13 @@ def test_detach_submits_through_the_jobs_api(cluster, tmp_path):
     status = subprocess.run([sys.executable, "-c", wait], env={**os.environ, "RAY_AUTH_MODE": "token"}, cwd=tmp_path,
                             capture_output=True, text=True, timeout=400)
     assert status.stdout.startswith("SUCCEEDED"), status.stdout + status.stderr
+    # the follow-up command it printed works as printed, in a shell that says nothing of token auth
+    (line,) = [ln for ln in submitted.stdout.splitlines() if "follow it with:" in ln]
+    printed = line.split("follow it with:", 1)[1].strip()
+    assert printed.startswith("RAY_AUTH_MODE=token ")
+    logs = subprocess.run(["bash", "-c", printed], cwd=REPO_ROOT, env=_without_auth_env(), capture_output=True,
+                          text=True, timeout=120)
+    assert logs.returncode == 0, printed + "\n" + logs.stdout + logs.stderr
+    assert f"experiment {exp}" in logs.stdout
     done = sorted(p.stem for p in (storage / "experiments" / exp / "done").glob("*.json"))
     assert done == ["mc-baseline-nominal-000", "mc-baseline-nominal-001"]
