@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test test-unit bench bench-train install clean
+.PHONY: demo test test-unit lint bench bench-train install clean
 
 install: $(STAMP)
 
@@ -18,7 +18,10 @@ $(STAMP): pyproject.toml tools/requirements.py
 demo: $(STAMP)
 	$(PY) -m platform.submit examples/quickstart.yaml
 
-test: $(STAMP)
+lint: $(STAMP)
+	$(PY) -m ruff check .
+
+test: $(STAMP) lint
 	$(PY) -m pytest
 
 test-unit: $(STAMP)

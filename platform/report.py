@@ -281,7 +281,8 @@ def _md(text: object) -> str:
 
 def write_pages(report: Report, exp: str) -> tuple[Path, Path]:
     """``report.md`` and ``report.html``; every logged value (names, ids, notes) escaped."""
-    e = lambda text: html_escape(str(text), quote=True)
+    def e(text):
+        return html_escape(str(text), quote=True)
     md = [f"# Experiment {_md(exp)}", "", f"Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.", ""]
     html = [f"<html><head><meta charset='utf-8'><title>{e(exp)}</title><style>body{{font-family:sans-serif;max-width:1200px;"
             "margin:auto}} table{{border-collapse:collapse}} td,th{{border:1px solid #999;padding:3px 8px}}</style>"

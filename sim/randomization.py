@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from sim.config import Range, RandomizationConfig
+from sim.config import RandomizationConfig, Range
 from sim.quadrotor import QuadParams
 
 

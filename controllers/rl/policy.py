@@ -44,7 +44,7 @@ class RunningNorm(nn.Module):
         delta = batch_mean - self.mean
         frac = float(n / total)
         self.mean += delta * frac
-        self.var.copy_((self.var * (1 - frac) + batch_var * frac + delta.square() * frac * (1 - frac)))
+        self.var.copy_(self.var * (1 - frac) + batch_var * frac + delta.square() * frac * (1 - frac))
         self.count.copy_(total)
 
     def forward(self, x: Tensor) -> Tensor:

@@ -15,6 +15,7 @@ from sim.config_io import validate
 from sim.env import RacingEnv
 from sim.race import StepInfo
 
+
 def _key(name: str) -> str:
     return name.lower().replace("_", "").replace("-", "")
 

@@ -88,8 +88,8 @@ def test_flights_hold_the_arena_and_evaluations_spread(cluster, tmp_path):
     assert [p.returncode for p in procs] == [0, 0], "\n".join(outputs)
 
     # a fresh process: ray reads RAY_AUTH_MODE when it is imported
-    probe = ("import json, ray; ray.init(address=%r, log_to_driver=False); "
-             "print(json.dumps([[n['NodeID'], bool(n['Resources'].get('arena'))] for n in ray.nodes() if n['Alive']]))" % cluster.address)
+    probe = (f"import json, ray; ray.init(address={cluster.address!r}, log_to_driver=False); "
+             "print(json.dumps([[n['NodeID'], bool(n['Resources'].get('arena'))] for n in ray.nodes() if n['Alive']]))")
     listed = subprocess.run([sys.executable, "-c", probe], env={**os.environ, "RAY_AUTH_MODE": "token"}, cwd=tmp_path,
                             capture_output=True, text=True, timeout=120)
     alive = json.loads(listed.stdout.strip().splitlines()[-1])

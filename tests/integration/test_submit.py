@@ -185,7 +185,7 @@ def test_a_killed_driver_resumes_without_losing_or_repeating_trials(tmp_path):
     assert sorted(results) == ["ppo-000", "ppo-001", "ppo-002"]
     for trial, mtime in before.items():  # finished before the kill: not run again
         assert (checkpoints / exp / trial / "result.json").stat().st_mtime == mtime
-    for trial, r in results.items():
+    for r in results.values():
         assert r["metrics"]["env_steps"] == 64 * 16 * 30
     # a trial interrupted mid-way resumed from its checkpoint: its log of the resumed part starts later
     interrupted = [t for t in iterations if t not in before]

@@ -8,7 +8,15 @@ import pytest
 import torch
 import yaml
 
-from sim import BadInputError, InvalidActionError, RacingConfig, RacingEnv, UnknownNameError, load_drone, load_track
+from sim import (
+    BadInputError,
+    InvalidActionError,
+    RacingConfig,
+    RacingEnv,
+    UnknownNameError,
+    load_drone,
+    load_track,
+)
 from sim.config_io import load_model
 from sim.drone import DroneSpec
 from sim.track import TrackSpec

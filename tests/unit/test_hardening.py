@@ -182,8 +182,9 @@ def test_a_training_job_whose_trials_all_failed_is_a_failure(tmp_path, monkeypat
 
     spec, _ = load_spec(write(tmp_path, TRAIN))
     plan = make_plan(spec, "hardt-1")
-    errored = lambda payloads: [types.SimpleNamespace(error=RuntimeError("boom\nValueError: the env diverged"),
-                                                      metrics={}, config={"trial": p}) for p in payloads]
+    def errored(payloads):
+        return [types.SimpleNamespace(error=RuntimeError("boom\nValueError: the env diverged"),
+                                                          metrics={}, config={"trial": p}) for p in payloads]
     import ray
 
     monkeypatch.setattr(ray, "tune", _fake_tune(errored), raising=False)

@@ -8,9 +8,8 @@ import sys
 import sysconfig
 from pathlib import Path
 
-from tests.conftest import REPO_ROOT
-
 import platform
+from tests.conftest import REPO_ROOT
 
 
 def test_package_shadows_stdlib_and_reexports_it():
