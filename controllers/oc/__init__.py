@@ -1,0 +1,1 @@
+"""Optimal control: time-optimal planner, trajectory-tracking MPC and contouring MPC (CasADi)."""

@@ -1,0 +1,171 @@
+"""Optimal control: the time-optimal planner, its cache, and the MPCs (on a small two-gate track)."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from controllers.oc.config import PlannerConfig
+from controllers.oc.model import command_model
+from controllers.oc.planner import InfeasiblePlanError, cache_key, plan_cached
+from controllers.oc.reference import Reference
+from sim.drone import load_drone
+from sim.errors import SolverFailedError
+from sim.quadrotor import make_params, hover_state, step
+from sim.track import TrackSpec
+
+SMALL_TRACK = {
+    "name": "oc_test_loop",
+    "gate": {"opening_m": 1.5, "frame_width_m": 0.25},
+    "gates": [
+        {"name": "g1", "center_m": [0.0, 0.0, 2.0], "heading_deg": 0.0},
+        {"name": "g2", "center_m": [5.0, 4.0, 2.5], "heading_deg": 180.0},
+    ],
+    "start": {"position_m": [-4.0, 0.5, 1.5], "heading_deg": 0.0},
+    "arena": {"min_m": [-8.0, -6.0, 0.0], "max_m": [10.0, 8.0, 6.0]},
+}
+FAST = PlannerConfig(nodes_per_m=1.0, min_nodes_per_segment=12)
+
+
+@pytest.fixture(scope="module")
+def small_track() -> TrackSpec:
+    return TrackSpec.model_validate(SMALL_TRACK)
+
+
+@pytest.fixture(scope="module")
+def drone():
+    return load_drone("race_4s")
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("references")
+
+
+@pytest.fixture(scope="module")
+def reference(small_track, drone, cache) -> Reference:
+    return plan_cached(small_track, drone, FAST, cache)
+
+
+def _gate_frame(gate, p):
+    a = math.radians(gate.heading_deg)
+    axes = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    return axes.T @ (p - np.array(gate.center_m))
+
+
+pytestmark_slow = pytest.mark.slow  # planning the small track takes ~10-60 s of CPU on a shared 2-core machine
+
+
+@pytestmark_slow
+def test_plan_passes_every_gate_inside_its_opening(reference, small_track, drone):
+    assert reference.periodic and len(reference.gate_node) == 2 * len(small_track.gates)
+    half = small_track.gate.opening_m / 2 - drone.collision_radius_m
+    for i, node in enumerate(reference.gate_node):
+        gate = small_track.gates[i % len(small_track.gates)]
+        rel = _gate_frame(gate, reference.p_world_m[node])
+        assert abs(rel[0]) < 1e-4, f"gate {gate.name} not on its plane"
+        assert np.abs(rel[1:]).max() <= half, f"gate {gate.name} passed outside its opening"
+        v_gate = _gate_frame(gate, reference.v_world_mps[node] + np.array(gate.center_m))
+        assert v_gate[0] > 0, "gate passed backwards"
+    assert 1.0 < reference.lap_time_s < 5.0
+    assert np.all(np.diff(reference.t_s) > 0)
+
+
+@pytestmark_slow
+def test_plan_respects_every_limit(reference, small_track, drone):
+    model = command_model(drone)
+    frac = FAST.thrust_fraction
+    motors = np.array([np.asarray(model.motor_command(x, u)).ravel() for x, u in
+                       zip(reference.x[:-1], reference.command[:-1], strict=True)])
+    assert motors.min() >= -1e-6 and motors.max() <= frac * drone.thrust_max_per_motor_n + 1e-6
+    assert reference.motor_thrust_n.max() <= frac * drone.thrust_max_per_motor_n + 1e-6
+    limit = FAST.rate_fraction * np.array(drone.body_rate_limit_radps) + 1e-6
+    assert np.all(np.abs(reference.omega_body_radps) <= limit)
+    assert np.all(np.abs(reference.command[:, 1:]) <= limit)
+    assert reference.p_world_m[:, 2].min() >= FAST.min_altitude_m - 1e-6
+    # the periodic lap ends where it began, in every state
+    np.testing.assert_allclose(reference.x[-1], reference.x[reference.lap_start_index], atol=1e-5)
+    # race start: hover at the track's start
+    np.testing.assert_allclose(reference.p_world_m[0], small_track.start.position_m, atol=1e-8)
+    np.testing.assert_allclose(reference.v_world_mps[0], 0.0, atol=1e-8)
+
+
+@pytestmark_slow
+def test_plan_inputs_replayed_open_loop_follow_it(reference, drone):
+    """The commands, replayed in the batched sim (nominal, no delay), fly the planned states."""
+    params = make_params(drone, 1, delay_s=0.0, dtype=torch.float64)
+    x0 = torch.as_tensor(reference.x[0:1])
+    state = hover_state(params, x0[:, 0:3], torch.zeros(1, dtype=torch.float64), history=2)
+    state = state._replace(q_world_from_body_xyzw=x0[:, 6:10].clone())
+    errors = []
+    for k in range(len(reference.t_s) - 1):
+        if reference.t_s[k] >= 1.0:
+            break
+        dt = float(reference.t_s[k + 1] - reference.t_s[k])
+        command = torch.as_tensor(reference.command[k : k + 1])
+        state = step(params, state, command, control_dt_s=dt, substeps=8, integrator="rk4")
+        errors.append(float(np.linalg.norm(state.p_world_m[0].numpy() - reference.p_world_m[k + 1])))
+    assert len(errors) > 5
+    assert max(errors) < 0.15, f"open-loop replay drifts {max(errors):.3f} m within the first second"
+
+
+@pytestmark_slow
+def test_reference_file_is_the_tracking_rewards_format(reference):
+    from controllers.rl.rewards import load_reference
+
+    path = reference.meta["cache_path"]
+    ref = load_reference(path)
+    assert ref.shape == (len(reference.t_s), 7)
+    np.testing.assert_allclose(ref[:, 1:4], reference.p_world_m)
+    again = Reference.load(path)
+    np.testing.assert_allclose(again.x, reference.x)
+    x, u = again.sample(np.array([0.0, again.duration_s + 0.5 * again.lap_time_s]))
+    assert x.shape == (2, 17) and u.shape == (2, 4)
+
+
+@pytestmark_slow
+def test_cached_trajectory_is_reused_and_a_changed_input_replans(reference, small_track, drone, cache, monkeypatch):
+    import controllers.oc.planner as planner
+
+    assert reference.meta["cache_hit"] is False
+    started = time.perf_counter()
+    again = plan_cached(small_track, drone, FAST, cache)
+    assert again.meta["cache_hit"] is True and time.perf_counter() - started < 2.0
+    np.testing.assert_array_equal(again.x, reference.x)
+    changed = FAST.model_copy(update={"gate_margin_m": 0.2})
+    assert cache_key(small_track, drone, changed) != cache_key(small_track, drone, FAST)
+    heavier = drone.model_copy(update={"mass_kg": drone.mass_kg * 1.1})
+    assert cache_key(small_track, heavier, FAST) != cache_key(small_track, drone, FAST)
+    moved = small_track.model_copy(update={"start": small_track.start.model_copy(update={"position_m": (-4.0, 0.0, 1.5)})})
+    assert cache_key(moved, drone, FAST) != cache_key(small_track, drone, FAST)
+    calls = []
+    monkeypatch.setattr(planner, "plan", lambda track, drone, config, model=None: calls.append(config) or reference)
+    replanned = plan_cached(small_track, drone, changed, cache)
+    assert calls == [changed] and replanned.meta["cache_hit"] is False
+    assert len(list(cache.glob("*.npz"))) == 2
+    plan_cached(small_track, drone, FAST, cache)
+    assert len(calls) == 1  # the first inputs still come from the cache
+
+
+@pytestmark_slow
+def test_infeasible_problem_says_why(small_track, drone):
+    # 12 nodes of at most 5 ms cannot cover 4 m from a hover
+    config = FAST.model_copy(update={"max_node_dt_s": 0.005, "min_node_dt_s": 0.001, "max_iter": 200})
+    with pytest.raises(InfeasiblePlanError) as caught:
+        from controllers.oc.planner import plan
+
+        plan(small_track, drone, config)
+    assert isinstance(caught.value, SolverFailedError)
+    assert "point-mass" in str(caught.value) and "violated" in str(caught.value)
+
+
+def test_gate_too_small_for_the_drone_is_rejected(small_track, drone):
+    from controllers.oc.planner import plan
+
+    tiny = small_track.model_copy(update={"gate": small_track.gate.model_copy(update={"opening_m": 0.5})})
+    with pytest.raises(InfeasiblePlanError, match="no room"):
+        plan(tiny, drone, FAST)
