@@ -167,7 +167,7 @@ def _solve(nlp: dict, x0: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, lbg: np.
 
 def _ipopt_options(config: PlannerConfig) -> dict:
     return {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": config.max_iter,
-            "ipopt.tol": config.tol}
+            "ipopt.tol": config.tol, "ipopt.mu_strategy": "adaptive"}
 
 
 # --- point mass ---------------------------------------------------------------------------------

@@ -169,3 +169,109 @@ def test_gate_too_small_for_the_drone_is_rejected(small_track, drone):
     tiny = small_track.model_copy(update={"gate": small_track.gate.model_copy(update={"opening_m": 0.5})})
     with pytest.raises(InfeasiblePlanError, match="no room"):
         plan(tiny, drone, FAST)
+
+
+# --- MPC -------------------------------------------------------------------------------------------
+
+
+def _hover_reference(position, seconds=3.0, nodes=31) -> Reference:
+    """A synthetic reference: hover at ``position`` (no planner needed)."""
+    from controllers.oc.model import command_model
+
+    drone = load_drone("race_4s")
+    model = command_model(drone)
+    m = nodes
+    hover = model.mass_kg * 9.81 / 4
+    return Reference(
+        t_s=np.linspace(0.0, seconds, m), p_world_m=np.tile(position, (m, 1)), v_world_mps=np.zeros((m, 3)),
+        q_world_from_body_xyzw=np.tile([0.0, 0.0, 0.0, 1.0], (m, 1)), omega_body_radps=np.zeros((m, 3)),
+        motor_thrust_n=np.full((m, 4), hover), command=np.tile([9.81, 0.0, 0.0, 0.0], (m, 1)),
+        gate_node=np.array([m - 1]), lap_start_index=-1, meta={"num_gates": 1},
+    )
+
+
+@pytest.fixture(scope="module")
+def hover_env():
+    from sim.config import RacingConfig
+    from sim.env import RacingEnv
+
+    env = RacingEnv(RacingConfig(track="split_s"), num_envs=2, dtype=torch.float64)
+    env.reset(seed=0)
+    return env
+
+
+def _inputs(env):
+    from controllers.base import ControllerInput
+
+    return ControllerInput(env.observe(), env.state, env.next_gate, env.t_s)
+
+
+def test_tracking_mpc_holds_a_hover_reference_through_the_delay(hover_env):
+    from controllers.base import Controller
+    from controllers.oc.config import MPCConfig
+    from controllers.oc.mpc import TrackingMPC
+
+    env = hover_env
+    start = env.track.start_position_m.double().numpy() + np.array([0.3, -0.2, 0.2])  # off by ~0.4 m
+    ref = _hover_reference(start)
+    mpc = TrackingMPC(env.track, env.drone, ref, MPCConfig(horizon_nodes=10), control_dt_s=0.01, delay_s=0.04)
+    assert isinstance(mpc, Controller)
+    env.reset(seed=0)
+    for _ in range(60):
+        action = mpc.act(_inputs(env))
+        assert action.shape == (2, 4) and torch.isfinite(action).all() and action.abs().max() <= 1.0
+        env.step(action)
+    d = mpc.diagnostics
+    assert set(d) >= {"solve_ms", "iterations", "success", "fallback", "tracking_error_m"}
+    assert d["solve_ms"].shape == (2,) and d["success"].all()
+    assert (np.linalg.norm(env.state.p_world_m.numpy() - start, axis=1) < 0.15).all()
+
+
+def test_solver_failure_raises_a_typed_error_or_falls_back(hover_env):
+    from controllers.oc.config import MPCConfig
+    from controllers.oc.mpc import TrackingMPC
+
+    env = hover_env
+    env.reset(seed=0)
+    ref = _hover_reference(env.track.start_position_m.double().numpy() + np.array([3.0, 0.0, 1.0]))
+    strict = TrackingMPC(env.track, env.drone, ref, MPCConfig(horizon_nodes=10, max_iter=1, on_failure="raise"))
+    with pytest.raises(SolverFailedError, match="env 0"):
+        strict.act(_inputs(env))
+    lenient = TrackingMPC(env.track, env.drone, ref, MPCConfig(horizon_nodes=10, max_iter=1))
+    action = lenient.act(_inputs(env))
+    assert torch.isfinite(action).all()
+    assert lenient.diagnostics["fallback"].all() and not lenient.diagnostics["success"].any()
+
+
+@pytest.mark.slow
+def test_tracking_mpc_completes_laps_in_the_nominal_sim(reference, small_track, tmp_path):
+    from controllers.oc.config import MPCConfig
+    from controllers.oc.mpc import TrackingMPC
+    from sim.config import RacingConfig
+    from sim.env import RacingEnv
+    from workers.race import fly_races
+
+    track_file = tmp_path / "oc_test_loop.yaml"
+    import yaml
+
+    track_file.write_text(yaml.safe_dump(SMALL_TRACK))
+    env = RacingEnv(RacingConfig(track=str(track_file), laps=2, max_time_s=10.0), num_envs=1, dtype=torch.float64)
+    mpc = TrackingMPC(env.track, env.drone, reference, MPCConfig(), control_dt_s=env.control_dt_s, delay_s=0.04)
+    errors = []
+
+    class Recording:
+        name = "mpc"
+
+        def reset(self, mask=None):
+            mpc.reset(mask)
+
+        def act(self, inputs):
+            action = mpc.act(inputs)
+            errors.append(mpc.diagnostics["tracking_error_m"][0])
+            return action
+
+    [summary] = fly_races(env, Recording(), seed=0)
+    assert summary.success, summary.outcome
+    assert len(summary.lap_times_s) == 2
+    assert abs(summary.lap_times_s[0] - reference.first_lap_time_s) < 0.3
+    assert float(np.mean(errors)) < 0.2
