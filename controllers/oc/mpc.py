@@ -11,7 +11,7 @@ Every ``act`` does, for each of the N envs in turn:
 3. return the first input as an action in [-1, 1]^4 (collective thrust, body rates; the RL
    interface, flown through the same delay and low-level controller).
 
-``controller.diagnostics`` (after each ``act``): ``solve_ms``, ``iterations``, ``success``,
+``controller.diagnostics`` (after each ``act``): ``solve_ms`` (wall), ``solve_cpu_ms`` (process CPU), ``iterations``, ``success``,
 ``fallback`` (a failed solve flew the previous plan's next input, or a hover command), and
 ``tracking_error_m`` (distance to the reference's position at the current time), each [N].
 """
@@ -222,15 +222,16 @@ class TrackingMPC(_OCPController):
         guess[:NX_MPC] = x0
         p = np.concatenate((x0, xr.T.ravel(order="F"), ur.T.ravel(order="F")))
         self._last_ref = xr
-        started = time.perf_counter()
+        started, cpu = time.perf_counter(), time.process_time()
         sol = self.solver(x0=guess, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
         solve_ms = (time.perf_counter() - started) * 1e3
+        solve_cpu_ms = (time.process_time() - cpu) * 1e3
         stats = self.solver.stats()
         w = np.asarray(sol["x"]).ravel()
         ok = bool(stats.get("success", False)) and np.isfinite(w).all()
         p_now = inputs.state.p_world_m[env].detach().double().cpu().numpy()
         x_now, _ = self.reference.sample(float(inputs.t_s[env]) - self.reference_lag_s)
-        info = {"solve_ms": solve_ms, "iterations": int(stats.get("iter_count", -1)), "success": ok,
+        info = {"solve_ms": solve_ms, "solve_cpu_ms": solve_cpu_ms, "iterations": int(stats.get("iter_count", -1)), "success": ok,
                 "fallback": not ok, "tracking_error_m": float(np.linalg.norm(p_now - x_now[0:3]))}
         if ok:
             xs, us = self._unpack(w)
@@ -378,9 +379,10 @@ class ContouringMPC(_OCPController):
         guess[:nx] = xr
         pref, tref = self._path_at(thetas)
         p = np.concatenate((xr, pref.T.ravel(order="F"), tref.T.ravel(order="F"), thetas, u_prev))
-        started = time.perf_counter()
+        started, cpu = time.perf_counter(), time.process_time()
         sol = self.solver(x0=guess, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
         solve_ms = (time.perf_counter() - started) * 1e3
+        solve_cpu_ms = (time.process_time() - cpu) * 1e3
         stats = self.solver.stats()
         wsol = np.asarray(sol["x"]).ravel()
         ok = bool(stats.get("success", False)) and np.isfinite(wsol).all()
@@ -389,7 +391,7 @@ class ContouringMPC(_OCPController):
         pd, td = self._path_at(np.array([theta_now]))
         e = p_now - pd[0]
         lag = float(e @ td[0])
-        info = {"solve_ms": solve_ms, "iterations": int(stats.get("iter_count", -1)), "success": ok, "fallback": not ok,
+        info = {"solve_ms": solve_ms, "solve_cpu_ms": solve_cpu_ms, "iterations": int(stats.get("iter_count", -1)), "success": ok, "fallback": not ok,
                 "contouring_error_m": float(np.linalg.norm(e - lag * td[0])), "lag_error_m": abs(lag),
                 "progress_m": theta_now}
         self._theta[env] = theta_now
