@@ -87,6 +87,10 @@ class _MPCBase(_Strict):
 class MPCConfig(_MPCBase):
     """Trajectory-tracking MPC: quadratic cost on the deviation from the time-indexed reference."""
 
+    model: Literal["reduced", "full"] = "reduced"
+    """reduced: 14 states (rate loop and collective lag, controllers.oc.model.reduced_model);
+    full: the planner's 17-state model (motors, exact rate controller), ~2x the solve time."""
+
     q_position_per_m2: NonNegative = 200.0
     q_velocity_per_m2ps2: NonNegative = 2.0
     q_attitude: NonNegative = 20.0

@@ -160,9 +160,12 @@ class TrackingMPC(_OCPController):
     def _build(self) -> None:
         c: MPCConfig = self.config  # type: ignore[assignment]
         n = c.horizon_nodes
-        f = reduced_model(self.drone).rk4(c.rk4_steps_per_node)
+        full = c.model == "full"
+        NX_MPC = 17 if full else 14  # noqa: N806
+        self._nx = NX_MPC
+        f = self.model.rk4(c.rk4_steps_per_node) if full else reduced_model(self.drone).rk4(c.rk4_steps_per_node)
         q = np.concatenate((np.full(3, c.q_position_per_m2), np.full(3, c.q_velocity_per_m2ps2), np.full(4, c.q_attitude),
-                            np.full(3, c.q_rates_per_rad2ps2), [0.0]))
+                            np.full(3, c.q_rates_per_rad2ps2), np.zeros(NX_MPC - 13)))
         r = np.concatenate(([c.r_collective_per_m2ps4], np.full(3, c.r_rates_per_rad2ps2)))
         x0 = ca.SX.sym("x0", NX_MPC)
         xr = ca.SX.sym("x_ref", NX_MPC, n + 1)
@@ -194,7 +197,7 @@ class TrackingMPC(_OCPController):
         self._lbg, self._ubg = np.concatenate(lbg), np.concatenate(ubg)
         self._node_t = np.arange(n + 1) * c.node_dt_s
 
-    def _pack(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
+    def _pack(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:  # noqa: D102
         n = us.shape[0]
         parts = [xs[0]]
         for k in range(n):
@@ -203,15 +206,17 @@ class TrackingMPC(_OCPController):
 
     def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = self.config.horizon_nodes
+        NX_MPC = self._nx  # noqa: N806
         stride = NX_MPC + NU
         xs = np.stack([w[k * stride : k * stride + NX_MPC] for k in range(n + 1)])
         us = np.stack([w[k * stride + NX_MPC : k * stride + NX_MPC + NU] for k in range(n)])
         return xs, us
 
     def _solve_one(self, env: int, x0: np.ndarray, t_s: float, inputs: ControllerInput) -> tuple[np.ndarray, dict]:
-        x0 = reduce_state(x0, self.model.mass_kg)
         xr, ur = self.reference.sample(t_s + self._node_t)
-        xr = reduce_state(xr, self.model.mass_kg)
+        if self._nx == 14:  # the reduced model
+            x0, xr = reduce_state(x0, self.model.mass_kg), reduce_state(xr, self.model.mass_kg)
+        NX_MPC = self._nx  # noqa: N806
         ur = ur[:-1]
         # quaternion signs: the reference's hemisphere follows the predicted state
         sign = np.where(np.sum(xr[:, 6:10] * x0[6:10], 1) < 0, -1.0, 1.0)
