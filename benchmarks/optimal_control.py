@@ -47,17 +47,17 @@ def _machine() -> dict:
 class _Recorder:
     """Wraps a controller and keeps the per-step diagnostics of the envs still racing."""
 
-    def __init__(self, controller) -> None:  # noqa: ANN001
+    def __init__(self, controller) -> None:
         self.controller = controller
         self.name = controller.name
         self.solve_ms: list[np.ndarray] = []
         self.failed = 0
         self.steps = 0
 
-    def reset(self, mask=None) -> None:  # noqa: ANN001
+    def reset(self, mask=None) -> None:
         self.controller.reset(mask)
 
-    def act(self, inputs):  # noqa: ANN001, ANN201
+    def act(self, inputs):
         action = self.controller.act(inputs)
         d = self.controller.diagnostics
         self.solve_ms.append(d["solve_ms"])
@@ -87,7 +87,7 @@ def run(track: str, controllers: list[str], starts: int, noise_m: float, laps: i
         "wall_s": round(ref.meta.get("wall_s", time.perf_counter() - started), 1),
         "cpu_s": round(ref.meta.get("solver", {}).get("solve_cpu_s", time.process_time() - cpu), 1),
         "iterations": ref.meta.get("solver", {}).get("iterations"), "first_lap_s": round(ref.first_lap_time_s, 3),
-        "lap_s": round(ref.lap_time_s, 3), "nodes": int(len(ref.t_s)),
+        "lap_s": round(ref.lap_time_s, 3), "nodes": len(ref.t_s),
     }]
     for name in controllers:
         env = RacingEnv(config, num_envs=starts, seed=7, dtype=torch.float64)

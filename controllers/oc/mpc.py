@@ -30,7 +30,15 @@ from torch import Tensor
 
 from controllers.base import ControllerInput
 from controllers.oc.config import MPCCConfig, MPCConfig, _MPCBase
-from controllers.oc.model import NU, NX_MPC, CommandModel, command_model, nominal_params, reduce_state, reduced_model
+from controllers.oc.model import (
+    NU,
+    NX_MPC,
+    CommandModel,
+    command_model,
+    nominal_params,
+    reduce_state,
+    reduced_model,
+)
 from controllers.oc.reference import Reference
 from sim.drone import DroneSpec
 from sim.errors import SolverFailedError
@@ -161,7 +169,7 @@ class TrackingMPC(_OCPController):
         c: MPCConfig = self.config  # type: ignore[assignment]
         n = c.horizon_nodes
         full = c.model == "full"
-        NX_MPC = 17 if full else 14  # noqa: N806
+        NX_MPC = 17 if full else 14
         self._nx = NX_MPC
         f = self.model.rk4(c.rk4_steps_per_node) if full else reduced_model(self.drone).rk4(c.rk4_steps_per_node)
         q = np.concatenate((np.full(3, c.q_position_per_m2), np.full(3, c.q_velocity_per_m2ps2), np.full(4, c.q_attitude),
@@ -197,7 +205,7 @@ class TrackingMPC(_OCPController):
         self._lbg, self._ubg = np.concatenate(lbg), np.concatenate(ubg)
         self._node_t = np.arange(n + 1) * c.node_dt_s
 
-    def _pack(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:  # noqa: D102
+    def _pack(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
         n = us.shape[0]
         parts = [xs[0]]
         for k in range(n):
@@ -206,7 +214,7 @@ class TrackingMPC(_OCPController):
 
     def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = self.config.horizon_nodes
-        NX_MPC = self._nx  # noqa: N806
+        NX_MPC = self._nx
         stride = NX_MPC + NU
         xs = np.stack([w[k * stride : k * stride + NX_MPC] for k in range(n + 1)])
         us = np.stack([w[k * stride + NX_MPC : k * stride + NX_MPC + NU] for k in range(n)])
@@ -216,7 +224,7 @@ class TrackingMPC(_OCPController):
         xr, ur = self.reference.sample(t_s + self._node_t)
         if self._nx == 14:  # the reduced model
             x0, xr = reduce_state(x0, self.model.mass_kg), reduce_state(xr, self.model.mass_kg)
-        NX_MPC = self._nx  # noqa: N806
+        NX_MPC = self._nx
         ur = ur[:-1]
         # quaternion signs: the reference's hemisphere follows the predicted state
         sign = np.where(np.sum(xr[:, 6:10] * x0[6:10], 1) < 0, -1.0, 1.0)

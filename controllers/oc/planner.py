@@ -20,10 +20,10 @@ Formulation (segment times, as in the "equivalent formulation" of Foehn et al. 2
 from __future__ import annotations
 
 import hashlib
-import re
 import json
 import logging
 import math
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +33,7 @@ import casadi as ca
 import numpy as np
 
 from controllers.oc.config import PlannerConfig
-from controllers.oc.model import NX, NU, CommandModel, body_rates_between, command_model, quat_from_z_yaw
+from controllers.oc.model import NU, NX, CommandModel, body_rates_between, command_model, quat_from_z_yaw
 from controllers.oc.reference import Reference
 from sim.drone import DroneSpec
 from sim.errors import SolverFailedError

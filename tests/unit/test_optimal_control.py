@@ -15,7 +15,7 @@ from controllers.oc.planner import InfeasiblePlanError, cache_key, plan_cached
 from controllers.oc.reference import Reference
 from sim.drone import load_drone
 from sim.errors import SolverFailedError
-from sim.quadrotor import make_params, hover_state, step
+from sim.quadrotor import hover_state, make_params, step
 from sim.track import TrackSpec
 
 SMALL_TRACK = {
@@ -129,7 +129,7 @@ def test_reference_file_is_the_tracking_rewards_format(reference):
 
 @pytestmark_slow
 def test_cached_trajectory_is_reused_and_a_changed_input_replans(reference, small_track, drone, cache, monkeypatch):
-    import controllers.oc.planner as planner
+    from controllers.oc import planner
 
     assert reference.meta["cache_hit"] is False
     started = time.perf_counter()
