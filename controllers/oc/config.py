@@ -87,9 +87,10 @@ class _MPCBase(_Strict):
 class MPCConfig(_MPCBase):
     """Trajectory-tracking MPC: quadratic cost on the deviation from the time-indexed reference."""
 
-    model: Literal["reduced", "full"] = "reduced"
-    """reduced: 14 states (rate loop and collective lag, controllers.oc.model.reduced_model);
-    full: the planner's 17-state model (motors, exact rate controller), ~2x the solve time."""
+    model: Literal["reduced", "full"] = "full"
+    """full: the planner's 17-state model (motors, exact rate controller): tracks split_s's first lap
+    to 2 cm; reduced: 14 states (rate loop and collective lag, controllers.oc.model.reduced_model),
+    cheaper per iteration but its neglected motor lag makes it lose the reference after two gates."""
 
     q_position_per_m2: NonNegative = 200.0
     q_velocity_per_m2ps2: NonNegative = 2.0
