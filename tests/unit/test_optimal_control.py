@@ -206,6 +206,7 @@ def _inputs(env):
     return ControllerInput(env.observe(), env.state, env.next_gate, env.t_s)
 
 
+@pytest.mark.slow  # ~120 solves: 5-25 s on the shared 2-core machine
 def test_tracking_mpc_holds_a_hover_reference_through_the_delay(hover_env):
     from controllers.base import Controller
     from controllers.oc.config import MPCConfig
@@ -227,6 +228,7 @@ def test_tracking_mpc_holds_a_hover_reference_through_the_delay(hover_env):
     assert (np.linalg.norm(env.state.p_world_m.numpy() - start, axis=1) < 0.15).all()
 
 
+@pytest.mark.slow  # builds two MPCs: 3-9 s
 def test_solver_failure_raises_a_typed_error_or_falls_back(hover_env):
     from controllers.oc.config import MPCConfig
     from controllers.oc.mpc import TrackingMPC
