@@ -25,8 +25,6 @@ from sim import quadrotor
 from sim.quadrotor import QuadParams, QuadState
 
 StepFn = Callable[[QuadParams, QuadState, torch.Tensor], QuadState]
-_N_PARAMS = len(QuadParams._fields)
-_N_STATE = len(QuadState._fields)
 
 
 def cache_dir() -> Path:
@@ -56,13 +54,14 @@ def compile_step(
 
 
 class _FlatStep(torch.nn.Module):
-    def __init__(self, bound: Callable[..., QuadState]) -> None:
+    def __init__(self, bound: Callable[..., QuadState], params_type: type = QuadParams, state_type: type = QuadState) -> None:
         super().__init__()
-        self.bound = bound
+        self.bound, self.params_type, self.state_type = bound, params_type, state_type
 
     def forward(self, *flat: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        params = QuadParams(*flat[:_N_PARAMS])
-        state = QuadState(*flat[_N_PARAMS : _N_PARAMS + _N_STATE])
+        n_params, n_state = len(self.params_type._fields), len(self.state_type._fields)
+        params = self.params_type(*flat[:n_params])
+        state = self.state_type(*flat[n_params : n_params + n_state])
         return tuple(self.bound(params, state, flat[-1]))
 
 
@@ -76,6 +75,7 @@ def _aot_step(
     flat = tuple(t.contiguous() for t in (*example[0], *example[1], example[2]))  # strides get baked in
     digest = hashlib.sha256()
     digest.update(inspect.getsource(inspect.getmodule(model_step) or quadrotor).encode())
+    digest.update(inspect.getsource(quadrotor).encode())  # models build on its kernels
     digest.update(torch.__version__.encode())
     digest.update(f"{key}-contiguous".encode())
     for t in flat:
@@ -83,14 +83,15 @@ def _aot_step(
     path = cache_dir() / f"step-{digest.hexdigest()[:20]}.pt2"
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
-        program = torch.export.export(_FlatStep(bound), flat)
+        program = torch.export.export(_FlatStep(bound, type(example[0]), type(example[1])), flat)
         tmp = path.with_suffix(f".tmp{os.getpid()}.pt2")
         torch._inductor.aoti_compile_and_package(program, package_path=str(tmp))  # noqa: SLF001
         tmp.replace(path)
     run = torch._inductor.aoti_load_package(str(path)).loader.run  # noqa: SLF001 - skips pytree handling
+    state_type = type(example[1])
 
     def step(params: QuadParams, state: QuadState, command: torch.Tensor) -> QuadState:
         # the library assumes the example's (contiguous) strides: slices of a batch must be copied
-        return QuadState(*run([t.contiguous() for t in (*params, *state, command)]))
+        return state_type(*run([t.contiguous() for t in (*params, *state, command)]))
 
     return step

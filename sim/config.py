@@ -91,8 +91,35 @@ class RewardConfig(_Strict):
     """Added at every gate passed (0 in the study)."""
 
 
+SCALED_PARAMS: dict[str, tuple[str, ...]] = {
+    "motor_time_constant_scale": ("motor_time_constant_s",),
+    "air_density_scale": ("air_density_kgpm3",),
+    "rotor_radius_scale": ("rotor_radius_m",),
+    "rotor_solidity_scale": ("rotor_solidity",),
+    "rotor_pitch_scale": ("rotor_root_pitch_rad",),
+    "rotor_twist_scale": ("rotor_twist_rad",),
+    "rotor_lift_slope_scale": ("rotor_lift_slope_per_rad",),
+    "rotor_drag_scale": ("rotor_drag_coef_min", "rotor_drag_coef_per_rad2"),
+    "quadratic_drag_scale": ("quadratic_drag_coef_nspm2",),
+    "motor_speed_per_volt_scale": ("motor_speed_per_volt_radps",),
+    "motor_efficiency_scale": ("motor_efficiency",),
+    "avionics_power_scale": ("avionics_power_w",),
+    "battery_resistance_scale": ("battery_series_resistance_ohm", "battery_rc_resistance_ohm"),
+    "battery_capacity_scale": ("battery_capacity_ah",),
+    "battery_time_constant_scale": ("battery_rc_time_constant_s",),
+}
+"""Randomisation keys that multiply model parameters (one factor per env for all the fields named),
+after thrust_scale, drag_scale, mass_scale and delay_s, in this order."""
+VALUE_PARAMS: dict[str, str] = {"battery_initial_soc": "battery_initial_soc"}
+"""Randomisation keys whose sample replaces a model parameter."""
+
+
 class RandomizationConfig(_Strict):
-    """Per-env uniform samples, redrawn at every reset of that env; null keeps the nominal value."""
+    """Per-env uniform samples, redrawn at every reset of that env; null keeps the nominal value.
+
+    The keys after delay_s apply to the models whose parameters they name (``realistic``; the
+    motor time constant to every model): a key a model lacks is rejected with the config.
+    """
 
     thrust_scale: Range | None = None
     """True thrust / commanded thrust (thrust-map error), e.g. [0.9, 1.1]."""
@@ -102,8 +129,42 @@ class RandomizationConfig(_Strict):
     """Multiplier of the true mass; the low-level controller keeps the nominal mass."""
     delay_s: Range | None = None
     """Actuation delay in seconds, replacing physics.delay_s."""
+    motor_time_constant_scale: Range | None = None
+    """Multiplier of the motors' time constant (thrust in nominal, speed in realistic)."""
+    air_density_scale: Range | None = None
+    """realistic: multiplier of the air density (altitude, temperature)."""
+    rotor_radius_scale: Range | None = None
+    rotor_solidity_scale: Range | None = None
+    rotor_pitch_scale: Range | None = None
+    """realistic: multiplier of the blades' root pitch theta0."""
+    rotor_twist_scale: Range | None = None
+    rotor_lift_slope_scale: Range | None = None
+    rotor_drag_scale: Range | None = None
+    """realistic: multiplier of the blades' profile-drag polar (both coefficients)."""
+    quadratic_drag_scale: Range | None = None
+    """realistic: multiplier of the body's quadratic drag."""
+    motor_speed_per_volt_scale: Range | None = None
+    """realistic: multiplier of the motors' full-throttle speed per volt (the flight controller keeps
+    the nominal value in its thrust map)."""
+    motor_efficiency_scale: Range | None = None
+    avionics_power_scale: Range | None = None
+    battery_resistance_scale: Range | None = None
+    """realistic: multiplier of the pack's series and RC resistances (a worn pack: > 1)."""
+    battery_capacity_scale: Range | None = None
+    """realistic: multiplier of the pack's capacity (a worn pack: < 1)."""
+    battery_time_constant_scale: Range | None = None
+    """realistic: multiplier of the RC branch's time constant."""
+    battery_initial_soc: Range | None = None
+    """realistic: state of charge at reset, in [0, 1] (0.5: a half-empty pack)."""
 
-    @field_validator("thrust_scale", "drag_scale", "mass_scale")
+    @field_validator("battery_initial_soc")
+    @classmethod
+    def _soc(cls, value: Range | None) -> Range | None:
+        if value is not None and (value.low < 0 or value.high > 1):
+            raise ValueError("states of charge must lie in [0, 1]")
+        return value
+
+    @field_validator("thrust_scale", "drag_scale", "mass_scale", *SCALED_PARAMS)
     @classmethod
     def _positive(cls, value: Range | None) -> Range | None:
         if value is not None and value.low <= 0:
@@ -191,6 +252,23 @@ class RacingConfig(_Strict):
     randomize: RandomizationConfig = RandomizationConfig()
     initial_state: InitialStateConfig = InitialStateConfig()
     observation: ObservationConfig = ObservationConfig()
+
+    @model_validator(mode="after")
+    def _fits_model(self) -> RacingConfig:
+        from sim.models import MODELS  # late: models import the physics
+
+        model = MODELS.get(self.model)
+        if self.physics.integrator not in model.integrators:
+            raise ValueError(f"model {self.model!r} supports physics.integrator {list(model.integrators)}, "
+                             f"not {self.physics.integrator!r}")
+        fields = set(model.params_type._fields)
+        for key in (*SCALED_PARAMS, *VALUE_PARAMS):
+            if getattr(self.randomize, key) is None:
+                continue
+            needed = SCALED_PARAMS.get(key) or (VALUE_PARAMS[key],)
+            if not fields.issuperset(needed):
+                raise ValueError(f"randomize.{key} does not apply to model {self.model!r} (it has no {needed[0]})")
+        return self
 
     @property
     def max_delay_s(self) -> float:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from itertools import pairwise
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -30,6 +31,71 @@ class RotorSpec(_Strict):
         return 1.0 if self.spin == "cw" else -1.0
 
 
+class RotorAeroSpec(_Strict):
+    """One propeller for blade-element momentum theory (sim.realistic); every rotor is the same."""
+
+    radius_m: PositiveFloat
+    solidity: PositiveFloat
+    """Blade area / disc area."""
+    root_pitch_deg: PositiveFloat
+    """Blade pitch theta0 of the linear-twist law theta(r) = theta0 + twist * r / R."""
+    twist_deg: float
+    """Pitch change from root to tip (theta_tw, negative = washout)."""
+    lift_slope_per_rad: PositiveFloat
+    drag_coef_min: Annotated[float, Field(ge=0)]
+    """Profile drag coefficient at zero angle of attack."""
+    drag_coef_per_rad2: Annotated[float, Field(ge=0)]
+    """Profile drag growth with the square of the 3/4-radius angle of attack: cd = min + this * alpha^2."""
+    air_density_kgpm3: PositiveFloat
+
+
+class BodyDragSpec(_Strict):
+    linear_coef_nspm: tuple[Annotated[float, Field(ge=0)], ...] = Field(min_length=3, max_length=3)
+    """Body-frame linear drag (the rotors' own drag is modelled apart, as H-force)."""
+    quadratic_coef_nspm2: tuple[Annotated[float, Field(ge=0)], ...] = Field(min_length=3, max_length=3)
+    """Body-frame quadratic drag, F = -c v |v| per axis (1/2 rho Cd A)."""
+
+
+class MotorSpec(_Strict):
+    """The motors' speed per pack volt is not given: it is derived so that full throttle on a static
+    rotor, drawing from a fresh pack (full charge, RC branch relaxed), gives thrust_max_per_motor_n."""
+
+    efficiency: Annotated[float, Field(gt=0, le=1)]
+    """Shaft power / electrical power (motor and ESC)."""
+    avionics_power_w: Annotated[float, Field(ge=0)]
+    """Electrical power drawn besides the motors (flight controller, receiver, camera, VTX)."""
+
+
+class BatterySpec(_Strict):
+    cells: Annotated[int, Field(ge=1, le=14)]
+    """LiPo cells in series."""
+    capacity_ah: PositiveFloat
+    ocv_coefs_v: tuple[float, float, float, float]
+    """Open-circuit cell voltage c0 + c1 d + c2 d^2 + c3 d^3 of the depth of discharge d in [0, 1]
+    (consumed charge / capacity)."""
+    series_resistance_ohm_per_cell: PositiveFloat
+    rc_resistance_ohm_per_cell: Annotated[float, Field(ge=0)]
+    rc_time_constant_s: PositiveFloat
+    initial_state_of_charge: Annotated[float, Field(ge=0, le=1)] = 1.0
+
+    @model_validator(mode="after")
+    def _discharge_curve(self) -> BatterySpec:
+        c0, c1, c2, c3 = self.ocv_coefs_v
+        values = [c0 + c1 * d + c2 * d * d + c3 * d**3 for d in (i / 100 for i in range(101))]
+        if min(values) <= 0 or any(b > a + 1e-9 for a, b in pairwise(values)):
+            raise ValueError("the open-circuit voltage must be positive and non-increasing over d in [0, 1]")
+        return self
+
+
+class RealisticSpec(_Strict):
+    """The realistic model's parameters (sim.realistic): rotors, body drag, motors, battery."""
+
+    rotor: RotorAeroSpec
+    body_drag: BodyDragSpec
+    motor: MotorSpec
+    battery: BatterySpec
+
+
 class DroneSpec(_Strict):
     name: str
     description: str = ""
@@ -44,6 +110,8 @@ class DroneSpec(_Strict):
     body_rate_limit_radps: Vec3Positive
     rate_controller_gain_per_s: Vec3Positive
     collision_radius_m: Annotated[float, Field(ge=0)] = 0.15
+    realistic: RealisticSpec | None = None
+    """Parameters of the realistic model (BEM rotors, motors, battery); absent: nominal model only."""
 
     @model_validator(mode="after")
     def _check_geometry(self) -> DroneSpec:

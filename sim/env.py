@@ -90,7 +90,8 @@ class RacingEnv:
         example = None
         if mode == "aot":
             zeros = torch.zeros(num_envs, 3, dtype=dtype, device=self.device)
-            probe = hover_state(self.nominal_params, zeros, zeros[:, 0], history=self.history)
+            probe = self.model.initial_state(hover_state(self.nominal_params, zeros, zeros[:, 0], history=self.history),
+                                             self.nominal_params)
             example = (self.nominal_params, probe, probe.command_history[:, 0])
         physics_step = compile_step(
             self.model.step,
@@ -142,7 +143,8 @@ class RacingEnv:
         first = self.state is None or self.race is None
         new_params = randomize(self.nominal_params, self.config.randomize, self.generator)
         starts = sample_starts(
-            self.config.initial_state, self.track, new_params, self.buffer, history=self.history, generator=self.generator
+            self.config.initial_state, self.track, new_params, self.buffer, history=self.history, generator=self.generator,
+            extend_state=self.model.extend_state,
         )
         n, zero = self.num_envs, torch.zeros(self.num_envs, dtype=self.dtype, device=self.device)
         fresh = RaceState(

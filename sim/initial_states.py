@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
@@ -124,8 +125,28 @@ def sample_starts(
     *,
     history: int,
     generator: torch.Generator,
+    extend_state: Callable[[QuadState, object], object] | None = None,
 ) -> StartStates:
-    """A start for every env, drawn from the configured mix of start kinds."""
+    """A start for every env, drawn from the configured mix of start kinds.
+
+    ``extend_state(quad_state, params)`` (a model's, :attr:`sim.models.DynamicsModel.extend_state`)
+    turns the starts, drawn as QuadStates, into the model's states.
+    """
+    starts = _sample_quad_starts(config, track, params, buffer, history=history, generator=generator)
+    if extend_state is None:
+        return starts
+    return starts._replace(state=extend_state(starts.state, params))
+
+
+def _sample_quad_starts(
+    config: InitialStateConfig,
+    track: TrackGeometry,
+    params: QuadParams,
+    buffer: GatePassBuffer | None,
+    *,
+    history: int,
+    generator: torch.Generator,
+) -> StartStates:
     use_buffer = buffer is not None and buffer.size >= config.buffer_min_size and config.buffer_weight > 0
     weights = [config.race_start_weight, config.segment_weight, config.buffer_weight if use_buffer else 0.0]
     kinds = [w > 0 for w in weights]

@@ -7,8 +7,8 @@ signals it produces and, where it has one, its CasADi twin.
     values = model.telemetry(params, state)      # {signal name: [N] or [N, k] tensor}
 
 Code outside a model reads its state through :meth:`DynamicsModel.telemetry` (named signals,
-:mod:`sim.signals`), never by position. The realistic model (BEM rotors, battery) registers here
-when it exists, producing the battery signals too.
+:mod:`sim.signals`), never by position. The realistic model (BEM rotors, voltage-limited
+motors, battery; sim.realistic) produces the battery signals too.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from typing import Any
 
 from torch import Tensor
 
-from sim import quadrotor
+from sim import quadrotor, realistic
 from sim.registry import NameRegistry
 from sim.signals import TELEMETRY
 
@@ -40,6 +40,15 @@ class DynamicsModel:
     """``telemetry(params, state)``: the produced signals of a batched state."""
     symbolic: Callable[[Any], Any] | None = None
     """``symbolic(params)``: the CasADi twin ``Function(x, u -> xdot)`` (casadi imported when called)."""
+    extend_state: Callable[[Any, Any], Any] | None = None
+    """``extend_state(quad_state, params) -> state``: the model's state from a
+    :class:`~sim.quadrotor.QuadState` (hover starts, buffer samples); None: the state is a QuadState."""
+    integrators: tuple[str, ...] = ("euler", "rk4")
+    """The ``physics.integrator`` values its step supports."""
+
+    def initial_state(self, quad_state: Any, params: Any) -> Any:
+        """This model's state for a QuadState (its first fields)."""
+        return quad_state if self.extend_state is None else self.extend_state(quad_state, params)
 
     def __post_init__(self) -> None:
         unknown = [name for name in self.signals if name not in TELEMETRY]
@@ -73,4 +82,14 @@ MODELS.register("nominal", DynamicsModel(
     make_params=quadrotor.make_params, step=quadrotor.step,
     signals=("position_m", "velocity_mps", "orientation_xyzw", "body_rates_radps", "motor_thrust_n", "motor_throttle"),
     telemetry=_nominal_telemetry, symbolic=_nominal_symbolic,
+))
+MODELS.register("realistic", DynamicsModel(
+    name="realistic",
+    description="BEM rotors (Glauert inflow, H-force, torque), voltage-limited motors, Thevenin battery, "
+                "linear + quadratic body drag (sim.realistic)",
+    params_type=realistic.RealisticParams, state_type=realistic.RealisticState,
+    make_params=realistic.make_params, step=realistic.step,
+    signals=("position_m", "velocity_mps", "orientation_xyzw", "body_rates_radps", "motor_thrust_n", "motor_throttle",
+             "battery_voltage_v", "battery_current_a"),
+    telemetry=realistic.telemetry, extend_state=realistic.extend_state, integrators=("euler",),
 ))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from sim.config import Range, RandomizationConfig
+from sim.config import SCALED_PARAMS, VALUE_PARAMS, RandomizationConfig, Range
 from sim.quadrotor import QuadParams
 
 
@@ -36,4 +36,24 @@ def randomize(
         params = params._replace(mass_kg=nominal.mass_kg * uniform(config.mass_scale, n, nominal.mass_kg, generator))
     if config.delay_s is not None:
         params = params._replace(delay_s=uniform(config.delay_s, n, nominal.delay_s, generator))
+    for key, fields in SCALED_PARAMS.items():  # model parameters (realistic), one factor per env and key
+        value = getattr(config, key)
+        if value is None:
+            continue
+        _check_fields(params, key, fields)
+        scale = uniform(value, n, nominal.mass_kg, generator)
+        params = params._replace(**{
+            f: getattr(nominal, f) * scale.view(-1, *([1] * (getattr(nominal, f).dim() - 1))) for f in fields
+        })
+    for key, field in VALUE_PARAMS.items():
+        value = getattr(config, key)
+        if value is not None:
+            _check_fields(params, key, (field,))
+            params = params._replace(**{field: uniform(value, n, getattr(nominal, field), generator)})
     return params
+
+
+def _check_fields(params: object, key: str, fields: tuple[str, ...]) -> None:
+    missing = [f for f in fields if f not in type(params)._fields]
+    if missing:
+        raise ValueError(f"randomize.{key} does not apply to {type(params).__name__} (it has no {missing[0]})")

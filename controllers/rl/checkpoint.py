@@ -19,7 +19,6 @@ from controllers.rl.config import TrainConfig
 from controllers.rl.policy import ActorCritic
 from sim.env import RacingEnv
 from sim.errors import BadInputError
-from sim.quadrotor import QuadParams, QuadState
 from sim.race import RaceState
 
 FORMAT = "racing-ppo-checkpoint/1"
@@ -98,8 +97,8 @@ def env_state(env: RacingEnv, observation: Tensor) -> dict[str, Any]:
 
 
 def restore_env(env: RacingEnv, state: dict[str, Any]) -> Tensor:
-    env.params = QuadParams(*state["params"])
-    env.state = QuadState(*state["quad"])
+    env.params = env.model.params_type(*state["params"])
+    env.state = env.model.state_type(*state["quad"])
     env.race = RaceState(*state["race"])
     env.generator.set_state(state["generator"])
     if env.buffer is not None and state["buffer"] is not None:
