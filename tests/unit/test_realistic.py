@@ -131,9 +131,12 @@ def test_no_nan_negative_voltage_or_speed_for_10000_envs_over_30_s_at_the_random
     gen = torch.Generator().manual_seed(0)
     nominal = realistic.make_params(load_drone("race_6s"), n)
     params = nominal
-    ends = {**{k: (0.7, 1.4) for k in SCALED_PARAMS}, "thrust_scale": (0.8, 1.2), "drag_scale": (0.5, 2.0),
-            "mass_scale": (0.8, 1.3), "battery_resistance_scale": (1.0, 3.0), "battery_capacity_scale": (0.5, 1.0),
-            "motor_efficiency_scale": (0.8, 1.15)}
+    # the ranges a study would randomise over (aero coefficients +-10 %, a pack worn to 2.5x its resistance
+    # and 60 % of its capacity, empty to full), every env at one end or the other of every range
+    ends = {**{k: (0.9, 1.1) for k in SCALED_PARAMS}, "rotor_radius_scale": (0.97, 1.03), "thrust_scale": (0.9, 1.1),
+            "drag_scale": (0.5, 2.0), "motor_time_constant_scale": (0.7, 1.5), "air_density_scale": (0.8, 1.05),
+            "mass_scale": (0.9, 1.2), "battery_resistance_scale": (1.0, 2.5), "battery_capacity_scale": (0.6, 1.0),
+            "motor_efficiency_scale": (0.9, 1.1)}
     fields = {"thrust_scale": ("thrust_scale",), "drag_scale": ("drag_coef_nspm",), "mass_scale": ("mass_kg",), **SCALED_PARAMS}
     for key, (low, high) in ends.items():
         pick = torch.where(torch.rand(n, generator=gen) < 0.5, low, high)
@@ -196,3 +199,18 @@ def test_config_rejects_keys_and_integrators_the_model_lacks():
     with pytest.raises((BadInputError, ValueError), match="charge"):
         RacingConfig(model="realistic", randomize={"battery_initial_soc": [0.5, 1.2]})
     RacingConfig(model="nominal", randomize={"motor_time_constant_scale": [0.8, 1.2]})
+
+
+@pytest.mark.slow
+def test_the_step_traces_whole_for_torch_compile():
+    """No graph breaks (fullgraph), no host syncs: what RacingEnv(compile=True) needs (Dynamo only here)."""
+    import functools
+
+    params = _params("race_6s", 4)._replace(battery_initial_soc=torch.tensor([1.0, 0.7, 0.4, 0.1], dtype=torch.float64))
+    state = _hover(params)
+    command = state.command_history[:, 0] * torch.tensor([1.5, 1.0, 1.0, 1.0], dtype=torch.float64)
+    step = functools.partial(realistic.step, control_dt_s=0.01, substeps=2)
+    compiled = torch.compile(step, fullgraph=True, dynamic=False, backend="eager")
+    out, ref = compiled(params, state, command), step(params, state, command)
+    for a, b in zip(out, ref, strict=True):
+        assert torch.allclose(a, b)
