@@ -19,9 +19,9 @@ import torch
 if __name__ == "__main__":  # run as a script from the repository root
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sim import quadrotor, realistic  # noqa: E402
-from sim.drone import load_drone  # noqa: E402
-from sim.race import StepInfo  # noqa: E402
+from sim import quadrotor, realistic
+from sim.drone import load_drone
+from sim.race import StepInfo
 
 
 def dash_command(params: realistic.RealisticParams, state: realistic.RealisticState, go: torch.Tensor,
@@ -42,7 +42,7 @@ def dash_command(params: realistic.RealisticParams, state: realistic.RealisticSt
 
 
 def fly_dash(params: realistic.RealisticParams, *, seconds: float = 3.0, control_dt_s: float = 0.01, substeps: int = 4,
-             on_step=None) -> dict[str, float]:  # noqa: ANN001
+             on_step=None) -> dict[str, float]:
     """Fly the dash from hover at 5 m; returns top speed (km/h), peak acceleration and specific force (g)."""
     n = params.num_envs
     zeros = torch.zeros(n, 3, dtype=params.mass_kg.dtype)
@@ -54,7 +54,7 @@ def fly_dash(params: realistic.RealisticParams, *, seconds: float = 3.0, control
     go = torch.zeros(n, dtype=torch.bool)
     top, peak_accel, peak_force = 0.0, 0.0, 0.0
     gravity = torch.tensor([0.0, 0.0, 9.81], dtype=zeros.dtype)
-    for _ in range(int(round(seconds / control_dt_s))):
+    for _ in range(round(seconds / control_dt_s)):
         command, go = dash_command(params, state, go)
         v0 = state.v_world_mps
         state = realistic.step(params, state, command, control_dt_s=control_dt_s, substeps=substeps)
@@ -97,7 +97,7 @@ def main() -> None:
                            load_track("split_s"), control_dt_s=0.01, model="realistic")
     steps = [0]
 
-    def log(state, command) -> None:  # noqa: ANN001
+    def log(state, command) -> None:
         if command is None:
             logger.log_reset(state, params)
             return

@@ -38,6 +38,7 @@ the observation and the gate-pass buffer keep working. :func:`extend_state` turn
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -218,7 +219,7 @@ def _static_voltage(params: RealisticParams, speed: Tensor) -> Tensor:
     """[N] terminal voltage at the initial charge (RC relaxed) with the rotors at ``speed`` in still air."""
     c = _real_consts(params)
     thrust = static_thrust_coef(params)[:, None] * speed * speed
-    vi = torch.sqrt(thrust / (c.thrust_scale * 2 * c.rho_a))
+    vi = torch.sqrt(thrust / (c.thrust_scale * 2 * c.rho_a)[:, None])
     zero = torch.zeros_like(params.mass_kg)
     rot = _rotors(c, speed, vi, zero, zero, zero, NEWTON_ITERATIONS)
     charge = (1 - params.battery_initial_soc) * params.battery_capacity_ah
@@ -227,63 +228,61 @@ def _static_voltage(params: RealisticParams, speed: Tensor) -> Tensor:
 
 
 # --- kernels -----------------------------------------------------------------------------------
-# Rotor quantities are [N, 4] tensors, per-env constants [N] (broadcast as [N, 1]), the rigid body
-# per-component [N] tensors as in sim.quadrotor: elementwise throughout, so torch.compile fuses it.
+# Everything per component, [N] tensors (one per rotor, per axis), as in sim.quadrotor: no output
+# element depends on another column, so torch.compile fuses a control step into one loop over the
+# envs (with [N, 4] rotor tensors and sums over rotors it recomputed chains: 13.6 k env-steps/s).
 
 
 class _Consts(NamedTuple):
-    rho_a: Tensor  # [N, 1] air density * disc area
-    radius: Tensor  # [N, 1]
-    b: Tensor  # [N, 1] sigma a / 2
-    sigma: Tensor  # [N, 1]
-    theta0: Tensor  # [N, 1]
-    theta_tw: Tensor  # [N, 1]
-    theta_34: Tensor  # [N, 1] pitch at 3/4 radius
-    cd_min: Tensor  # [N, 1]
-    cd_2: Tensor  # [N, 1]
-    thrust_scale: Tensor  # [N, 1]
-    yaw_sign: Tensor  # [N, 4]
-    alloc_roll: Tensor  # [N, 4]
-    alloc_pitch: Tensor  # [N, 4]
+    rho_a: Tensor  # [N] air density * disc area
+    radius: Tensor
+    b: Tensor  # sigma a / 2
+    sigma: Tensor
+    theta0: Tensor
+    theta_tw: Tensor
+    theta_34: Tensor  # pitch at 3/4 radius
+    cd_min: Tensor
+    cd_2: Tensor
+    thrust_scale: Tensor
+    yaw_sign: tuple[Tensor, ...]  # per rotor
+    alloc_roll: tuple[Tensor, ...]
+    alloc_pitch: tuple[Tensor, ...]
     quad_drag: tuple[Tensor, Tensor, Tensor]
-    kv: Tensor  # [N, 1]
-    efficiency: Tensor  # [N]
-    avionics: Tensor  # [N]
-    map_coef: Tensor  # [N, 1]
-    map_kv: Tensor  # [N, 1]
-    cells: Tensor  # [N]
-    capacity: Tensor  # [N]
+    kv: Tensor
+    efficiency: Tensor
+    avionics: Tensor
+    map_coef: Tensor
+    map_kv: Tensor
+    cells: Tensor
+    capacity: Tensor
     ocv: tuple[Tensor, Tensor, Tensor, Tensor]
-    r0: Tensor  # [N]
-    r1: Tensor  # [N]
-    tau1: Tensor  # [N]
+    r0: Tensor
+    r1: Tensor
+    tau1: Tensor
 
 
 def _real_consts(params: RealisticParams) -> _Consts:
-    def col(t: Tensor) -> Tensor:
-        return t[:, None]
-
     r = params.rotor_radius_m
     return _Consts(
-        rho_a=col(params.air_density_kgpm3 * math.pi * r * r),
-        radius=col(r),
-        b=col(0.5 * params.rotor_solidity * params.rotor_lift_slope_per_rad),
-        sigma=col(params.rotor_solidity),
-        theta0=col(params.rotor_root_pitch_rad),
-        theta_tw=col(params.rotor_twist_rad),
-        theta_34=col(params.rotor_root_pitch_rad + 0.75 * params.rotor_twist_rad),
-        cd_min=col(params.rotor_drag_coef_min),
-        cd_2=col(params.rotor_drag_coef_per_rad2),
-        thrust_scale=col(params.thrust_scale),
-        yaw_sign=params.rotor_yaw_sign,
-        alloc_roll=params.allocation[:, 1],
-        alloc_pitch=params.allocation[:, 2],
+        rho_a=params.air_density_kgpm3 * math.pi * r * r,
+        radius=r,
+        b=0.5 * params.rotor_solidity * params.rotor_lift_slope_per_rad,
+        sigma=params.rotor_solidity,
+        theta0=params.rotor_root_pitch_rad,
+        theta_tw=params.rotor_twist_rad,
+        theta_34=params.rotor_root_pitch_rad + 0.75 * params.rotor_twist_rad,
+        cd_min=params.rotor_drag_coef_min,
+        cd_2=params.rotor_drag_coef_per_rad2,
+        thrust_scale=params.thrust_scale,
+        yaw_sign=tuple(params.rotor_yaw_sign.unbind(-1)),
+        alloc_roll=tuple(params.allocation[:, 1].unbind(-1)),
+        alloc_pitch=tuple(params.allocation[:, 2].unbind(-1)),
         quad_drag=tuple(params.quadratic_drag_coef_nspm2.unbind(-1)),
-        kv=col(params.motor_speed_per_volt_radps),
+        kv=params.motor_speed_per_volt_radps,
         efficiency=params.motor_efficiency,
         avionics=params.avionics_power_w,
-        map_coef=col(params.map_thrust_coef_nps2),
-        map_kv=col(params.map_speed_per_volt_radps),
+        map_coef=params.map_thrust_coef_nps2,
+        map_kv=params.map_speed_per_volt_radps,
         cells=params.battery_cells,
         capacity=params.battery_capacity_ah,
         ocv=tuple(params.battery_ocv_coefs_v.unbind(-1)),
@@ -293,35 +292,34 @@ def _real_consts(params: RealisticParams) -> _Consts:
     )
 
 
-class _Rotors(NamedTuple):
-    thrust: Tensor  # [N, 4] N
-    power: Tensor  # [N, 4] shaft power, W (>= 0)
-    torque: Tensor  # [N, 4] drag torque magnitude, N m
-    h_coef: Tensor  # [N, 4] H-force per m/s of in-plane airspeed, N s/m
-    induced: Tensor  # [N, 4] v_i, m/s
+class _Rotor(NamedTuple):
+    thrust: Tensor  # N
+    power: Tensor  # shaft power, W (>= 0)
+    torque: Tensor  # drag torque magnitude, N m
+    h_coef: Tensor  # H-force per m/s of in-plane airspeed, N s/m
+    induced: Tensor  # v_i, m/s
 
 
-def _rotors(c: _Consts, speed: Tensor, induced: Tensor, vbx: Tensor, vby: Tensor, vbz: Tensor, iterations: int) -> _Rotors:
-    """BEM of the four rotors at speeds ``speed`` [N, 4] in the body airspeed (vbx, vby, vbz) [N].
+def _rotor(c: _Consts, speed: Tensor, induced: Tensor, vbx: Tensor, vby: Tensor, vbz: Tensor, iterations: int) -> _Rotor:
+    """BEM of one rotor at ``speed`` [N] in the body airspeed (vbx, vby, vbz) [N] (per env, elementwise).
 
     Written in velocities (U = w R, lambda U = V_z + v_i, mu U = V_xy), so nothing divides by the
     rotor speed: T / (rho A) = b [theta0 (U^2/3 + V_xy^2/2) + theta_tw (U^2 + V_xy^2)/4 - (V_z + v_i) U / 2].
     """
     u = speed * c.radius
     u2 = u * u
-    vxy2 = (vbx * vbx + vby * vby)[:, None]
+    vxy2 = vbx * vbx + vby * vby
     vxy2_e = torch.minimum(vxy2, u2)  # the advance-ratio terms are not extrapolated past mu = 1
-    vz = vbz[:, None]
     blade = c.b * (c.theta0 * (u2 / 3 + vxy2_e / 2) + c.theta_tw * (u2 + vxy2_e) / 4)
     half_bu = 0.5 * c.b * u
     vi = induced
     for _ in range(iterations):  # Newton on 2 v_i s - (blade - b U (V_z + v_i) / 2) = 0
-        lam = vz + vi
+        lam = vbz + vi
         s = torch.sqrt(vxy2 + lam * lam + _EPS_MPS2)
         f = 2 * vi * s - blade + half_bu * lam
         df = torch.maximum(2 * s + 2 * vi * lam / s + half_bu, s + half_bu)  # bounded in descent
         vi = (vi - f / df).clamp(0.0, MAX_INDUCED_MPS)
-    lam = vz + vi
+    lam = vbz + vi
     t_aero = c.rho_a * (blade - half_bu * lam).clamp_min(0.0)
     # profile drag from the polar at the 3/4-radius angle of attack
     alpha = (c.theta_34 - lam / (0.75 * u + 1e-3)).clamp(-MAX_ANGLE_OF_ATTACK_RAD, MAX_ANGLE_OF_ATTACK_RAD)
@@ -329,7 +327,13 @@ def _rotors(c: _Consts, speed: Tensor, induced: Tensor, vbx: Tensor, vby: Tensor
     power = (c.rho_a * c.sigma * cd / 8 * (u2 * u + 4.6 * u * vxy2_e) + t_aero * lam).clamp_min(0.0)
     torque = power / speed.clamp_min(1.0)
     h_coef = c.rho_a * (c.sigma * cd * u / 4 + c.b * c.theta0 * lam.clamp_min(0.0) / 2)
-    return _Rotors(c.thrust_scale * t_aero, power, torque, h_coef, vi)
+    return _Rotor(c.thrust_scale * t_aero, power, torque, h_coef, vi)
+
+
+def _rotors(c: _Consts, speed: Tensor, induced: Tensor, vbx: Tensor, vby: Tensor, vbz: Tensor, iterations: int) -> _Rotor:
+    """The four rotors of [N, 4] speeds and induced velocities: a _Rotor of [N, 4] tensors (outside the step)."""
+    out = [_rotor(c, speed[:, m], induced[:, m], vbx, vby, vbz, iterations) for m in range(4)]
+    return _Rotor(*(torch.stack(f, -1) for f in zip(*out, strict=True)))
 
 
 def _open_circuit_v(c: _Consts, charge_ah: Tensor) -> Tensor:
@@ -351,38 +355,40 @@ def _terminal(c: _Consts, v_oc: Tensor, v1: Tensor, power_w: Tensor) -> tuple[Te
 def _substep(
     k, c: _Consts, x: tuple, applied: tuple[Tensor, ...], h: float, decay_motor: Tensor, decay_rc: Tensor,
 ) -> tuple:
-    p, v, q, w, speed, vi, charge, v1, volt = x
+    p, v, q, w, speed, vi, charge, v1, volt = x  # speed, vi: tuples of 4 [N] (one per rotor)
     # flight controller: mixer within what full throttle gives at the measured voltage, then throttle
-    full_speed_map = c.map_kv[:, 0] * volt
-    f_avail = c.map_coef[:, 0] * full_speed_map * full_speed_map
-    f_cmd = torch.stack(_motor_commands(k._replace(f_max=torch.minimum(k.f_max, f_avail)), w, applied), -1)
-    throttle = (torch.sqrt(f_cmd / c.map_coef) / full_speed_map[:, None]).clamp(0.0, 1.0)
+    full_speed_map = c.map_kv * volt
+    f_avail = c.map_coef * full_speed_map * full_speed_map
+    f_cmd = _motor_commands(k._replace(f_max=torch.minimum(k.f_max, f_avail)), w, applied)
+    throttle = tuple((torch.sqrt(f / c.map_coef) / full_speed_map).clamp(0.0, 1.0) for f in f_cmd)
     # motors: first order towards throttle * speed per volt * pack voltage (exact step)
-    target = throttle * c.kv * volt[:, None]
-    speed = target + (speed - target) * decay_motor
+    full_speed = c.kv * volt
+    speed = tuple(u * full_speed + (om - u * full_speed) * decay_motor for u, om in zip(throttle, speed, strict=True))
     # rotors in the body-frame airspeed
     r = _rotation(*q)
     vb = (r[0] * v[0] + r[3] * v[1] + r[6] * v[2], r[1] * v[0] + r[4] * v[1] + r[7] * v[2],
           r[2] * v[0] + r[5] * v[1] + r[8] * v[2])
-    rot = _rotors(c, speed, vi, vb[0], vb[1], vb[2], NEWTON_ITERATIONS)
-    h_total = rot.h_coef.sum(-1)
+    rot = [_rotor(c, speed[m], vi[m], vb[0], vb[1], vb[2], NEWTON_ITERATIONS) for m in range(4)]
+    thrust = tuple(rm.thrust for rm in rot)
+    h_total = rot[0].h_coef + rot[1].h_coef + rot[2].h_coef + rot[3].h_coef
     qd = c.quad_drag
     fb = (
         -k.drag[0] * vb[0] - qd[0] * vb[0] * vb[0].abs() - h_total * vb[0],
         -k.drag[1] * vb[1] - qd[1] * vb[1] * vb[1].abs() - h_total * vb[1],
-        -k.drag[2] * vb[2] - qd[2] * vb[2] * vb[2].abs() + rot.thrust.sum(-1),
+        -k.drag[2] * vb[2] - qd[2] * vb[2] * vb[2].abs() + thrust[0] + thrust[1] + thrust[2] + thrust[3],
     )
     accel = (
         (r[0] * fb[0] + r[1] * fb[1] + r[2] * fb[2]) / k.mass,
         (r[3] * fb[0] + r[4] * fb[1] + r[5] * fb[2]) / k.mass,
         (r[6] * fb[0] + r[7] * fb[1] + r[8] * fb[2]) / k.mass - GRAVITY_MPS2,
     )
-    tau = ((c.alloc_roll * rot.thrust).sum(-1), (c.alloc_pitch * rot.thrust).sum(-1), (c.yaw_sign * rot.torque).sum(-1))
+    tau = (sum(c.alloc_roll[m] * thrust[m] for m in range(4)), sum(c.alloc_pitch[m] * thrust[m] for m in range(4)),
+           sum(c.yaw_sign[m] * rot[m].torque for m in range(4)))
     jw = (k.j[0] * w[0], k.j[1] * w[1], k.j[2] * w[2])
     gyro = _cross(w, jw)
     alpha = tuple((tau[i] - gyro[i]) / k.j[i] for i in range(3))
     # battery: electrical power -> terminal voltage, current, charge, RC branch
-    power = rot.power.sum(-1) / c.efficiency + c.avionics
+    power = (rot[0].power + rot[1].power + rot[2].power + rot[3].power) / c.efficiency + c.avionics
     v_oc = _open_circuit_v(c, charge)
     volt, current = _terminal(c, v_oc, v1, power)
     charge = charge + current * (h / 3600.0)
@@ -394,7 +400,7 @@ def _substep(
     w = tuple(w[i] + alpha[i] * h for i in range(3))
     dq = _quat_derivative(q, w)
     q = _normalised(tuple(q[i] + dq[i] * h for i in range(4)))
-    return (p, v, q, w, speed, rot.induced, charge, v1, volt), rot.thrust, throttle, current
+    return (p, v, q, w, speed, tuple(rm.induced for rm in rot), charge, v1, volt), thrust, throttle, current
 
 
 def step(
@@ -414,18 +420,19 @@ def step(
     index = delay_indices(params, control_dt_s=control_dt_s, substeps=substeps, history=history.shape[1])
     h = control_dt_s / substeps
     k, c = _consts(params), _real_consts(params)
-    decay_motor = torch.exp(-h / params.motor_time_constant_s)[:, None]
+    decay_motor = torch.exp(-h / params.motor_time_constant_s)
     decay_rc = torch.exp(-h / params.battery_rc_time_constant_s)
     x = (state.p_world_m.unbind(-1), state.v_world_mps.unbind(-1), state.q_world_from_body_xyzw.unbind(-1),
-         state.omega_body_radps.unbind(-1), state.motor_speed_radps, state.induced_velocity_mps,
+         state.omega_body_radps.unbind(-1), state.motor_speed_radps.unbind(-1), state.induced_velocity_mps.unbind(-1),
          state.battery_charge_used_ah, state.battery_rc_voltage_v, state.battery_voltage_v)
-    thrust, throttle, current = state.motor_thrust_n, state.motor_throttle, state.battery_current_a
+    thrust, throttle, current = state.motor_thrust_n.unbind(-1), state.motor_throttle.unbind(-1), state.battery_current_a
     for j in range(substeps):
         applied = torch.gather(history, 1, index[:, j, None, None].expand(-1, 1, 4))[:, 0].unbind(-1)
         x, thrust, throttle, current = _substep(k, c, x, applied, h, decay_motor, decay_rc)
     p, v, q, w, speed, vi, charge, v1, volt = x
-    return RealisticState(torch.stack(p, -1), torch.stack(v, -1), torch.stack(q, -1), torch.stack(w, -1),
-                          thrust, history, speed, throttle, vi, charge, v1, volt, current)
+    stack = functools.partial(torch.stack, dim=-1)
+    return RealisticState(stack(p), stack(v), stack(q), stack(w), stack(thrust), history, stack(speed), stack(throttle),
+                          stack(vi), charge, v1, volt, current)
 
 
 def extend_state(quad: QuadState, params: RealisticParams) -> RealisticState:
@@ -434,13 +441,13 @@ def extend_state(quad: QuadState, params: RealisticParams) -> RealisticState:
     c = _real_consts(params)
     thrust = quad.motor_thrust_n.clamp_min(0.0)
     speed = torch.sqrt(thrust / static_thrust_coef(params)[:, None])
-    vi = torch.sqrt(thrust / (c.thrust_scale * 2 * c.rho_a))
+    vi = torch.sqrt(thrust / (c.thrust_scale * 2 * c.rho_a)[:, None])
     zero = torch.zeros_like(params.mass_kg)
     rot = _rotors(c, speed, vi, zero, zero, zero, NEWTON_ITERATIONS)
     charge = (1 - params.battery_initial_soc) * params.battery_capacity_ah
     v1 = torch.zeros_like(charge)
     volt, current = _terminal(c, _open_circuit_v(c, charge), v1, rot.power.sum(-1) / c.efficiency + c.avionics)
-    throttle = (speed / (c.kv * volt[:, None])).clamp(0.0, 1.0)
+    throttle = (speed / (c.kv * volt)[:, None]).clamp(0.0, 1.0)
     return RealisticState(*quad, speed, throttle, rot.induced, charge, v1, volt, current)
 
 
