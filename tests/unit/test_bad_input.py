@@ -31,7 +31,7 @@ def test_unknown_names_list_the_known_ones():
         load_track("nope")
     with pytest.raises(UnknownNameError, match="known drones: race_4s, race_6s"):
         load_drone("race_9s")
-    for field, value, known in (("track", "nope", "split_s"), ("drone", "x", "race_4s"), ("model", "realistic", "nominal")):
+    for field, value, known in (("track", "nope", "split_s"), ("drone", "x", "race_4s"), ("model", "neurobem", "nominal, realistic")):
         with pytest.raises(ValueError, match=known) as info:
             RacingConfig(**{field: value})
         assert field in str(info.value)
