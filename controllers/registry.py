@@ -144,6 +144,14 @@ BUILTINS = (
                    description="scripted gate-to-gate carrot pilot (privileged state), slow and robust"),
     ControllerType("rl", config=NoParams, pilot_kind="policy", prepare="controllers.rl.controller:prepare", takes_policy=True,
                    description="a trained PPO policy (deterministic actions), at its training observation and command rate"),
+    ControllerType("mpc", config="controllers.oc.registration:TrackingParams", pilot_kind="mpc",
+                   prepare="controllers.oc.registration:prepare_mpc",
+                   signals=("solve_time_ms", "solver_iterations", "tracking_error_m"),
+                   description="nonlinear MPC tracking the time-optimal reference (planned and cached per track and drone)"),
+    ControllerType("mpcc", config="controllers.oc.registration:ContouringParams", pilot_kind="mpc",
+                   prepare="controllers.oc.registration:prepare_mpcc",
+                   signals=("solve_time_ms", "solver_iterations", "contouring_error_m", "lag_error_m"),
+                   description="model predictive contouring control along the planned path (progress vs. contouring error)"),
 )
 _loaded = False
 
