@@ -25,7 +25,7 @@ collision_radius_m: 0.13
 # [S] assumed here (typical values, not measured). Calibration: with these rotors the hover thrust
 # is the nominal model's exactly (the low-level controller's thrust map is the rotors' static
 # thrust curve, compensated for the measured pack voltage), and full throttle on a static rotor at
-# derived from it: about 121 rad/s per volt here).
+# derived from it: about 131 rad/s per volt here).
 realistic:
   rotor:
     radius_m: 0.0648                 # [A] r_prop = 5.1 in / 2 (the study's 5.1-inch tri-blades)
