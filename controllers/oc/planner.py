@@ -247,7 +247,7 @@ def plan(track: TrackSpec, drone: DroneSpec, config: PlannerConfig | None = None
             f"the gate opening ({track.gate.opening_m} m) leaves no room for the drone's radius "
             f"({drone.collision_radius_m} m) and the margin ({config.gate_margin_m} m)")
     pm_p, pm_v, pm_a, pm_info = _point_mass(layout, track, model, config, half_m)
-    n_seg, total = len(layout.nodes), layout.total_nodes
+    total = layout.total_nodes
 
     # Hermite-Simpson collocation with the command held over each interval (the sim's zero-order
     # hold), the midpoint states as variables: each node's derivatives involve three evaluations of

@@ -43,7 +43,10 @@ def _cat(*params):
 
 def _rotors(params, speed: float, vx: float = 0.0, vz: float = 0.0, *, iterations: int = 50, substeps: int = 1):
     c = realistic._real_consts(params)
-    t = lambda x: torch.full((1,), float(x), dtype=torch.float64)
+
+    def t(x):
+        return torch.full((1,), float(x), dtype=torch.float64)
+
     w = torch.full((1, 4), speed, dtype=torch.float64)
     induced = torch.full((1, 4), 8.0, dtype=torch.float64)
     for _ in range(substeps):  # warm-started from one substep to the next, as in the step
