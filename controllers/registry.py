@@ -176,7 +176,8 @@ def prepare_controller(kind: str, *, name: str, params: Mapping[str, Any] | None
     try:
         config = validate_params(kind, params)
     except pydantic.ValidationError as exc:
-        problems = "; ".join(f"params.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors(include_url=False))
+        problems = "; ".join(f"params.{'.'.join(str(p) for p in e['loc'])}: {e['msg'].removeprefix('Value error, ')}"
+                             for e in exc.errors(include_url=False))
         raise BadInputError(f"controller {name!r} ({kind}): {problems}") from None
     if controller_type.takes_policy and policy_path is None:
         raise BadInputError(f"controller {name!r} ({kind}) needs a policy checkpoint and none was resolved")

@@ -221,6 +221,14 @@ def _data_path(data: Any, loc: tuple[Any, ...]) -> tuple[Any, ...]:
     return tuple(path)
 
 
+def _message(item: dict) -> str:
+    """Pydantic's message without its own prefixes ("Value error, ..." for our validators' errors)."""
+    message = item["msg"]
+    for prefix in ("Value error, ", "Assertion failed, "):
+        message = message.removeprefix(prefix)
+    return message
+
+
 def format_validation_error(error: pydantic.ValidationError, data: Any, source: str, *, prefix: tuple = ()) -> str:
     """One line per problem: ``source:line: field.path: message`` (``prefix``: where in ``data`` the
     validated value lies, for a part validated on its own)."""
@@ -230,7 +238,7 @@ def format_validation_error(error: pydantic.ValidationError, data: Any, source: 
         line = line_of(data, loc)
         field = ".".join(str(part) for part in loc) or "(top level)"
         where = f"{source}:{line}" if line else source
-        problems.append(f"{where}: {field}: {item['msg']}")
+        problems.append(f"{where}: {field}: {_message(item)}")
     return "\n".join(problems)
 
 

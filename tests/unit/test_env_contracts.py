@@ -130,7 +130,7 @@ def test_env_overrides_are_validated_with_the_config_messages(make):
     with pytest.raises(BadInputError) as caught:
         make(track="no_such_track", laps=-5)
     message = str(caught.value)
-    assert "track: Value error, unknown track 'no_such_track'; known tracks: marv_like, split_s" in message
+    assert "track: unknown track 'no_such_track'; known tracks: marv_like, split_s" in message
     assert "laps: Input should be greater than or equal to 1" in message
     with pytest.raises(ValueError, match="physics.delay_sx: Extra inputs are not permitted"):
         make(physics={"delay_sx": 0.04})

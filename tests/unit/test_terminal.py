@@ -32,3 +32,16 @@ def test_help_names_the_command_users_type(tool):
     done = subprocess.run([sys.executable, "-m", f"platform.{tool}", "--help"], cwd=REPO_ROOT, capture_output=True,
                           text=True, timeout=120, check=True)
     assert done.stdout.startswith(f"usage: python -m platform.{tool}")
+
+
+def test_validation_errors_read_as_the_projects_own(tmp_path):
+    from platform.spec import load_spec
+    from sim.errors import BadInputError
+
+    spec = tmp_path / "spec.yaml"
+    spec.write_text("experiment: e\ntrack: no_such_track\njobs:\n  - {kind: evaluate, name: mc, controllers: [{name: b}]}\n")
+    with pytest.raises(BadInputError) as caught:
+        load_spec(spec)
+    message = str(caught.value)
+    assert "spec.yaml:2: track: unknown track 'no_such_track'" in message
+    assert "Value error" not in message and "errors.pydantic.dev" not in message
