@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -69,10 +70,14 @@ def _without_auth_env() -> dict[str, str]:
 
 def test_the_status_command_printed_by_local_cluster_works_as_printed(cluster):
     (line,) = [ln for ln in STARTED["stdout"].splitlines() if ln.startswith("status:")]
-    status = subprocess.run(["bash", "-c", line.removeprefix("status:").strip()], cwd=REPO_ROOT,
-                            env=_without_auth_env(), capture_output=True, text=True, timeout=120)
-    assert status.returncode == 0, line + "\n" + status.stdout + status.stderr
-    assert "arena" in status.stdout and "Active:" in status.stdout
+    for _ in range(30):  # the autoscaler's view lists the second node a few seconds after it started
+        status = subprocess.run(["bash", "-c", line.removeprefix("status:").strip()], cwd=REPO_ROOT,
+                                env=_without_auth_env(), capture_output=True, text=True, timeout=120)
+        assert status.returncode == 0, line + "\n" + status.stdout + status.stderr
+        if "arena" in status.stdout:
+            break
+        time.sleep(2)
+    assert "arena" in status.stdout and "Active:" in status.stdout, status.stdout
 
 
 def test_flights_hold_the_arena_and_evaluations_spread(cluster, tmp_path):
