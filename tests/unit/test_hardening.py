@@ -144,7 +144,8 @@ def test_a_second_driver_of_one_experiment_exits_2_naming_the_holder(tmp_path, c
 
 def test_rollout_files_appear_under_their_name_only_when_closed(tmp_path):
     from datasets.indexer import index
-    from datasets.writer import RolloutInfo, RolloutLogger, rollout_path
+    from datasets.sim_source import RolloutLogger
+    from datasets.writer import RolloutInfo, rollout_path
     from sim.config import RacingConfig
     from sim.env import RacingEnv
     from tests.logged import TINY_TRACK
