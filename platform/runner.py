@@ -144,6 +144,9 @@ def start_ray(settings: RunSettings) -> dict[str, Any]:
                    "env_vars": {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_CHDIR_TO_TRIAL_DIR": "0",
                                 **settings.extra_env}}
     address = settings.address or os.environ.get("RAY_ADDRESS")
+    # SHIP_EXCLUDES names .git, .venv and __pycache__ itself: without this, Ray warns at every run that
+    # its own default excludes (the same directories plus venv/) "are now ignored by default"
+    os.environ.setdefault("RAY_OVERRIDE_RUNTIME_ENV_DEFAULT_EXCLUDES", "venv")
     # inside a Ray job (--detach) the job's runtime env ships platform/: ours, which excludes it, wins
     os.environ.setdefault("RAY_OVERRIDE_JOB_RUNTIME_ENV", "1")
     if address:
@@ -233,6 +236,9 @@ def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress:
         # Ctrl-C must reach us as KeyboardInterrupt: Tune's own handler ends fit() "gracefully", and its
         # cut-short trials then looked like trials the scheduler stopped (recorded done, never resumed)
         os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
+        # Tune's console output (its configuration box, "View detailed results", the TensorBoard hint)
+        # is the new output engine's; the legacy one at verbose=0 prints nothing: our progress is ours
+        os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
         by_id = {p["trial_id"]: p for p in todo}
         _PROGRESS["current"] = progress
         tune_path, tune_filesystem = store.tune_storage("tune")

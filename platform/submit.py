@@ -329,7 +329,9 @@ def _run_with_progress(console: Console, plan, spec: Spec, store: Storage) -> di
             key = f"trial:{trial}"
             total = spec.job(job).total_steps if isinstance(spec.job(job), TrainJob) else None
             steps = int(metrics.get("env_steps", 0))
-            info = f"success {metrics.get('eval_success_rate', float('nan')):.0%}  return {metrics.get('episode_return', float('nan')):.2f}"
+            success = metrics.get("eval_success_rate")
+            success_text = f"{success:.0%}" if isinstance(success, int | float) and success == success else "-"  # NaN: no eval yet
+            info = f"eval success {success_text}  return {metrics.get('episode_return', float('nan')):.2f}"
             if key not in tasks:
                 tasks[key] = bars.add_task(f"train {trial}", total=total or steps or 1, info=info)
             bars.update(tasks[key], completed=steps, info=info)
