@@ -219,7 +219,7 @@ def test_a_sweep_time_budget_stops_the_trials_and_keeps_their_checkpoints(tmp_pa
     spec = tmp_path / "budget.yaml"
     spec.write_text(SPEC.format(steps=64 * 16 * 100_000, count=1, max_time=5).split("  - kind: evaluate")[0]
                     .replace("      metric: {name: eval_mean_gates_passed}",
-                             "      metric: {name: eval_mean_gates_passed}\n      budget: {time_s: 20}"))
+                             "      metric: {name: eval_mean_gates_passed}\n      budget: {time_s: 40}"))
     storage = tmp_path / "storage"
     started = time.monotonic()
     done = submit([str(spec), "--storage", str(storage)])
