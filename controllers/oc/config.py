@@ -15,6 +15,7 @@ NonNegative = Annotated[float, Field(ge=0)]
 Fraction = Annotated[float, Field(gt=0, le=1)]
 
 NlpSolver = Literal["fatrop", "ipopt"]
+QpSolver = Literal["daqp", "qpoases", "osqp", "qrqp", "hpipm", "proxqp"]
 
 
 class _Strict(BaseModel):
@@ -40,6 +41,10 @@ class PlannerConfig(_Strict):
     """Fraction of the body-rate limits the plan may use (commands and states)."""
     gate_margin_m: NonNegative = 0.15
     """Distance kept, beyond the drone's collision radius, between the gate crossing and the opening's edge."""
+    gate_pass_depth_m: NonNegative = 0.1
+    """The shooting nodes before and after a gate's node lie at least this far behind and beyond its plane:
+    the plan flies through the gate, not up to its plane and back (a tracking controller's error
+    would then miss the crossing)."""
     min_altitude_m: NonNegative = 0.3
     arena_margin_m: NonNegative = 0.5
     """Distance kept from the arena's walls and ceiling."""
@@ -51,6 +56,11 @@ class PlannerConfig(_Strict):
     tol: Positive = 1e-6
     point_mass_accel_fraction: Fraction = 0.8
     """The point-mass initial guess may use this fraction of the full thrust-to-weight acceleration."""
+    attitude_guess: Literal["transport", "heading"] = "transport"
+    """Initial attitudes along the point-mass path: transport turns each node's attitude from the one
+    before by the smallest rotation that aligns the thrust; heading keeps the start's heading."""
+    mu_strategy: Literal["adaptive", "monotone"] = "adaptive"
+    """IPOPT's barrier parameter update."""
 
     @model_validator(mode="after")
     def _dt_range(self) -> PlannerConfig:
@@ -63,7 +73,17 @@ class _MPCBase(_Strict):
     horizon_nodes: Annotated[int, Field(ge=2, le=200)] = 20
     node_dt_s: Positive = 0.05
     """Horizon = horizon_nodes x node_dt_s (1 s by default)."""
+    method: Literal["rti", "nlp"] = "rti"
+    """rti: one Gauss-Newton SQP step per control step on the condensed problem (controllers.oc.rti),
+    the real-time scheme; nlp: solve the whole nonlinear program to ``tol`` every step with ``solver``."""
+    qp_solver: QpSolver = "daqp"
+    """The QP solver of the rti method (CasADi's conic plugins; dense QP in the horizon's inputs)."""
+    sqp_iterations: Annotated[int, Field(ge=1, le=20)] = 1
+    """rti: SQP steps per control step."""
+    first_sqp_iterations: Annotated[int, Field(ge=1, le=50)] = 5
+    """rti: SQP steps of the first solve after a reset (linearised along the reference)."""
     solver: NlpSolver = "fatrop"
+    """The NLP solver of the nlp method."""
     max_iter: Annotated[int, Field(ge=1, le=1000)] = 50
     tol: Positive = 1e-4
     rate_fraction: Fraction = 1.0
@@ -72,7 +92,10 @@ class _MPCBase(_Strict):
     """Fraction of the maximum collective thrust the MPC may command."""
     rk4_steps_per_node: Annotated[int, Field(ge=1, le=8)] = 1
     jit: bool = False
-    """Compile the problem's functions to C with the system compiler (gcc) when the controller is built."""
+    """Compile the problem's functions to C with the system compiler (gcc) when the controller is built
+    (rti: the horizon's linearisation, cached under ``jit_dir``; nlp: the whole NLP, slow to compile)."""
+    jit_dir: str | None = None
+    """rti with jit: where compiled libraries are kept (default ``~/.cache/racing/casadi``)."""
     compensate_delay: bool = True
     """Predict the state through the commands already in flight (the actuation delay) before solving."""
     on_failure: Literal["raise", "fallback"] = "fallback"
@@ -107,12 +130,16 @@ class MPCConfig(_MPCBase):
 class MPCCConfig(_MPCBase):
     """Contouring MPC: progress along the planned path against contouring and lag errors.
 
-    Cost per node: q_contour |e_c|^2 + q_lag e_l^2 + r_rates |omega_cmd|^2 + r_collective (c - g)^2
+    Cost per node: q_contour(theta) |e_c|^2 + q_lag e_l^2 + r_rates |omega_cmd|^2 + r_collective (c - g)^2
     + r_progress_accel (dv_theta)^2 - rho v_theta.
     """
 
-    rho_progress_per_mps: NonNegative = 8.0
-    q_contour_per_m2: NonNegative = 300.0
+    rho_progress_per_mps: NonNegative = 1.0
+    q_contour_per_m2: NonNegative = 1000.0
+    q_contour_gate_gain: NonNegative = 10.0
+    """Near a gate the contouring weight is q_contour x (1 + gain x exp(-d^2 / (2 sigma^2))), d the path
+    distance to the gate's passage (as in Romero et al. 2022): tight through the gates, free between."""
+    gate_sigma_m: Positive = 1.0
     q_lag_per_m2: NonNegative = 300.0
     r_rates_per_rad2ps2: NonNegative = 0.02
     q_omega_per_rad2ps2: NonNegative = 0.01

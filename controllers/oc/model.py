@@ -110,6 +110,26 @@ def quat_from_matrix(r: np.ndarray) -> np.ndarray:
     return q if q[3] >= 0 else -q
 
 
+def attitudes_along(z_world: np.ndarray, q0: np.ndarray) -> np.ndarray:
+    """xyzw quaternions [K, 4] whose body z follows ``z_world`` [K, 3] from ``q0``, each turned from the
+    one before by the smallest rotation (parallel transport: no yaw about the body's z, no flip where
+    the thrust direction passes the horizontal, as a fixed heading has)."""
+    z = z_world / np.linalg.norm(z_world, axis=1, keepdims=True)
+    out = np.empty((len(z), 4))
+    q = q0 / np.linalg.norm(q0)
+    for k in range(len(z)):
+        if k > 0:
+            a, b = z[k - 1], z[k]
+            axis = np.cross(a, b)
+            s, c = np.linalg.norm(axis), float(np.clip(a @ b, -1.0, 1.0))
+            if s > 1e-12:
+                half = 0.5 * np.arctan2(s, c)
+                q = _qmul(np.concatenate((axis / s * np.sin(half), [np.cos(half)])), q)
+                q /= np.linalg.norm(q)
+        out[k] = q
+    return out
+
+
 def body_rates_between(q0: np.ndarray, q1: np.ndarray, dt_s: float) -> np.ndarray:
     """Constant body rate (rad/s) that turns xyzw ``q0`` into ``q1`` in ``dt_s``."""
     x0, y0, z0, w0 = q0

@@ -18,20 +18,24 @@ Every ``act`` does, for each of the N envs in turn:
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
 import numpy as np
 import torch
+from threadpoolctl import ThreadpoolController
 from torch import Tensor
 
 from controllers.base import ControllerInput
 from controllers.oc.config import MPCCConfig, MPCConfig, _MPCBase
 from controllers.oc.model import (
     NU,
+    NX,
     NX_MPC,
     CommandModel,
     command_model,
@@ -40,6 +44,7 @@ from controllers.oc.model import (
     reduced_model,
 )
 from controllers.oc.reference import Reference
+from controllers.oc.rti import CondensedRTI, shift
 from sim.drone import DroneSpec
 from sim.errors import SolverFailedError
 from sim.quadrotor import GRAVITY_MPS2, QuadState, step
@@ -56,6 +61,17 @@ def _solver_options(config: _MPCBase) -> tuple[str, dict[str, Any]]:
     return "ipopt", {**jit, "expand": True, "print_time": False,
                      "ipopt": {"print_level": 0, "sb": "yes", "max_iter": config.max_iter, "tol": config.tol,
                                "warm_start_init_point": "yes"}}
+
+
+@functools.cache
+def _blas_controller() -> ThreadpoolController:
+    return ThreadpoolController()
+
+
+def _jit_dir(config: _MPCBase) -> Path | None:
+    if not config.jit:
+        return None
+    return Path(config.jit_dir) if config.jit_dir else Path.home() / ".cache" / "racing" / "casadi"
 
 
 class _OCPController:
@@ -102,6 +118,11 @@ class _OCPController:
             self._warm.pop(i, None)
 
     def act(self, inputs: ControllerInput) -> Tensor:
+        # OpenBLAS's threads spin on the MPCs' small matrices: one thread is 10x faster on a busy machine
+        with _blas_controller().limit(limits=1, user_api="blas"):
+            return self._act(inputs)
+
+    def _act(self, inputs: ControllerInput) -> Tensor:
         state = inputs.state
         n = state.p_world_m.shape[0]
         predicted = self.predict(state)
@@ -167,6 +188,9 @@ class TrackingMPC(_OCPController):
 
     def _build(self) -> None:
         c: MPCConfig = self.config  # type: ignore[assignment]
+        if c.method == "rti":
+            self._build_rti()
+            return
         n = c.horizon_nodes
         full = c.model == "full"
         NX_MPC = 17 if full else 14
@@ -220,7 +244,89 @@ class TrackingMPC(_OCPController):
         us = np.stack([w[k * stride + NX_MPC : k * stride + NX_MPC + NU] for k in range(n)])
         return xs, us
 
+    def _weights(self) -> tuple[np.ndarray, np.ndarray]:
+        c: MPCConfig = self.config  # type: ignore[assignment]
+        q = np.concatenate((np.full(3, c.q_position_per_m2), np.full(3, c.q_velocity_per_m2ps2), np.full(4, c.q_attitude),
+                            np.full(3, c.q_rates_per_rad2ps2), np.zeros(self._nx - 13)))
+        r = np.concatenate(([c.r_collective_per_m2ps4], np.full(3, c.r_rates_per_rad2ps2)))
+        return q, r
+
+    def _build_rti(self) -> None:
+        c: MPCConfig = self.config  # type: ignore[assignment]
+        full = c.model == "full"
+        self._nx = 17 if full else 14
+        f = self.model.rk4(c.rk4_steps_per_node) if full else reduced_model(self.drone).rk4(c.rk4_steps_per_node)
+        x, u = ca.SX.sym("x", self._nx), ca.SX.sym("u", NU)
+        node = ca.Function("tracking_node", [x, u], [f(x, u, c.node_dt_s)])
+        self.rti = CondensedRTI(node, self._nx, NU, c.horizon_nodes, qp_solver=c.qp_solver, jit_dir=_jit_dir(c))
+        q, r = self._weights()
+        n = c.horizon_nodes
+        scale = np.ones(n + 1)
+        scale[-1] = c.terminal_scale
+        self._q_nodes = q[None, :] * scale[:, None]  # [N+1, nx]
+        self._state_hessian = np.einsum("ki,ij->kij", 2 * self._q_nodes, np.eye(self._nx))
+        self._r = r
+        self._input_hessian = np.diag(np.tile(2 * r, n))
+        self._node_t = np.arange(n + 1) * c.node_dt_s
+        self._shift_fraction = self.control_dt_s / c.node_dt_s
+
     def _solve_one(self, env: int, x0: np.ndarray, t_s: float, inputs: ControllerInput) -> tuple[np.ndarray, dict]:
+        if self.config.method == "rti":
+            return self._solve_rti(env, x0, t_s, inputs)
+        return self._solve_nlp(env, x0, t_s, inputs)
+
+    def _reference_window(self, x0: np.ndarray, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        xr, ur = self.reference.sample(t_s + self._node_t)
+        if self._nx == 14:  # the reduced model
+            x0, xr = reduce_state(x0, self.model.mass_kg), reduce_state(xr, self.model.mass_kg)
+        # quaternion signs: the reference's hemisphere follows the predicted state
+        sign = np.where(np.sum(xr[:, 6:10] * x0[6:10], 1) < 0, -1.0, 1.0)
+        xr[:, 6:10] *= sign[:, None]
+        return x0, xr, ur[:-1]
+
+    def _tracking_error(self, env: int, inputs: ControllerInput) -> float:
+        p_now = inputs.state.p_world_m[env].detach().double().cpu().numpy()
+        x_now, _ = self.reference.sample(float(inputs.t_s[env]) - self.reference_lag_s)
+        return float(np.linalg.norm(p_now - x_now[0:3]))
+
+    def _solve_rti(self, env: int, x0: np.ndarray, t_s: float, inputs: ControllerInput) -> tuple[np.ndarray, dict]:
+        c: MPCConfig = self.config  # type: ignore[assignment]
+        x0, xr, ur = self._reference_window(x0, t_s)
+        warm = self._warm.get(env)
+        if warm is None:
+            u_bar, iterations = ur.copy(), c.first_sqp_iterations
+        else:
+            u_bar, iterations = shift(warm["u"], self._shift_fraction), c.sqp_iterations
+        q_nodes, r, state_hessian, input_hessian = self._q_nodes, self._r, self._state_hessian, self._input_hessian
+
+        def state_cost(x_bar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return state_hessian, 2 * q_nodes * (x_bar - xr)
+
+        def input_cost(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return input_hessian, (2 * r * (u - ur)).ravel()
+
+        started, cpu = time.perf_counter(), time.process_time()
+        ok, qp_iterations, status = True, 0, ""
+        for _ in range(iterations):
+            u_bar = np.clip(u_bar, self.u_lo, self.u_hi)
+            result = self.rti.solve(x0, u_bar, state_cost, input_cost, self.u_lo, self.u_hi)
+            qp_iterations += max(result.iterations, 0)
+            ok, status = result.ok, result.status
+            if not ok:
+                break
+            u_bar = u_bar + result.du
+        solve_ms = (time.perf_counter() - started) * 1e3
+        solve_cpu_ms = (time.process_time() - cpu) * 1e3
+        ok = ok and bool(np.isfinite(u_bar).all())
+        info = {"solve_ms": solve_ms, "solve_cpu_ms": solve_cpu_ms, "iterations": qp_iterations, "success": ok,
+                "fallback": not ok, "tracking_error_m": self._tracking_error(env, inputs)}
+        if ok:
+            self._warm[env] = {"u": u_bar, "age": 0}
+            return np.clip(u_bar[0], self.u_lo, self.u_hi), info
+        log.warning("%s: QP failed for env %d (%s)", self.name, env, status)
+        return self._failure(env, status or "qp failed", "tracking QP"), info
+
+    def _solve_nlp(self, env: int, x0: np.ndarray, t_s: float, inputs: ControllerInput) -> tuple[np.ndarray, dict]:
         xr, ur = self.reference.sample(t_s + self._node_t)
         if self._nx == 14:  # the reduced model
             x0, xr = reduce_state(x0, self.model.mass_kg), reduce_state(xr, self.model.mass_kg)
@@ -254,6 +360,29 @@ class TrackingMPC(_OCPController):
         return self._failure(env, str(stats.get("return_status")), "tracking solve"), info
 
 
+def _arc_length_times(reference: Reference, laps: int, grid_m: np.ndarray) -> np.ndarray:
+    """The reference's time at each arc length of ``grid_m`` along its ``laps``-lap path."""
+    end = reference.first_lap_time_s + (laps - 1) * reference.lap_time_s if reference.periodic else reference.duration_s
+    dense_t = np.linspace(0.0, end, max(int(end / 0.002), 10))
+    xs, _ = reference.sample(dense_t)
+    s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(xs[:, 0:3], axis=0), axis=1))))
+    return np.interp(grid_m, s, dense_t)
+
+
+def _gate_arc_lengths(reference: Reference, grid_m: np.ndarray, grid_t_s: np.ndarray) -> np.ndarray:
+    """Arc lengths along the path (``grid_m`` with its times ``grid_t_s``) of every gate passage."""
+    times = list(reference.t_s[reference.gate_node])
+    if reference.periodic:
+        num_gates = int(reference.meta.get("num_gates", len(reference.gate_node)))
+        lap_gates = times[num_gates:]
+        k = 1
+        while lap_gates and lap_gates[0] + k * reference.lap_time_s <= grid_t_s[-1]:
+            times += [t + k * reference.lap_time_s for t in lap_gates]
+            k += 1
+    times = np.asarray([t for t in times if t <= grid_t_s[-1]])
+    return np.interp(times, grid_t_s, grid_m)
+
+
 def hover_guess(model: CommandModel) -> float:
     return model.mass_kg * GRAVITY_MPS2 / 4
 
@@ -279,6 +408,8 @@ class ContouringMPC(_OCPController):
                  *, control_dt_s: float = 0.01, delay_s: float = 0.04, substeps: int = 4) -> None:
         config = config or MPCCConfig()
         self.path_s, self.path_p = reference.laps_path(config.laps)
+        self.path_time_s = _arc_length_times(reference, config.laps, self.path_s)
+        self.gate_s = _gate_arc_lengths(reference, self.path_s, self.path_time_s)
         tangent = np.gradient(self.path_p, self.path_s, axis=0)
         self.path_t = tangent / np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
         # reference speed along the path, for initial guesses of the progress speed
@@ -298,6 +429,9 @@ class ContouringMPC(_OCPController):
 
     def _build(self) -> None:
         c: MPCCConfig = self.config  # type: ignore[assignment]
+        if c.method == "rti":
+            self._build_rti()
+            return
         n = c.horizon_nodes
         f = reduced_model(self.drone).rk4(c.rk4_steps_per_node)
         nx, nu = NX_MPC + 1, NU + 1  # + theta; + v_theta
@@ -350,6 +484,131 @@ class ContouringMPC(_OCPController):
         self._lbw, self._ubw = np.concatenate(lbw), np.concatenate(ubw)
         self._lbg, self._ubg = np.concatenate(lbg), np.concatenate(ubg)
 
+    # -- real-time iteration (the default) ----------------------------------------------------------
+
+    def _build_rti(self) -> None:
+        """The full 17-state model plus progress theta (state 17) and its speed v_theta (input 4)."""
+        c: MPCCConfig = self.config  # type: ignore[assignment]
+        n, dt = c.horizon_nodes, c.node_dt_s
+        f = self.model.rk4(c.rk4_steps_per_node)
+        x, u = ca.SX.sym("x", NX + 1), ca.SX.sym("u", NU + 1)
+        node = ca.Function("contouring_node", [x, u], [ca.vertcat(f(x[:NX], u[:NU], dt), x[NX] + dt * u[NU])])
+        self._nx, self._nu = NX + 1, NU + 1
+        self.rti = CondensedRTI(node, NX + 1, NU + 1, n, qp_solver=c.qp_solver, jit_dir=_jit_dir(c))
+        self.v_lo = np.concatenate((self.u_lo, [0.0]))
+        self.v_hi = np.concatenate((self.u_hi, [c.max_progress_speed_mps]))
+        # input cost, constant but for the first node's change from the input flown before:
+        # sum_k dt [r_rates |w_cmd|^2 + r_coll (c - g)^2 - rho v_theta]
+        #     + sum_k dt [r_prog (dv_theta / dt)^2 + r_du |du_cmd|^2]      (du_k = u_k - u_{k-1})
+        nu = NU + 1
+        diag = np.concatenate(([c.r_collective_per_m2ps4], np.full(3, c.r_rates_per_rad2ps2), [0.0])) * dt
+        change = np.concatenate((np.full(4, 1e-3), [c.r_progress_accel_per_m2ps4 / dt**2])) * dt
+        diff = np.eye(n * nu) - np.eye(n * nu, k=-nu)  # (D U)_k = u_k - u_{k-1}, u_{-1} from outside
+        self._diag_u, self._change_u, self._diff = np.tile(diag, n), np.tile(change, n), diff
+        self._input_hessian = 2 * (np.diag(self._diag_u) + diff.T @ (self._change_u[:, None] * diff))
+        self._u_target = np.tile(np.concatenate(([GRAVITY_MPS2], np.zeros(3), [0.0])), n)
+        self._progress_gain = np.tile(np.concatenate((np.zeros(4), [c.rho_progress_per_mps * dt])), n)
+        self._node_weight = np.full(n + 1, dt)
+        self._node_weight[-1] = 1.0  # terminal node, as in the nlp formulation
+        self._shift_fraction = self.control_dt_s / dt
+
+    def contouring_weight(self, theta_m: np.ndarray) -> np.ndarray:
+        """q_contour at path progress ``theta_m``, raised near every gate passage."""
+        c: MPCCConfig = self.config  # type: ignore[assignment]
+        d = np.asarray(theta_m)[:, None] - self.gate_s[None, :]
+        bump = np.exp(-0.5 * (d / c.gate_sigma_m) ** 2).sum(1)
+        return c.q_contour_per_m2 * (1.0 + c.q_contour_gate_gain * bump)
+
+    def _reference_commands(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The planner's commands and speeds at the path progress ``thetas`` (initial guesses)."""
+        t = np.interp(np.clip(thetas, self.path_s[0], self.path_s[-1]), self.path_s, self.path_time_s)
+        xs, us = self.reference.sample(t)
+        return us, np.linalg.norm(xs[:, 3:6], axis=1)
+
+    def _solve_rti(self, env: int, x0: np.ndarray, t_s: float, inputs: ControllerInput) -> tuple[np.ndarray, dict]:
+        c: MPCCConfig = self.config  # type: ignore[assignment]
+        n, dt, nu = c.horizon_nodes, c.node_dt_s, self._nu
+        theta0 = self._project(x0[0:3], self._theta.get(env))
+        xa = np.concatenate((x0, [theta0]))
+        warm = self._warm.get(env)
+        if warm is None:
+            speed = max(float(np.linalg.norm(x0[3:6])), 1.0)
+            thetas = theta0 + np.arange(n) * dt * speed
+            commands, speeds = self._reference_commands(thetas)
+            u_bar = np.column_stack((commands, np.maximum(speeds, speed)))
+            u_prev, iterations = u_bar[0].copy(), c.first_sqp_iterations
+        else:
+            u_bar, u_prev, iterations = shift(warm["u"], self._shift_fraction), warm["u_flown"], c.sqp_iterations
+        q_l, q_w, weight = c.q_lag_per_m2, c.q_omega_per_rad2ps2, self._node_weight
+        nx = self._nx
+
+        def state_cost(x_bar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            # the path linearised at each node's progress: p_d(theta) ~ p_k + t_k (theta - theta_k)
+            p_k, t_k = self._path_at(x_bar[:, NX])
+            select = np.zeros((n + 1, 3, nx))
+            select[:, :, 0:3] = np.eye(3)
+            select[:, :, NX] = -t_k
+            e = x_bar[:, 0:3] - p_k  # error at the linearisation point (theta_k on the path point p_k)
+            tt = t_k[:, :, None] * t_k[:, None, :]
+            q_c = self.contouring_weight(x_bar[:, NX])[:, None, None]
+            m = weight[:, None, None] * (q_c * (np.eye(3) - tt) + q_l * tt)
+            hess = 2 * np.einsum("kai,kab,kbj->kij", select, m, select)
+            grad = 2 * np.einsum("kai,kab,kb->ki", select, m, e)
+            hess[:, 10:13, 10:13] += 2 * q_w * weight[:, None, None] * np.eye(3)
+            grad[:, 10:13] += 2 * q_w * weight[:, None] * x_bar[:, 10:13]
+            return hess, grad
+
+        def input_cost(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            flat = u.ravel()
+            change = self._diff @ flat
+            change[:nu] -= u_prev
+            grad = (2 * self._diag_u * (flat - self._u_target) + 2 * self._diff.T @ (self._change_u * change)
+                    - self._progress_gain)
+            return self._input_hessian, grad
+
+        started, cpu = time.perf_counter(), time.process_time()
+        ok, qp_iterations, status, x_bar = True, 0, "", None
+        for _ in range(iterations):
+            u_bar = np.clip(u_bar, self.v_lo, self.v_hi)
+            result = self.rti.solve(xa, u_bar, state_cost, input_cost, self.v_lo, self.v_hi)
+            qp_iterations += max(result.iterations, 0)
+            ok, status = result.ok, result.status
+            if not ok:
+                break
+            u_bar, x_bar = u_bar + result.du, result.x_bar + result.dx
+        solve_ms = (time.perf_counter() - started) * 1e3
+        solve_cpu_ms = (time.process_time() - cpu) * 1e3
+        ok = ok and bool(np.isfinite(u_bar).all())
+        info = {"solve_ms": solve_ms, "solve_cpu_ms": solve_cpu_ms, "iterations": qp_iterations, "success": ok,
+                "fallback": not ok, **self._errors_now(env, inputs)}
+        if ok:
+            u_flown = np.clip(u_bar[0], self.v_lo, self.v_hi)
+            self._warm[env] = {"u": u_bar, "u_flown": u_flown, "age": 0, "x": x_bar}
+            info["progress_speed_mps"] = float(u_flown[NU])
+            return u_flown[:NU], info
+        info["progress_speed_mps"] = float("nan")
+        log.warning("%s: QP failed for env %d (%s)", self.name, env, status)
+        warm = self._warm.get(env)
+        if warm is not None and c.on_failure == "fallback":
+            self._warm[env] = {**warm, "u": warm["u"][:, :NU]}
+        return self._failure(env, status or "qp failed", "contouring QP"), info
+
+    def _errors_now(self, env: int, inputs: ControllerInput) -> dict[str, float]:
+        """Contouring and lag errors of the current position, progress along the path (diagnostics)."""
+        p_now = inputs.state.p_world_m[env].detach().double().cpu().numpy()
+        theta_now = self._project(p_now, self._theta.get(env))
+        pd, td = self._path_at(np.array([theta_now]))
+        e = p_now - pd[0]
+        lag = float(e @ td[0])
+        self._theta[env] = theta_now
+        return {"contouring_error_m": float(np.linalg.norm(e - lag * td[0])), "lag_error_m": abs(lag),
+                "progress_m": theta_now}
+
+    def _solve_one(self, env: int, x0: np.ndarray, t_s: float, inputs: ControllerInput) -> tuple[np.ndarray, dict]:
+        if self.config.method == "rti":
+            return self._solve_rti(env, x0, t_s, inputs)
+        return self._solve_nlp(env, x0, t_s, inputs)
+
     def _project(self, p: np.ndarray, theta_prev: float | None) -> float:
         if theta_prev is None:  # the first lap's first part: nearest point among the first 30 m
             window = self.path_s <= 30.0
@@ -365,7 +624,7 @@ class ContouringMPC(_OCPController):
         t = np.column_stack([np.interp(theta, self.path_s, self.path_t[:, i]) for i in range(3)])
         return p, t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-9)
 
-    def _solve_one(self, env: int, x0: np.ndarray, t_s: float, inputs: ControllerInput) -> tuple[np.ndarray, dict]:
+    def _solve_nlp(self, env: int, x0: np.ndarray, t_s: float, inputs: ControllerInput) -> tuple[np.ndarray, dict]:
         c: MPCCConfig = self.config  # type: ignore[assignment]
         n, nx, nu = c.horizon_nodes, self._nx, self._nu
         theta0 = self._project(x0[0:3], self._theta.get(env))

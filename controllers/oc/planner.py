@@ -31,9 +31,18 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from controllers.oc.config import PlannerConfig
-from controllers.oc.model import NU, NX, CommandModel, body_rates_between, command_model, quat_from_z_yaw
+from controllers.oc.model import (
+    NU,
+    NX,
+    CommandModel,
+    attitudes_along,
+    body_rates_between,
+    command_model,
+    quat_from_z_yaw,
+)
 from controllers.oc.reference import Reference
 from sim.drone import DroneSpec
 from sim.errors import SolverFailedError
@@ -42,7 +51,7 @@ from sim.track import TrackSpec
 
 log = logging.getLogger(__name__)
 
-FORMULATION_VERSION = "segment-times-hermite-simpson-v1"
+FORMULATION_VERSION = "segment-times-hermite-simpson-v2"  # v2: attitude guess by parallel transport, real gate crossings
 
 
 class InfeasiblePlanError(SolverFailedError):
@@ -167,7 +176,7 @@ def _solve(nlp: dict, x0: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, lbg: np.
 
 def _ipopt_options(config: PlannerConfig) -> dict:
     return {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": config.max_iter,
-            "ipopt.tol": config.tol, "ipopt.mu_strategy": "adaptive"}
+            "ipopt.tol": config.tol, "ipopt.mu_strategy": config.mu_strategy}
 
 
 # --- point mass ---------------------------------------------------------------------------------
@@ -236,7 +245,17 @@ def _box(track: TrackSpec, config: PlannerConfig) -> tuple[np.ndarray, np.ndarra
 
 def plan(track: TrackSpec, drone: DroneSpec, config: PlannerConfig | None = None, *,
          model: CommandModel | None = None) -> Reference:
-    """Solve the time-optimal problem (no cache); raises :class:`InfeasiblePlanError`."""
+    """Solve the time-optimal problem (no cache); raises :class:`InfeasiblePlanError`.
+
+    BLAS runs on one thread: the result is then the same on every run (with several threads the
+    order of floating-point sums changes from run to run, and this non-convex problem can land in
+    another local optimum), and it is faster on a shared machine."""
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _plan(track, drone, config, model=model)
+
+
+def _plan(track: TrackSpec, drone: DroneSpec, config: PlannerConfig | None = None, *,
+          model: CommandModel | None = None) -> Reference:
     config = config or PlannerConfig()
     model = model or command_model(drone)
     started = time.perf_counter()
@@ -274,7 +293,18 @@ def plan(track: TrackSpec, drone: DroneSpec, config: PlannerConfig | None = None
     cons.add(defects, 0.0, 0.0, "dynamics")
     cons.add(motors, 0.0, thrust_hi, "rotor thrust limits")
     for j, (first, nodes) in enumerate(zip(layout.first, layout.nodes, strict=True)):
-        _gate_constraints(cons, xs[0:3, first + nodes], xs[3:6, first + nodes], layout.gates[j], half_m, f"segment {j}")
+        gate, node_at = layout.gates[j], first + nodes
+        _gate_constraints(cons, xs[0:3, node_at], xs[3:6, node_at], gate, half_m, f"segment {j}")
+        # a real crossing: the node before lies behind the gate's plane, the node after beyond it, by
+        # ``gate_pass_depth_m`` (without
+        # these a trajectory may touch the plane at the node between two nodes on the same side)
+        ahead = ca.DM(gate.axes[:, 0])
+        depth = config.gate_pass_depth_m
+        cons.add(ca.dot(ahead, xs[0:3, node_at - 1] - ca.DM(gate.center)), -np.inf, -depth,
+                 f"segment {j}: approach {gate.name} from behind")
+        if node_at + 1 <= total:
+            cons.add(ca.dot(ahead, xs[0:3, node_at + 1] - ca.DM(gate.center)), depth, np.inf,
+                     f"segment {j}: leave {gate.name} ahead")
     smooth = [us[:, 1:] - us[:, :-1]]
     hover = model.mass_kg * GRAVITY_MPS2 / 4
     yaw0 = math.radians(track.start.heading_deg)
@@ -298,7 +328,7 @@ def plan(track: TrackSpec, drone: DroneSpec, config: PlannerConfig | None = None
     u_hi = np.concatenate(([config.thrust_fraction * model.collective_max_mps2], rates))
     lbx = np.concatenate((np.tile(x_lo, 2 * total + 1), np.tile(u_lo, total), np.full(total, config.min_node_dt_s)))
     ubx = np.concatenate((np.tile(x_hi, 2 * total + 1), np.tile(u_hi, total), np.full(total, config.max_node_dt_s)))
-    x0 = _initial_guess(layout, model, pm_p, pm_v, pm_a, pm_info["dt_s"], yaw0, x_start)
+    x0 = _initial_guess(layout, model, pm_p, pm_v, pm_a, pm_info["dt_s"], yaw0, x_start, config.attitude_guess)
     x0 = np.clip(x0, lbx, ubx)
     build_s = time.perf_counter() - started
     sol, info = _solve({"x": w, "f": objective, "g": g}, x0, lbx, ubx, lbg, ubg, cons, _ipopt_options(config),
@@ -327,14 +357,17 @@ def plan(track: TrackSpec, drone: DroneSpec, config: PlannerConfig | None = None
 
 
 def _initial_guess(layout: _Layout, model: CommandModel, p: np.ndarray, v: np.ndarray, a: np.ndarray,
-                   dt: np.ndarray, yaw: float, x_start: np.ndarray) -> np.ndarray:
+                   dt: np.ndarray, yaw: float, x_start: np.ndarray, attitude_guess: str) -> np.ndarray:
     total = layout.total_nodes
     node_dt = np.concatenate([np.full(n, d) for n, d in zip(layout.nodes, dt, strict=True)])
     acc = np.vstack((a, a[-1:]))
-    q = np.array([quat_from_z_yaw(acc_k, yaw) for acc_k in acc])
-    for k in range(1, total + 1):  # keep one quaternion hemisphere
-        if np.dot(q[k], q[k - 1]) < 0:
-            q[k] = -q[k]
+    if attitude_guess == "transport":
+        q = attitudes_along(acc, quat_from_z_yaw(acc[0], yaw))
+    else:
+        q = np.array([quat_from_z_yaw(acc_k, yaw) for acc_k in acc])
+        for k in range(1, total + 1):  # keep one quaternion hemisphere
+            if np.dot(q[k], q[k - 1]) < 0:
+                q[k] = -q[k]
     w = np.zeros((total + 1, 3))
     for k in range(total):
         w[k + 1] = body_rates_between(q[k], q[k + 1], node_dt[k])

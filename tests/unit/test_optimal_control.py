@@ -1,4 +1,4 @@
-"""Optimal control: the time-optimal planner, its cache, and the MPCs (on a small two-gate track)."""
+"""Optimal control: the time-optimal planner, its cache, and the MPCs (on a small three-gate loop)."""
 
 from __future__ import annotations
 
@@ -23,10 +23,11 @@ SMALL_TRACK = {
     "gate": {"opening_m": 1.5, "frame_width_m": 0.25},
     "gates": [
         {"name": "g1", "center_m": [0.0, 0.0, 2.0], "heading_deg": 0.0},
-        {"name": "g2", "center_m": [5.0, 4.0, 2.5], "heading_deg": 180.0},
+        {"name": "g2", "center_m": [5.0, 4.0, 2.5], "heading_deg": 90.0},
+        {"name": "g3", "center_m": [0.0, 8.0, 2.0], "heading_deg": 180.0},
     ],
     "start": {"position_m": [-4.0, 0.5, 1.5], "heading_deg": 0.0},
-    "arena": {"min_m": [-8.0, -6.0, 0.0], "max_m": [10.0, 8.0, 6.0]},
+    "arena": {"min_m": [-10.0, -6.0, 0.0], "max_m": [10.0, 12.0, 6.0]},
 }
 FAST = PlannerConfig(nodes_per_m=1.0, min_nodes_per_segment=12)
 
@@ -236,47 +237,94 @@ def test_solver_failure_raises_a_typed_error_or_falls_back(hover_env):
     env = hover_env
     env.reset(seed=0)
     ref = _hover_reference(env.track.start_position_m.double().numpy() + np.array([3.0, 0.0, 1.0]))
-    strict = TrackingMPC(env.track, env.drone, ref, MPCConfig(horizon_nodes=10, max_iter=1, on_failure="raise"))
+    # the nlp method: one interior-point iteration cannot converge
+    nlp = {"method": "nlp", "max_iter": 1}
+    strict = TrackingMPC(env.track, env.drone, ref, MPCConfig(horizon_nodes=10, on_failure="raise", **nlp))
     with pytest.raises(SolverFailedError, match="env 0"):
         strict.act(_inputs(env))
-    lenient = TrackingMPC(env.track, env.drone, ref, MPCConfig(horizon_nodes=10, max_iter=1))
+    lenient = TrackingMPC(env.track, env.drone, ref, MPCConfig(horizon_nodes=10, **nlp))
     action = lenient.act(_inputs(env))
     assert torch.isfinite(action).all()
     assert lenient.diagnostics["fallback"].all() and not lenient.diagnostics["success"].any()
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="issue 17, open: on the small test track the committed planner can land in a "
-                   "local optimum the MPC does not follow through the gates (a gate-frame crash, 2026-12-16); "
-                   "split_s's two laps were flown by hand, see BENCHMARKS.md")
-def test_tracking_mpc_completes_laps_in_the_nominal_sim(reference, small_track, tmp_path):
+def test_rti_failure_raises_a_typed_error_or_falls_back_to_hover(hover_env):
+    """The rti method's QP cannot solve a problem whose state estimate is not finite: it raises, or
+    flies the documented hover command, never a NaN."""
+    from controllers.base import ControllerInput
     from controllers.oc.config import MPCConfig
     from controllers.oc.mpc import TrackingMPC
+
+    env = hover_env
+    env.reset(seed=0)
+    ref = _hover_reference(env.track.start_position_m.double().numpy())
+    broken = env.state._replace(v_world_mps=torch.full_like(env.state.v_world_mps, float("nan")))
+    inputs = ControllerInput(env.observe(), broken, env.next_gate, env.t_s)
+    strict = TrackingMPC(env.track, env.drone, ref, MPCConfig(horizon_nodes=5, on_failure="raise"))
+    with pytest.raises(SolverFailedError, match="env 0"):
+        strict.act(inputs)
+    lenient = TrackingMPC(env.track, env.drone, ref, MPCConfig(horizon_nodes=5))
+    action = lenient.act(inputs)
+    assert torch.isfinite(action).all()
+    assert lenient.diagnostics["fallback"].all() and not lenient.diagnostics["success"].any()
+    hover = lenient.to_action(lenient.hover_command[None, :].repeat(2, 0), dtype=action.dtype)
+    torch.testing.assert_close(action, hover)
+
+
+@pytest.mark.slow  # 2 laps of the small track with the tracking MPC: 10-40 s
+def test_tracking_mpc_completes_laps_in_the_nominal_sim(reference, tmp_path):
+    from controllers.oc.config import MPCConfig
+    from controllers.oc.mpc import TrackingMPC
+
+    summary, d = _fly_small_track(TrackingMPC, MPCConfig(), reference, tmp_path)
+    assert summary.success, summary.outcome
+    assert len(summary.lap_times_s) == 2
+    # the first command acts after the 40 ms delay: the lap is the plan's plus the delay
+    assert abs(summary.lap_times_s[0] - reference.first_lap_time_s - 0.04) < 0.05
+    assert d["success"].all() and not d["fallback"].any()
+    assert float(np.mean(d["tracking_error_m"])) < 0.05
+
+
+def _fly_small_track(controller_class, config, reference, tmp_path):
+    import yaml
+
     from sim.config import RacingConfig
     from sim.env import RacingEnv
     from workers.race import fly_races
 
     track_file = tmp_path / "oc_test_loop.yaml"
-    import yaml
-
     track_file.write_text(yaml.safe_dump(SMALL_TRACK))
     env = RacingEnv(RacingConfig(track=str(track_file), laps=2, max_time_s=10.0), num_envs=1, dtype=torch.float64)
-    mpc = TrackingMPC(env.track, env.drone, reference, MPCConfig(), control_dt_s=env.control_dt_s, delay_s=0.04)
-    errors = []
+    mpc = controller_class(env.track, env.drone, reference, config, control_dt_s=env.control_dt_s, delay_s=0.04)
+    values: dict[str, list] = {}
 
     class Recording:
-        name = "mpc"
+        name = mpc.name
 
         def reset(self, mask=None):
             mpc.reset(mask)
 
         def act(self, inputs):
             action = mpc.act(inputs)
-            errors.append(mpc.diagnostics["tracking_error_m"][0])
+            for k, v in mpc.diagnostics.items():
+                values.setdefault(k, []).append(v[0])
             return action
 
     [summary] = fly_races(env, Recording(), seed=0)
+    return summary, {k: np.asarray(v) for k, v in values.items()}
+
+
+@pytest.mark.slow  # 2 laps of the small track with the contouring MPC: 10-40 s
+def test_contouring_mpc_completes_laps_in_the_nominal_sim(reference, tmp_path):
+    from controllers.oc.config import MPCCConfig
+    from controllers.oc.mpc import ContouringMPC
+
+    summary, d = _fly_small_track(ContouringMPC, MPCCConfig(), reference, tmp_path)
     assert summary.success, summary.outcome
     assert len(summary.lap_times_s) == 2
-    assert abs(summary.lap_times_s[0] - reference.first_lap_time_s) < 0.3
-    assert float(np.mean(errors)) < 0.2
+    # progress is maximised, not a clock followed: the laps are near the plan's, not tied to it
+    assert summary.lap_times_s[0] < reference.first_lap_time_s * 1.3
+    assert d["success"].all() and not d["fallback"].any()
+    assert float(np.median(d["contouring_error_m"])) < 0.1
+    assert np.all(np.diff(d["progress_m"]) > -0.5)  # progress along the path only grows (projection noise aside)
+    assert {"solve_ms", "iterations", "lag_error_m", "progress_speed_mps"} <= set(d)
