@@ -1,8 +1,8 @@
 """The DuckDB catalog (views only, rebuildable) and the read-only, sandboxed connection users get.
 
-``catalog.duckdb`` holds one view per table over the hive-partitioned Parquet index, and the named
-views users ask for most: ``lap_times``, ``throttle_saturation``, ``voltage_drops``,
-``pilot_comparison``. It is rebuilt as a new file and renamed into place (DuckDB locks a file while
+``catalog.duckdb`` holds one view per table over the hive-partitioned Parquet index (and one over
+``reference_laps``, the planned lap-time limits), and the named views users ask for most:
+``lap_times``, ``throttle_saturation``, ``voltage_drops``, ``pilot_comparison``, ``lap_time_to_limit``. It is rebuilt as a new file and renamed into place (DuckDB locks a file while
 a writer holds it). Views use absolute paths, so the DuckDB CLI opens the file as it is.
 
 User SQL runs read-only: only read statements (SELECT, WITH, DESCRIBE, SHOW, SUMMARIZE, EXPLAIN),
@@ -20,7 +20,7 @@ from pathlib import Path
 import duckdb
 import pyarrow as pa
 
-from datasets.tables import SCHEMAS
+from datasets.tables import GLOBAL_SCHEMAS, SCHEMAS
 from sim.errors import BadInputError
 
 log = logging.getLogger(__name__)
@@ -61,7 +61,33 @@ NAMED_VIEWS = {
                MAX(t.max_speed_kmh) AS max_speed_kmh, COUNT(*) AS laps
         FROM timed t LEFT JOIN three USING (track, pilot)
         GROUP BY t.track, t.pilot""",
+    "lap_time_to_limit": """
+        WITH limits AS (
+            SELECT track, drone, 'first' AS reference_lap, min(first_lap_s) AS optimal_lap_s,
+                   arg_min(cache_key, first_lap_s) AS reference_key, count(*) AS references_planned
+            FROM reference_laps WHERE first_lap_s IS NOT NULL GROUP BY track, drone
+            UNION ALL
+            SELECT track, drone, 'periodic', min(lap_s), arg_min(cache_key, lap_s), count(*)
+            FROM reference_laps WHERE lap_s IS NOT NULL GROUP BY track, drone),
+        timed AS (
+            SELECT *, CASE WHEN lap_index = 0 THEN 'first' ELSE 'periodic' END AS reference_lap
+            FROM laps WHERE complete)
+        SELECT l.experiment_id, l.track, l.drone, l.pilot, l.pilot_kind, l.controller, l.model, l.run_id, l.rollout_id,
+               l.lap_id, l.lap_index, l.lap_time_s, l.reference_lap, x.optimal_lap_s,
+               l.lap_time_s / x.optimal_lap_s AS limit_ratio, l.lap_time_s - x.optimal_lap_s AS gap_s,
+               x.reference_key, x.references_planned
+        FROM timed l LEFT JOIN limits x ON x.track = l.track AND x.drone = l.drone AND x.reference_lap = l.reference_lap""",
 }
+"""The named views. ``lap_time_to_limit``: every complete lap beside the time-optimal lap of its
+track and drone (``reference_laps``, planned on the nominal model whatever model flew the lap):
+``limit_ratio`` = lap_time_s / optimal_lap_s (1.0 is the limit), ``gap_s`` the difference. Which lap
+of the reference applies (``reference_lap``): ``first`` for ``lap_index`` 0 (laps are numbered from 0
+by the race; a complete lap 0 is timed from the race start, a hover, as the reference's
+``first_lap_s``), ``periodic`` for the later laps (flying laps, last gate to last gate, as its
+``lap_s``). Where several references exist for a track and drone (different planner configs) the
+fastest of each kind is the limit (``reference_key`` says which, ``references_planned`` how many);
+laps with none have NULL. Training laps count timed laps only, so a training episode that began
+mid-track has its first timed (flying) lap at index 0: compare those with care."""
 
 
 class QueryRefusedError(BadInputError):
@@ -72,13 +98,28 @@ def _quote(text: str) -> str:
     return "'" + text.replace("'", "''") + "'"
 
 
+def _empty(schema: pa.Schema, partitioned: bool) -> str:
+    columns = ", ".join(f"CAST(NULL AS {_DUCK_TYPES[f.type]}) AS {f.name}" for f in schema)
+    return f"SELECT {'CAST(NULL AS VARCHAR) AS experiment_id, ' if partitioned else ''}{columns} WHERE false"
+
+
 def _table_view(name: str, index_dir: Path) -> str:
+    """The view of one table over its Parquet files, or an empty one of its columns.
+
+    Every column of the table's schema is there even when all files predate it (``laps.drone``,
+    added later): the files are unioned by name with an empty row set of the schema's columns, so
+    a column a file lacks reads as NULL, at query time, whichever fragments exist then. The
+    ``telemetry`` table, the big one whose columns follow the signals, is read as its files are.
+    """
+    partitioned = name in SCHEMAS
+    schema = SCHEMAS[name] if partitioned else GLOBAL_SCHEMAS[name]
     table_dir = index_dir / name
-    if any(table_dir.glob("experiment_id=*/*.parquet")):
-        glob = _quote(str(table_dir.resolve()) + "/*/*.parquet")
-        return f"SELECT * FROM read_parquet({glob}, hive_partitioning = true, union_by_name = true)"
-    columns = ", ".join(f"CAST(NULL AS {_DUCK_TYPES[f.type]}) AS {f.name}" for f in SCHEMAS[name])
-    return f"SELECT CAST(NULL AS VARCHAR) AS experiment_id, {columns} WHERE false"
+    pattern = "experiment_id=*/*.parquet" if partitioned else "*.parquet"
+    if any(p for p in table_dir.glob(pattern) if not p.name.startswith(".")):
+        glob = _quote(str(table_dir.resolve()) + "/" + pattern.replace("experiment_id=", ""))
+        read = f"SELECT * FROM read_parquet({glob}, hive_partitioning = {str(partitioned).lower()}, union_by_name = true)"
+        return read if name == "telemetry" else f"{read} UNION ALL BY NAME {_empty(schema, partitioned)}"
+    return _empty(schema, partitioned)
 
 
 def build_catalog(root: str | Path) -> Path:
@@ -90,7 +131,7 @@ def build_catalog(root: str | Path) -> Path:
     tmp.unlink(missing_ok=True)
     con = duckdb.connect(str(tmp), config={"storage_compatibility_version": CATALOG_STORAGE_VERSION})
     try:
-        for name in SCHEMAS:
+        for name in (*SCHEMAS, *GLOBAL_SCHEMAS):
             con.execute(f"CREATE VIEW {name} AS {_table_view(name, root / 'index')}")
         for name, sql in NAMED_VIEWS.items():
             con.execute(f"CREATE VIEW {name} AS {sql}")

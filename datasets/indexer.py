@@ -27,6 +27,7 @@ import pyarrow.parquet as pq
 
 from datasets.compaction import COMPACTED, compacted_runs, manifest_path, remove_compacted_run
 from datasets.reader import RolloutData, read_rollout
+from datasets.reference_laps import index_references
 from datasets.storage import Storage, check_id
 from datasets.tables import SCHEMAS, TABLES, telemetry_schema
 from datasets.training_log import TRAIN_TOPICS
@@ -49,6 +50,10 @@ class IndexReport:
     errors: int = 0
     repaired: list[str] = dataclasses.field(default_factory=list)
     """Index files found damaged or missing (against the logs) and rebuilt: one line each."""
+    references: int = 0
+    """Planned references (``<root>/references/*.npz``) (re)indexed into ``reference_laps``."""
+    reference_errors: list[str] = dataclasses.field(default_factory=list)
+    """Reference files that could not be read (``path: reason``), skipped until they can."""
 
 
 def _rollout_key(data: RolloutData) -> dict[str, str]:
@@ -136,7 +141,7 @@ def rollout_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict
             v = voltage[rows]
             finite_v = v[np.isfinite(v)]
             laps.append({
-                **key, "lap_id": lap_id, "lap_index": int(k),
+                **key, "drone": meta.get("drone", ""), "lap_id": lap_id, "lap_index": int(k),
                 "complete": bool(event is not None and event["lap_timed"]),
                 "lap_time_s": float(event["lap_time_s"]) if event is not None and event["lap_timed"] else None,
                 "t_start_ns": int(tel["t_ns"][rows][0]), "t_end_ns": int(event["t_ns"]) if event else int(tel["t_ns"][rows][-1]),
@@ -241,7 +246,8 @@ def training_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dic
                                          "batch_step": episode["batch_step"], "env_index": episode["env_index"]}),
         })
         for k, lap_time in enumerate(episode["lap_times_s"]):
-            laps.append({**ep_key, "lap_id": f"{experiment_id}/{key['run_id']}/{rollout_id}/{k}", "lap_index": k,
+            laps.append({**ep_key, "drone": meta.get("drone", ""), "lap_id": f"{experiment_id}/{key['run_id']}/{rollout_id}/{k}",
+                         "lap_index": k,
                          "complete": True, "lap_time_s": lap_time, "max_speed_kmh": episode["max_speed_mps"] * 3.6})
     return {"rollouts": rollouts, "laps": laps, "gate_passes": [], "telemetry": None}
 
@@ -549,7 +555,8 @@ def _prune(index_dir: Path, logs: Path, wanted: set[str] | None) -> None:
 
 
 def index(root: str | Path, *, experiments: Iterable[str] | None = None, rebuild: bool = False) -> IndexReport:
-    """Index every run under ``<root>/logs`` (only the changed ones unless ``rebuild``), then the catalog.
+    """Index every run under ``<root>/logs`` (only the changed ones unless ``rebuild``), the planned
+    references under ``<root>/references`` (table ``reference_laps``), then the catalog.
 
     ``rebuild`` recreates the whole index from the logs into a new folder and swaps it in (with
     ``experiments``, only their partitions are recreated). Fragments of runs whose logs are gone
@@ -589,6 +596,7 @@ def index(root: str | Path, *, experiments: Iterable[str] | None = None, rebuild
                 setattr(total, name, getattr(total, name) + getattr(report, name))
         if touched or rebuild or _experiment_stale(target, exp_dir.name) or not _experiment_readable(target, exp_dir.name):
             write_experiment(root, target, exp_dir.name)
+    total.references, total.reference_errors = index_references(root, index_dir=target, rebuild=rebuild)
     if swap:
         old = root / f"index.old{os.getpid()}"
         if index_dir.exists():
