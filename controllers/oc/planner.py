@@ -14,18 +14,24 @@ Formulation (segment times, as in the "equivalent formulation" of Foehn et al. 2
 * initial guess from a point-mass problem with the same structure (a few hundred milliseconds).
 
 ``plan_cached`` stores the result as ``<cache_dir>/<key>.npz`` where key hashes every input
-(track, drone, model parameters, planner config, formulation version, CasADi version).
+(track, drone, model parameters, planner config, formulation version, CasADi version); the
+indexer turns each such file into a row of the ``reference_laps`` table (datasets.reference_laps).
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import logging
 import math
+import os
 import re
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -239,7 +245,8 @@ def plan(track: TrackSpec, drone: DroneSpec, config: PlannerConfig | None = None
     """Solve the time-optimal problem (no cache); raises :class:`InfeasiblePlanError`."""
     config = config or PlannerConfig()
     model = model or command_model(drone)
-    started = time.perf_counter()
+    started, started_cpu = time.perf_counter(), time.process_time()
+    created = datetime.now(UTC).isoformat(timespec="seconds")
     layout = _layout(track, config)
     half_m = track.gate.opening_m / 2 - drone.collision_radius_m - config.gate_margin_m
     if half_m <= 0:
@@ -315,7 +322,8 @@ def plan(track: TrackSpec, drone: DroneSpec, config: PlannerConfig | None = None
         "track": track.name, "drone": drone.name, "num_gates": len(track.gates), "config": config.model_dump(),
         "formulation": FORMULATION_VERSION, "segment_nodes": layout.nodes, "segment_dt_s": dt_sol.tolist(),
         "point_mass": {k: v for k, v in pm_info.items() if k != "dt_s"}, "solver": info,
-        "wall_s": time.perf_counter() - started, "build_s": build_s,
+        "wall_s": time.perf_counter() - started, "build_s": build_s, "cpu_s": time.process_time() - started_cpu,
+        "model": "nominal", "created_utc": created,
     }
     ref = Reference(t_s=t, p_world_m=x_sol[:, 0:3], v_world_mps=x_sol[:, 3:6], q_world_from_body_xyzw=x_sol[:, 6:10],
                     omega_body_radps=x_sol[:, 10:13], motor_thrust_n=x_sol[:, 13:17], command=command,
@@ -365,28 +373,53 @@ def cache_key(track: TrackSpec, drone: DroneSpec, config: PlannerConfig, model: 
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 
-def plan_cached(track: TrackSpec, drone: DroneSpec, config: PlannerConfig | None, cache_dir: str | Path) -> Reference:
-    """The reference from ``<cache_dir>/<key>.npz`` if it exists, else planned and stored there."""
+@contextlib.contextmanager
+def _planning_lock(path: Path) -> Iterator[None]:
+    """Hold ``.<key>.lock`` beside the reference (fcntl.flock) while it is planned, so processes
+    that need the same reference at once (parallel evaluation tasks on one machine or on a shared
+    filesystem with working flock) plan it once: the others wait, then read the file. The kernel
+    drops the lock when its holder dies."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path.with_name(f".{path.stem}.lock"), os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log.info("waiting for another process planning %s", path)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock (the file stays: removing it would race with a new holder)
+
+
+def plan_cached(track: TrackSpec, drone: DroneSpec, config: PlannerConfig | None, cache_dir: str | Path, *,
+                meta: dict[str, Any] | None = None) -> Reference:
+    """The reference from ``<cache_dir>/<key>.npz`` if it exists, else planned and stored there
+    (under a file lock: concurrent callers of the same inputs plan once). ``meta``: more metadata
+    stored with a new plan (e.g. the planning code's version, ``code_version``)."""
     config = config or PlannerConfig()
     model = command_model(drone)
     path = Path(cache_dir) / f"{cache_key(track, drone, config, model)}.npz"
-    if path.is_file():
-        log.info("reference from cache %s", path)
-        ref = Reference.load(path)
-        return Reference(**{**ref.__dict__, "meta": {**ref.meta, "cache_path": str(path), "cache_hit": True}})
-    ref = plan(track, drone, config, model=model)
-    ref = Reference(**{**ref.__dict__, "meta": {**ref.meta, "cache_key": path.stem}})
-    ref.save(path)
-    return Reference(**{**ref.__dict__, "meta": {**ref.meta, "cache_path": str(path), "cache_hit": False}})
+    if not path.is_file():
+        with _planning_lock(path):
+            if not path.is_file():  # not planned by the holder we waited for
+                ref = plan(track, drone, config, model=model)
+                ref = Reference(**{**ref.__dict__, "meta": {**(meta or {}), **ref.meta, "cache_key": path.stem}})
+                ref.save(path)
+                return Reference(**{**ref.__dict__, "meta": {**ref.meta, "cache_path": str(path), "cache_hit": False}})
+    log.info("reference from cache %s", path)
+    ref = Reference.load(path)
+    return Reference(**{**ref.__dict__, "meta": {**ref.meta, "cache_path": str(path), "cache_hit": True}})
 
 
-def plan_for_env(env_or_config: Any, cache_dir: str | Path, config: PlannerConfig | None = None) -> Reference:
+def plan_for_env(env_or_config: Any, cache_dir: str | Path, config: PlannerConfig | None = None, *,
+                 meta: dict[str, Any] | None = None) -> Reference:
     """The (cached) reference of a :class:`sim.env.RacingEnv` or a :class:`sim.config.RacingConfig`."""
     from sim.drone import load_drone
     from sim.track import load_track
 
     racing = getattr(env_or_config, "config", env_or_config)
-    return plan_cached(load_track(racing.track), load_drone(racing.drone), config, cache_dir)
+    return plan_cached(load_track(racing.track), load_drone(racing.drone), config, cache_dir, meta=meta)
 
 
 def reference_path(track: TrackSpec, drone: DroneSpec, config: PlannerConfig | None, cache_dir: str | Path) -> Path:
