@@ -91,6 +91,11 @@ class ControllerType:
     description: str = ""
     signals: tuple[str, ...] = field(default=())
     """Per-step diagnostics it reports (names of sim.signals declarations), if any."""
+    plan_ahead: Callable[..., dict[str, Any]] | str | None = None
+    """Work done once per job and env before the job's tasks build controllers, or its
+    ``"module:function"`` reference: ``plan_ahead(request, env_config, meta=...) -> dict`` (the
+    mpc types plan their reference, so parallel tasks find it cached instead of each planning it).
+    The dict describes what was made (JSON data; ``path``: a file under ``request.references_dir``)."""
 
     def config_model(self) -> type[BaseModel]:
         model = _resolve(self.config)
@@ -100,6 +105,9 @@ class ControllerType:
 
     def prepare_fn(self) -> Callable[[ControllerRequest], PreparedController]:
         return _resolve(self.prepare)
+
+    def plan_ahead_fn(self) -> Callable[..., dict[str, Any]] | None:
+        return None if self.plan_ahead is None else _resolve(self.plan_ahead)
 
 
 class ControllerRegistry:
@@ -145,11 +153,11 @@ BUILTINS = (
     ControllerType("rl", config=NoParams, pilot_kind="policy", prepare="controllers.rl.controller:prepare", takes_policy=True,
                    description="a trained PPO policy (deterministic actions), at its training observation and command rate"),
     ControllerType("mpc", config="controllers.oc.registration:TrackingParams", pilot_kind="mpc",
-                   prepare="controllers.oc.registration:prepare_mpc",
+                   prepare="controllers.oc.registration:prepare_mpc", plan_ahead="controllers.oc.registration:plan_reference",
                    signals=("solve_time_ms", "solver_iterations", "tracking_error_m"),
                    description="nonlinear MPC tracking the time-optimal reference (planned and cached per track and drone)"),
     ControllerType("mpcc", config="controllers.oc.registration:ContouringParams", pilot_kind="mpc",
-                   prepare="controllers.oc.registration:prepare_mpcc",
+                   prepare="controllers.oc.registration:prepare_mpcc", plan_ahead="controllers.oc.registration:plan_reference",
                    signals=("solve_time_ms", "solver_iterations", "contouring_error_m", "lag_error_m"),
                    description="model predictive contouring control along the planned path (progress vs. contouring error)"),
 )
@@ -182,6 +190,19 @@ def prepare_controller(kind: str, *, name: str, params: Mapping[str, Any] | None
     if controller_type.takes_policy and policy_path is None:
         raise BadInputError(f"controller {name!r} ({kind}) needs a policy checkpoint and none was resolved")
     return controller_type.prepare_fn()(ControllerRequest(name, config, policy_path, references_dir))
+
+
+def plan_ahead(kind: str, *, name: str, params: Mapping[str, Any] | None, env_config: RacingConfig,
+               references_dir: str | None = None, meta: Mapping[str, Any] | None = None) -> dict[str, Any] | None:
+    """Run a controller entry's plan-ahead step for the env it flies (None: its type has none)."""
+    function = CONTROLLERS.get(kind).plan_ahead_fn()
+    if function is None:
+        return None
+    try:
+        config = validate_params(kind, params)
+    except pydantic.ValidationError as exc:
+        raise BadInputError(f"controller {name!r} ({kind}): {exc}") from None
+    return function(ControllerRequest(name, config, None, references_dir), env_config, meta=dict(meta or {}))
 
 
 def entry_type(type_name: str | None, *, has_policy: bool) -> str:

@@ -384,6 +384,45 @@ def resolve_policies(plan: Plan, spec: Spec, controllers: list[dict[str, Any]], 
 # -- evaluations and flights ------------------------------------------------------------------------------
 
 
+def run_plan_ahead(plan: Plan, job_name: str, items: list[EvalTaskPlan] | list[FlightPlan], settings: RunSettings,
+                   progress: Progress) -> list[dict[str, Any]]:
+    """The plan-ahead step (controllers.registry, workers.planning) of every controller of a job whose
+    type has one (mpc, mpcc: plan the reference), once per controller entry and track and drone,
+    as Ray tasks, before the job's tasks (``items``: those still to run) build their controllers;
+    returns what the steps made. A step that fails fails the job before any of its tasks starts."""
+    import ray
+
+    from controllers.registry import CONTROLLERS, entry_type
+    from workers.planning import run_plan_ahead as plan_ahead_task
+
+    wanted: dict[tuple[str, str, str], dict[str, Any]] = {}
+    for item in items:
+        controller = item.controller
+        if CONTROLLERS.get(entry_type(controller.get("type"), has_policy=bool(controller.get("policy")))).plan_ahead is None:
+            continue
+        key = (controller["name"], item.env["track"], item.env["drone"])
+        wanted.setdefault(key, {"controller": controller, "env": item.env, "code_version": plan.code_version})
+    if not wanted:
+        return []
+    progress.on_job(job_name, f"planning ahead for {', '.join(sorted({k[0] for k in wanted}))}")
+    remote = ray.remote(num_cpus=1, max_retries=3, retry_exceptions=[InfrastructureError])(plan_ahead_task)
+    pending = {remote.remote(task, settings.store.uri): key for key, task in wanted.items()}
+    results, failures = [], []
+    for ref, (name, track, drone) in pending.items():
+        try:
+            results.append(ray.get(ref))
+        except ray.exceptions.RayTaskError as exc:
+            cause = getattr(exc, "cause", None) or exc
+            failures.append(f"controller {name!r} on {track} with {drone}: {type(cause).__name__}: {cause}")
+    if failures:
+        raise JobFailedError(f"job {job_name!r}: the plan-ahead step failed, no task of the job ran: " + "; ".join(failures))
+    for result in results:
+        if result.get("path"):
+            log.info("job %s: %s %s (%s)", job_name, "found" if result.get("cache_hit") else "planned", result["path"],
+                     result.get("controller"))
+    return results
+
+
 def run_evaluation_job(plan: Plan, spec: Spec, job: EvaluateJob, settings: RunSettings, progress: Progress) -> list[dict[str, Any]]:
     import ray
 
@@ -397,6 +436,7 @@ def run_evaluation_job(plan: Plan, spec: Spec, job: EvaluateJob, settings: RunSe
     todo = [t for t in tasks if t.task_id not in done]
     total = sum(t.count for t in tasks)
     finished = sum(s["n"] for s in summaries)
+    run_plan_ahead(plan, job.name, todo, settings, progress)
     progress.on_rollouts(job.name, finished, total)
     remote = ray.remote(num_cpus=1, max_retries=3, retry_exceptions=[InfrastructureError])(run_eval_task)
     limit = settings.max_in_flight or int(ray.cluster_resources().get("CPU", 1)) + 1
@@ -433,6 +473,7 @@ def run_flight_job(plan: Plan, spec: Spec, job: FlightJob, settings: RunSettings
     out = []
     policies = resolve_policies(plan, spec, [job.controller.model_dump(mode="json")], store)
     # flights hold the arena (one at a time, only on the node that owns it) and are never retried
+    run_plan_ahead(plan, job.name, [f for f in plan.flights_of(job.name) if f.task_id not in done], settings, progress)
     remote = ray.remote(num_cpus=1, resources={"arena": 1}, max_retries=0)(run_flight)
     for flight in plan.flights_of(job.name):
         if flight.task_id in done:

@@ -121,6 +121,8 @@ def run_eval_task(task: dict[str, Any], storage_root: str, experiment_id: str, p
     torch.set_num_threads(threads)
     store = Storage.open(storage_root)
     root = store.local
+    if store.remote and CONTROLLERS.get(controller_type(task["controller"])).plan_ahead is not None:
+        store.pull("references")  # what the job's plan-ahead step made (workers.planning), on another node
     env_config = RacingConfig.model_validate(task["env"])
     build, env_config = make_controller(task["controller"], env_config, local_policies(store, policies), root / "references")
     # the chunk's initial states depend only on the start seed and the chunk, so every controller

@@ -18,6 +18,7 @@ from typing import Any
 import torch
 
 from controllers.base import ControllerInput
+from controllers.registry import CONTROLLERS
 from datasets.indexer import index_run, publish_run
 from datasets.provenance import code_version
 from datasets.storage import Storage
@@ -31,6 +32,8 @@ def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, po
     torch.set_num_threads(1)
     store = Storage.open(storage_root)
     root = store.local
+    if store.remote and CONTROLLERS.get(controller_type(flight["controller"])).plan_ahead is not None:
+        store.pull("references")  # what the job's plan-ahead step made (workers.planning)
     env_config = RacingConfig.model_validate(flight["env"])
     build, env_config = make_controller(flight["controller"], env_config, local_policies(store, policies), root / "references")
     env = RacingEnv(env_config, num_envs=1, seed=flight["seed"])

@@ -6,8 +6,11 @@
 Building one for an env plans the env's track and drone (``controllers.oc.planner.plan_cached``,
 cached under the storage root's ``references/`` by a hash of its inputs, so the first task of an
 experiment plans and the others reuse the file), then builds the MPC on that reference with the
-env's control period and delay. Per step the controller reports its solve time, iterations and
-tracking (mpc) or contouring and lag errors (mpcc) as the signals of :mod:`sim.signals`.
+env's control period and delay. The registry's plan-ahead step (:func:`plan_reference`) plans
+once per job, before its tasks, so parallel tasks find the reference cached (and the planner's
+file lock makes concurrent planners of one reference wait for the first). Per step the controller
+reports its solve time, iterations and tracking (mpc) or contouring and lag errors (mpcc) as the
+signals of :mod:`sim.signals`.
 """
 
 from __future__ import annotations
@@ -75,6 +78,19 @@ def _prepare(request: ControllerRequest, controller_class: type, config_class: t
         return _Reporting(inner, request.name)
 
     return PreparedController(build=build)
+
+
+def plan_reference(request: ControllerRequest, env_config: Any, *, meta: dict[str, Any] | None = None) -> dict[str, Any]:  # noqa: ANN401
+    """The plan-ahead step of ``mpc`` and ``mpcc`` (controllers.registry): plan (or find cached) the
+    reference of the env config's track and drone with the entry's planner params, once per job
+    before its tasks build controllers; ``meta`` is stored with a new plan (the code version)."""
+    from controllers.oc.planner import plan_for_env
+
+    cache = Path(request.references_dir) if request.references_dir else DEFAULT_REFERENCES_DIR
+    reference = plan_for_env(env_config, cache, request.params.planner, meta=meta)
+    return {"path": reference.meta["cache_path"], "cache_hit": reference.meta["cache_hit"],
+            "track": reference.meta.get("track"), "drone": reference.meta.get("drone"),
+            "first_lap_s": reference.first_lap_time_s, "lap_s": reference.lap_time_s if reference.periodic else None}
 
 
 def prepare_mpc(request: ControllerRequest) -> PreparedController:
