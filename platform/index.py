@@ -41,11 +41,11 @@ def _main(args: argparse.Namespace, console: Console) -> int:
             check_id(experiment, option)
     store = open_storage(args.storage)
     root = store.local
-    if store.remote:  # index in the mirror: the logs (of the chosen experiments) and the index they update
-        store.pull(*([f"logs/{e}" for e in args.experiment] if args.experiment else ["logs"]))
+    if store.remote:  # index in the mirror: the logs (of the chosen experiments), the references and the index
+        store.pull(*([f"logs/{e}" for e in args.experiment] if args.experiment else ["logs"]), "references")
         store.pull("index", delete=True)
-    if not (root / "logs").is_dir():
-        raise BadInputError(f"no logs under {store.uri_of('logs')}")
+    if not (root / "logs").is_dir() and not (root / "references").is_dir():
+        raise BadInputError(f"no logs under {store.uri_of('logs')} and no planned references under {store.uri_of('references')}")
     unknown = [e for e in args.compact or [] if not path_under(root, "logs", e).is_dir()]
     if unknown:  # refused before anything is indexed
         raise BadInputError(f"no experiment {unknown[0]!r} under {root}/logs", where="--compact")
@@ -60,10 +60,14 @@ def _main(args: argparse.Namespace, console: Console) -> int:
         store.push("index", delete=True)
     for line in report.repaired:
         console.print(f"repaired: {line}")
+    for line in report.reference_errors:
+        console.print(f"skipped reference: {line}", highlight=False, soft_wrap=True)
     console.print(
         f"indexed {report.runs} run(s), {report.rollouts} rollout(s), {report.telemetry_rows} telemetry rows"
         f" in {time.perf_counter() - started:.1f} s; {report.errors} file(s) in index_errors"
         + (f"; {len(report.repaired)} damaged or missing index file(s) rebuilt from the logs" if report.repaired else "")
+        + f"; {report.references} reference(s) into reference_laps"
+        + (f" ({len(report.reference_errors)} unreadable, skipped)" if report.reference_errors else "")
         + f"; catalog {root / 'catalog.duckdb'}")
     return 0
 

@@ -3,9 +3,10 @@
     python -m platform.query "SELECT * FROM lap_times ORDER BY lap_time_s LIMIT 5"
     python -m platform.query --file q.sql --format csv --out laps.csv
 
-Tables: experiments, runs, rollouts, laps, gate_passes, telemetry, index_errors. Views:
-lap_times, throttle_saturation, voltage_drops, pilot_comparison. Only read statements run; a SQL
-error prints DuckDB's message and exits with 2.
+Tables: experiments, runs, rollouts, laps, gate_passes, telemetry, index_errors, reference_laps.
+Views: lap_times, throttle_saturation, voltage_drops, pilot_comparison, lap_time_to_limit (every
+complete lap beside its track and drone's planned optimal lap, limit_ratio = lap_time_s /
+optimal_lap_s). Only read statements run; a SQL error prints DuckDB's message and exits with 2.
 """
 
 from __future__ import annotations

@@ -71,11 +71,13 @@ def log_file(store: Storage, experiment_id: str, run_id: str, indexed_path: str)
 
 
 def finalize_experiment(store: Storage, experiment_id: str) -> Path:
-    """After an experiment's jobs: index what no task indexed (training logs), compact its fragments,
-    publish the index (object stores) and rebuild the catalog; returns the catalog's path."""
+    """After an experiment's jobs: index what no task indexed (training logs) and the planned
+    references, compact its fragments, publish the index (object stores) and rebuild the catalog;
+    returns the catalog's path."""
     from datasets.catalog import build_catalog
     from datasets.compaction import compact, compacted_runs, manifest_path
     from datasets.indexer import TABLES, index, index_run, write_experiment
+    from datasets.reference_laps import index_references
 
     root = store.local
     if not store.remote:
@@ -94,5 +96,9 @@ def finalize_experiment(store: Storage, experiment_id: str) -> Path:
         index_run(root, experiment_id, run_id)
     write_experiment(root, index_dir, experiment_id, [f.mtime_s for f in logs if f.relative.endswith(".mcap")])
     compact(root, experiment_id)
-    store.push(*parts, manifest, delete=True)
+    store.pull("references")  # the references of every experiment so far, and the ones planned here
+    store.push("references")
+    store.pull("index/reference_laps", delete=True)
+    index_references(root)
+    store.push(*parts, manifest, "index/reference_laps", delete=True)
     return Path(sync_index(store)) / "catalog.duckdb"

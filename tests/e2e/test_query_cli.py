@@ -85,3 +85,23 @@ def test_index_compact(storage, tmp_path):
     refused = _run("platform.index", "--storage", str(fresh), "--compact", "nope")
     assert refused.returncode == 2 and "no experiment 'nope'" in refused.stderr
     assert not (fresh / "index").exists() and not (fresh / "catalog.duckdb").exists()  # nothing ran
+
+
+def test_index_lists_references_and_names_a_damaged_one(storage, tmp_path):
+    from tests.unit.test_reference_laps import FIRST_A, KEY_A, LAP_A, make_reference
+
+    work = tmp_path / "store"
+    shutil.copytree(storage / "logs", work / "logs")
+    make_reference(FIRST_A, LAP_A).save(work / "references" / f"{KEY_A}.npz")
+    (work / "references" / "bad.npz").write_bytes(b"PK\x03\x04 half a file")
+    done = _run("platform.index", "--storage", str(work))
+    assert done.returncode == 0, done.stderr
+    assert "1 reference(s) into reference_laps (1 unreadable, skipped)" in done.stdout
+    assert "skipped reference:" in done.stdout and "bad.npz" in done.stdout
+    sql = ("SELECT reference_lap, count(*) AS n, min(optimal_lap_s) AS optimal FROM lap_time_to_limit "
+           "GROUP BY ALL ORDER BY ALL")
+    rows = json.loads(_run("platform.query", "--storage", str(work), "--format", "json", sql).stdout)
+    assert rows == [{"reference_lap": "first", "n": 3, "optimal": FIRST_A}, {"reference_lap": "periodic", "n": 6, "optimal": LAP_A}]
+    only_references = tmp_path / "planned"  # a root where only the planner ran yet
+    shutil.copytree(work / "references", only_references / "references")
+    assert _run("platform.index", "--storage", str(only_references)).returncode == 0

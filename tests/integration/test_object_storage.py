@@ -144,3 +144,21 @@ def test_an_experiment_on_object_storage(s3_endpoint, tmp_path):
     assert replay.returncode == 0, replay.stdout + replay.stderr
     assert rrd.stat().st_size > 0
     assert list((tmp_path / "reader").rglob("*.mcap"))  # the lap's file was fetched from the store
+
+
+def test_references_reach_the_reference_laps_table_of_an_object_store(s3_endpoint, tmp_path):
+    """A reference published by a plan-ahead step (another node's mirror) is indexed by the driver's
+    finalize and read by a reader with an empty cache (no Ray: the storage path alone)."""
+    from datasets import connect, run_query
+    from platform.storage import finalize_experiment, sync_index
+    from tests.unit.test_reference_laps import FIRST_A, KEY_A, LAP_A, make_reference
+
+    uri = f"s3://{BUCKET}/references"
+    worker = Storage.open(uri, cache=tmp_path / "worker")
+    make_reference(FIRST_A, LAP_A).save(worker.local / "references" / f"{KEY_A}.npz")
+    assert worker.push("references") == 1
+    driver = Storage.open(uri, cache=tmp_path / "driver")
+    finalize_experiment(driver, "exp-x")
+    reader = Storage.open(uri, cache=tmp_path / "reader")
+    rows = run_query(connect(sync_index(reader)), "SELECT cache_key, first_lap_s, lap_s FROM reference_laps").to_pylist()
+    assert rows == [{"cache_key": KEY_A, "first_lap_s": FIRST_A, "lap_s": LAP_A}]
