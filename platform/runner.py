@@ -415,7 +415,8 @@ def run_plan_ahead(plan: Plan, job_name: str, items: list[EvalTaskPlan] | list[F
             cause = getattr(exc, "cause", None) or exc
             failures.append(f"controller {name!r} on {track} with {drone}: {type(cause).__name__}: {cause}")
     if failures:
-        raise JobFailedError(f"job {job_name!r}: the plan-ahead step failed, no task of the job ran: " + "; ".join(failures))
+        raise JobFailedError(f"job {job_name!r}: the plan-ahead step failed, no task of the job ran: " + "; ".join(failures)
+                             + "; change the controller's params (planner) or the track and submit again")
     for result in results:
         if result.get("path"):
             log.info("job %s: %s %s (%s)", job_name, "found" if result.get("cache_hit") else "planned", result["path"],
