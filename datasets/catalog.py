@@ -2,7 +2,8 @@
 
 ``catalog.duckdb`` holds one view per table over the hive-partitioned Parquet index (and one over
 ``reference_laps``, the planned lap-time limits), and the named views users ask for most:
-``lap_times``, ``throttle_saturation``, ``voltage_drops``, ``pilot_comparison``, ``lap_time_to_limit``. It is rebuilt as a new file and renamed into place (DuckDB locks a file while
+``lap_times``, ``throttle_saturation``, ``voltage_drops``, ``pilot_comparison``,
+``lap_time_to_limit``. It is rebuilt as a new file and renamed into place (DuckDB locks a file while
 a writer holds it). Views use absolute paths, so the DuckDB CLI opens the file as it is.
 
 User SQL runs read-only: only read statements (SELECT, WITH, DESCRIBE, SHOW, SUMMARIZE, EXPLAIN),
