@@ -41,3 +41,20 @@ def indexed_storage(logged_storage, tmp_path_factory):
     shutil.copytree(logged_storage[0] / "logs", root / "logs")
     index(root)
     return root
+
+
+@pytest.fixture(scope="session")
+def small_loop_reference_file(tmp_path_factory) -> Path:
+    """The time-optimal plan of the unit tests' three-gate loop (tests.unit.test_optimal_control's
+    SMALL_TRACK with its FAST planner config), planned once per session (30-80 s of CPU on the shared
+    2-core machine); its metadata names code version 0123abc. Tests copy the file where they need it."""
+    from controllers.oc.planner import plan_cached
+    from datasets.provenance import CodeVersion
+    from sim.drone import load_drone
+    from sim.track import TrackSpec
+    from tests.unit.test_optimal_control import FAST, SMALL_TRACK
+
+    cache = tmp_path_factory.mktemp("small-loop-references")
+    ref = plan_cached(TrackSpec.model_validate(SMALL_TRACK), load_drone("race_4s"), FAST, cache,
+                      meta={"code_version": CodeVersion(git_sha="0123abc").as_dict()})
+    return Path(ref.meta["cache_path"])

@@ -48,8 +48,11 @@ def cache(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def reference(small_track, drone, cache) -> Reference:
-    return plan_cached(small_track, drone, FAST, cache)
+def reference(small_track, drone, cache, small_loop_reference_file) -> Reference:
+    import shutil
+
+    shutil.copy(small_loop_reference_file, cache / small_loop_reference_file.name)
+    return plan_cached(small_track, drone, FAST, cache)  # a cache hit
 
 
 def _gate_frame(gate, p):
@@ -132,7 +135,7 @@ def test_reference_file_is_the_tracking_rewards_format(reference):
 def test_cached_trajectory_is_reused_and_a_changed_input_replans(reference, small_track, drone, cache, monkeypatch):
     from controllers.oc import planner
 
-    assert reference.meta["cache_hit"] is False
+    assert reference.meta["cache_hit"] is True  # the session's plan, copied into this cache
     started = time.perf_counter()
     again = plan_cached(small_track, drone, FAST, cache)
     assert again.meta["cache_hit"] is True and time.perf_counter() - started < 2.0

@@ -321,15 +321,16 @@ def test_mpc_params_are_validated_with_file_and_line(tmp_path, edit, expected):
     assert f"spec.yaml{expected}" in str(caught.value)
 
 
-@pytest.mark.slow  # plans the two-gate test track for real: 10-60 s of CPU on the shared 2-core machine
-def test_a_planned_reference_is_indexed_with_its_solver_statistics(tmp_path):
-    from controllers.oc.planner import plan_cached
-    from sim.drone import load_drone
-    from sim.track import TrackSpec
-    from tests.unit.test_optimal_control import FAST, SMALL_TRACK
+@pytest.mark.slow  # the session's real plan of the three-gate test loop (planned once for all tests)
+def test_a_planned_reference_is_indexed_with_its_solver_statistics(tmp_path, small_loop_reference_file):
+    import shutil
 
-    ref = plan_cached(TrackSpec.model_validate(SMALL_TRACK), load_drone("race_4s"), FAST, tmp_path / "references",
-                      meta={"code_version": CodeVersion(git_sha="0123abc").as_dict()})
+    from controllers.oc.reference import Reference
+    from tests.unit.test_optimal_control import FAST
+
+    (tmp_path / "references").mkdir()
+    shutil.copy(small_loop_reference_file, tmp_path / "references" / small_loop_reference_file.name)
+    ref = Reference.load(small_loop_reference_file)
     assert index(tmp_path).references == 1
     (row,) = _query(tmp_path, "SELECT * FROM reference_laps")
     assert row["track"] == "oc_test_loop" and row["drone"] == "race_4s" and row["model"] == "nominal"
