@@ -4,8 +4,9 @@
 # Before the job's tasks start, its plan-ahead step plans the reference of split_s with race_4s
 # once (a Ray task; cached as <storage>/references/<key>.npz, and reused by every later run with
 # the same inputs); tt and cc share it (same planner params). On the 2-core machine the plan takes
-# about 1-6 minutes and each MPC step about 0.1 s of CPU, so the MPC tasks dominate (several
-# minutes each): python -m platform.submit examples/optimal_control.yaml
+# about 1-2 minutes; each MPC step (one real-time iteration, the node function compiled with gcc
+# and cached under ~/.cache/racing/casadi: jit) costs 2-5 ms of CPU per env, so a task of 5 two-lap
+# races takes about half a minute: python -m platform.submit examples/optimal_control.yaml
 #
 # Then how close each lap came to the limit (reference_laps: first lap from hover, periodic lap):
 #   python -m platform.query "SELECT controller, reference_lap, count(*) AS laps, min(limit_ratio) AS best,
@@ -17,8 +18,8 @@ jobs:
   - kind: evaluate
     name: tt-cc-rl
     controllers:
-      - {name: tt, type: mpc, params: {horizon_nodes: 20, node_dt_s: 0.05, planner: {thrust_fraction: 0.9}}}
-      - {name: cc, type: mpcc, params: {rho_progress_per_mps: 8.0, planner: {thrust_fraction: 0.9}}}
+      - {name: tt, type: mpc, params: {horizon_nodes: 20, node_dt_s: 0.05, jit: true, planner: {thrust_fraction: 0.9}}}
+      - {name: cc, type: mpcc, params: {rho_progress_per_mps: 1.0, jit: true, planner: {thrust_fraction: 0.9}}}
       - {name: rl, policy: {checkpoint: examples/policies/split_s_race_4s.pt}}
       - {name: baseline, type: baseline}
     models: [nominal]

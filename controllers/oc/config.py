@@ -54,7 +54,7 @@ class PlannerConfig(_Strict):
     """Also plan one periodic lap (last gate -> ... -> last gate, end state = start state) after the first lap."""
     max_iter: Annotated[int, Field(ge=1)] = 3000
     tol: Positive = 1e-6
-    point_mass_accel_fraction: Fraction = 0.8
+    point_mass_accel_fraction: Fraction = 0.6
     """The point-mass initial guess may use this fraction of the full thrust-to-weight acceleration."""
     attitude_guess: Literal["transport", "heading"] = "transport"
     """Initial attitudes along the point-mass path: transport turns each node's attitude from the one

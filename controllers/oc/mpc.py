@@ -525,22 +525,18 @@ class ContouringMPC(_OCPController):
         xs, us = self.reference.sample(t)
         return us, np.linalg.norm(xs[:, 3:6], axis=1)
 
-    def _solve_rti(self, env: int, x0: np.ndarray, t_s: float, inputs: ControllerInput) -> tuple[np.ndarray, dict]:
+    def _cold_inputs(self, x0: np.ndarray, theta0: float) -> np.ndarray:
+        """Initial inputs [N, 5]: the planner's commands along the path ahead, at its speeds."""
         c: MPCCConfig = self.config  # type: ignore[assignment]
-        n, dt, nu = c.horizon_nodes, c.node_dt_s, self._nu
-        theta0 = self._project(x0[0:3], self._theta.get(env))
-        xa = np.concatenate((x0, [theta0]))
-        warm = self._warm.get(env)
-        if warm is None:
-            speed = max(float(np.linalg.norm(x0[3:6])), 1.0)
-            thetas = theta0 + np.arange(n) * dt * speed
-            commands, speeds = self._reference_commands(thetas)
-            u_bar = np.column_stack((commands, np.maximum(speeds, speed)))
-            u_prev, iterations = u_bar[0].copy(), c.first_sqp_iterations
-        else:
-            u_bar, u_prev, iterations = shift(warm["u"], self._shift_fraction), warm["u_flown"], c.sqp_iterations
+        speed = max(float(np.linalg.norm(x0[3:6])), 1.0)
+        thetas = theta0 + np.arange(c.horizon_nodes) * c.node_dt_s * speed
+        commands, speeds = self._reference_commands(thetas)
+        return np.column_stack((commands, np.maximum(speeds, speed)))
+
+    def _costs(self, u_prev: np.ndarray):  # noqa: ANN202 - the (state_cost, input_cost) pair of rti.solve
+        c: MPCCConfig = self.config  # type: ignore[assignment]
+        n, nu, nx = c.horizon_nodes, self._nu, self._nx
         q_l, q_w, weight = c.q_lag_per_m2, c.q_omega_per_rad2ps2, self._node_weight
-        nx = self._nx
 
         def state_cost(x_bar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             # the path linearised at each node's progress: p_d(theta) ~ p_k + t_k (theta - theta_k)
@@ -566,7 +562,11 @@ class ContouringMPC(_OCPController):
                     - self._progress_gain)
             return self._input_hessian, grad
 
-        started, cpu = time.perf_counter(), time.process_time()
+        return state_cost, input_cost
+
+    def _iterate(self, xa: np.ndarray, u_bar: np.ndarray, u_prev: np.ndarray, iterations: int):  # noqa: ANN202
+        """SQP steps from the augmented state ``xa`` [18]: (ok, u_bar, x_bar, qp iterations, status)."""
+        state_cost, input_cost = self._costs(u_prev)
         ok, qp_iterations, status, x_bar = True, 0, "", None
         for _ in range(iterations):
             u_bar = np.clip(u_bar, self.v_lo, self.v_hi)
@@ -576,9 +576,48 @@ class ContouringMPC(_OCPController):
             if not ok:
                 break
             u_bar, x_bar = u_bar + result.du, result.x_bar + result.dx
+        return ok and bool(np.isfinite(u_bar).all()), u_bar, x_bar, qp_iterations, status
+
+    def horizon_cost(self, x0: np.ndarray, theta_hint_m: float | None = None) -> float:
+        """The optimised horizon's cost from the state ``x0`` [17] (cold start, no delay): contouring, lag,
+        body rates, inputs minus rho x progress, evaluated on the nonlinear rollout. Its negative is the
+        MPCC's counterpart of a critic's value. NaN when the solve fails."""
+        c: MPCCConfig = self.config  # type: ignore[assignment]
+        theta0 = self._project(x0[0:3], theta_hint_m)
+        xa = np.concatenate((x0, [theta0]))
+        u_bar = self._cold_inputs(x0, theta0)
+        ok, u_bar, _, _, _ = self._iterate(xa, u_bar, u_bar[0].copy(), c.first_sqp_iterations)
+        if not ok:
+            return float("nan")
+        u_bar = np.clip(u_bar, self.v_lo, self.v_hi)
+        x_bar, _, _ = self.rti.linearised(xa, u_bar)
+        p_k, t_k = self._path_at(x_bar[:, NX])
+        e = x_bar[:, 0:3] - p_k
+        lag = np.einsum("ki,ki->k", e, t_k)
+        contour = e - lag[:, None] * t_k
+        w = self._node_weight
+        states = np.sum(w * (self.contouring_weight(x_bar[:, NX]) * np.sum(contour**2, 1) + c.q_lag_per_m2 * lag**2
+                             + c.q_omega_per_rad2ps2 * np.sum(x_bar[:, 10:13] ** 2, 1)))
+        flat = u_bar.ravel()
+        change = self._diff @ flat
+        change[: self._nu] -= u_bar[0]
+        inputs = np.sum(self._diag_u * (flat - self._u_target) ** 2) + np.sum(self._change_u * change**2)
+        return float(states + inputs - self._progress_gain @ flat)
+
+    def _solve_rti(self, env: int, x0: np.ndarray, t_s: float, inputs: ControllerInput) -> tuple[np.ndarray, dict]:
+        c: MPCCConfig = self.config  # type: ignore[assignment]
+        theta0 = self._project(x0[0:3], self._theta.get(env))
+        xa = np.concatenate((x0, [theta0]))
+        warm = self._warm.get(env)
+        if warm is None:
+            u_bar = self._cold_inputs(x0, theta0)
+            u_prev, iterations = u_bar[0].copy(), c.first_sqp_iterations
+        else:
+            u_bar, u_prev, iterations = shift(warm["u"], self._shift_fraction), warm["u_flown"], c.sqp_iterations
+        started, cpu = time.perf_counter(), time.process_time()
+        ok, u_bar, x_bar, qp_iterations, status = self._iterate(xa, u_bar, u_prev, iterations)
         solve_ms = (time.perf_counter() - started) * 1e3
         solve_cpu_ms = (time.process_time() - cpu) * 1e3
-        ok = ok and bool(np.isfinite(u_bar).all())
         info = {"solve_ms": solve_ms, "solve_cpu_ms": solve_cpu_ms, "iterations": qp_iterations, "success": ok,
                 "fallback": not ok, **self._errors_now(env, inputs)}
         if ok:
