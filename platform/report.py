@@ -10,7 +10,7 @@ figures embedded), from the index and, for a trained policy, its checkpoint:
   rollouts (default: the fastest lap's rollout of each controller), throttle saturation shaded
   and the voltage drop marked;
 - ``value.png``: the critic's value over an x-y sweep of hover states in front of a gate, for
-  each trained policy of the experiment (the MPC's cost beside it once an MPC exists);
+  each trained policy of the experiment, and the contouring MPC's negative horizon cost over the same states
 - the pilot comparison table (best lap, best three consecutive laps, max speed) when the
   experiment has flight sessions or imported flights.
 """
@@ -245,14 +245,73 @@ def value_figure(report: Report, root: Path, exp: str, gate_index: int) -> None:
         ax.set_ylabel("y (m)")
         ax.set_aspect("equal")
     last = axes[0][-1]
-    last.text(0.5, 0.5, "negative MPC cost:\nno MPC in the platform yet", ha="center", va="center", transform=last.transAxes)
-    last.set_axis_off()
+    _, config = ckpt.load_policy(checkpoints[0])
+    track_spec = load_track(config.env.track)
+    reference = _fastest_reference(root / "references", track_spec.name, config.env.drone)
+    if reference is None:
+        last.text(0.5, 0.5, f"negative MPC cost:\nno reference planned for {track_spec.name}\n(an evaluation with an "
+                  "mpc or mpcc\ncontroller plans one)", ha="center", va="center", transform=last.transAxes)
+        last.set_axis_off()
+    else:
+        from sim.drone import load_drone
+
+        track = TrackGeometry.from_spec(track_spec)
+        gate = gate_index % track.num_gates
+        along, across = np.linspace(-6.0, 0.5, 14), np.linspace(-4.0, 4.0, 17)
+        world, cost = mpc_cost_grid(reference, track, load_drone(config.env.drone), gate, along, across)
+        mesh = last.pcolormesh(world[..., 0], world[..., 1], -cost, shading="auto", cmap="viridis")
+        fig.colorbar(mesh, ax=last, label="negative MPCC cost")
+        c, left = track.center_world_m[gate].numpy(), track.world_from_gate[gate][:, 1].numpy()
+        last.plot(*(np.stack([c - 0.75 * left, c + 0.75 * left])[:, :2].T), color="white", lw=3)
+        last.set_title(f"MPCC: negative cost of hovering before gate {gate + 1}")
+        last.set_xlabel("x (m)")
+        last.set_ylabel("y (m)")
+        last.set_aspect("equal")
     fig.tight_layout()
     out = report.out / "value.png"
     fig.savefig(out, dpi=110)
     plt.close(fig)
     report.figures.append(("Value function", f"The critic's value of hover states in front of gate {gate_index + 1} "
-                           "(level, facing the gate), per trained policy.", out))
+                           "(level, facing the gate), per trained policy, and beside them the negative cost of the contouring MPC's "
+                           "optimised horizon from the same states (on the fastest reference planned for the track).", out))
+
+
+def _fastest_reference(references: Path, track: str, drone: str):  # noqa: ANN202 - a Reference or None
+    """The planned reference of ``track`` and ``drone`` with the fastest periodic lap under ``references``."""
+    from controllers.oc.reference import Reference
+    from sim.errors import BadInputError
+
+    best = None
+    for path in sorted(references.glob("*.npz")) if references.is_dir() else []:
+        try:
+            ref = Reference.load(path)
+        except (BadInputError, OSError, ValueError, KeyError):
+            continue
+        if ref.meta.get("track") == track and ref.meta.get("drone") == drone and (best is None or ref.lap_time_s < best.lap_time_s):
+            best = ref
+    return best
+
+
+def mpc_cost_grid(reference, track, drone, gate: int, along_m: np.ndarray, across_m: np.ndarray):  # noqa: ANN001, ANN201
+    """World positions [A, C, 3] and the contouring MPC's optimised horizon cost [A, C] of level hover
+    states facing gate ``gate``, ``along_m`` before (negative) or after its plane and ``across_m`` to its left."""
+    from controllers.oc.config import MPCCConfig
+    from controllers.oc.model import quat_from_z_yaw
+    from controllers.oc.mpc import ContouringMPC
+
+    mpcc = ContouringMPC(track, drone, reference, MPCCConfig(horizon_nodes=20))
+    c = track.center_world_m[gate].double().numpy()
+    forward, left = track.world_from_gate[gate][:, 0].double().numpy(), track.world_from_gate[gate][:, 1].double().numpy()
+    q = quat_from_z_yaw(np.array([0.0, 0.0, 1.0]), math.atan2(forward[1], forward[0]))
+    hover = mpcc.model.mass_kg * 9.81 / 4
+    gate_s = mpcc.gate_s[gate] if gate < len(mpcc.gate_s) else None
+    world = c + along_m[:, None, None] * forward + across_m[None, :, None] * left
+    cost = np.full(world.shape[:2], np.nan)
+    for i in range(world.shape[0]):
+        for j in range(world.shape[1]):
+            x0 = np.concatenate((world[i, j], np.zeros(3), q, np.zeros(3), np.full(4, hover)))
+            cost[i, j] = mpcc.horizon_cost(x0, None if gate_s is None else gate_s - 7.0)
+    return world, cost
 
 
 def pilot_table(report: Report, con, exp: str) -> None:  # noqa: ANN001

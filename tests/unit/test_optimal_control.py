@@ -331,3 +331,18 @@ def test_contouring_mpc_completes_laps_in_the_nominal_sim(reference, tmp_path):
     assert float(np.median(d["contouring_error_m"])) < 0.1
     assert np.all(np.diff(d["progress_m"]) > -0.5)  # progress along the path only grows (projection noise aside)
     assert {"solve_ms", "iterations", "lag_error_m", "progress_speed_mps"} <= set(d)
+
+
+@pytest.mark.slow  # 3 x 5 cold MPCC solves
+def test_the_mpcc_cost_of_the_value_figure_is_lowest_on_the_path(reference, small_track):
+    """The report's 'negative MPC cost' panel: the optimised horizon's cost from hover states before
+    the first gate (straight ahead of the race start) is finite, and lower on its centre line, where the
+    path runs, than 3 m aside."""
+    from platform.report import mpc_cost_grid
+    from sim.track import TrackGeometry
+
+    track = TrackGeometry.from_spec(small_track)
+    world, cost = mpc_cost_grid(reference, track, load_drone("race_4s"), 0, np.array([-3.0, -2.0, -1.0]),
+                                np.array([-3.0, -1.5, 0.0, 1.5, 3.0]))
+    assert world.shape == (3, 5, 3) and np.isfinite(cost).all()
+    assert (cost[:, 2] < cost[:, 0]).all() and (cost[:, 2] < cost[:, 4]).all()
