@@ -152,6 +152,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache-dir", type=Path,
                         default=Path(os.environ.get("RACING_STORAGE", "runs")) / "references")
     args = parser.parse_args(argv)
+    # stdout is JSON lines only: the QP solvers' C code prints banners and notes to file descriptor 1,
+    # which goes to stderr from here on; the lines go to a duplicate of the original stdout
+    sys.stdout.flush()
+    sys.stdout = os.fdopen(os.dup(1), "w", buffering=1)
+    os.dup2(2, 1)
     for track in args.tracks:
         run(args, track)
     return 0

@@ -39,15 +39,14 @@ from controllers.oc.model import (
     NX_MPC,
     CommandModel,
     command_model,
-    nominal_params,
     reduce_state,
     reduced_model,
 )
 from controllers.oc.reference import Reference
-from controllers.oc.rti import CondensedRTI, shift
+from controllers.oc.rti import CondensedRTI, compiled, shift
 from sim.drone import DroneSpec
 from sim.errors import SolverFailedError
-from sim.quadrotor import GRAVITY_MPS2, QuadState, step
+from sim.quadrotor import GRAVITY_MPS2, QuadState
 from sim.track import TrackGeometry
 
 log = logging.getLogger(__name__)
@@ -91,7 +90,10 @@ class _OCPController:
         self.delay_steps = int(round(delay_s / control_dt_s)) if config.compensate_delay else 0
         self.reference_lag_s = self.delay_steps * control_dt_s
         self.model: CommandModel = command_model(drone)
-        self._params1 = nominal_params(drone)
+        x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+        step_fn = ca.Function("delay_step", [x, u], [self.model.rk4(1)(x, u, control_dt_s)])
+        self._predict_step = compiled(step_fn, _jit_dir(config))
+        self._predict_maps: dict[int, ca.Function] = {}
         self.u_lo = np.concatenate(([0.0], -config.rate_fraction * self.model.rate_limit_radps))
         self.u_hi = np.concatenate(([config.thrust_fraction * self.model.collective_max_mps2],
                                     config.rate_fraction * self.model.rate_limit_radps))
@@ -146,17 +148,21 @@ class _OCPController:
     # -- pieces ------------------------------------------------------------------------------------
 
     def predict(self, state: QuadState) -> np.ndarray:
-        """[N, 17] states when the command chosen now starts to act (after the commands in flight)."""
-        s = QuadState(*(t.detach().to(torch.float64).cpu() for t in state))
-        n = s.p_world_m.shape[0]
-        if self.delay_steps > 0:
-            params = type(self._params1)(*(t.expand(n, *t.shape[1:]) for t in self._params1))
-            history = s.command_history
-            steps = min(self.delay_steps, history.shape[1])
-            for k in range(steps - 1, -1, -1):  # oldest first
-                s = step(params, s, history[:, k], control_dt_s=self.control_dt_s, substeps=self.substeps)
-            s = s._replace(command_history=history)
-        return torch.cat(s[:5], -1).numpy()
+        """[N, 17] states when the command chosen now starts to act: the commands in flight (the delay
+        line, ``state.command_history``, newest first) applied oldest first through the MPC's model
+        (RK4 over each control period; one CasADi call per command in flight for all envs)."""
+        x = torch.cat([t.detach().to(torch.float64).cpu() for t in state[:5]], -1).numpy()
+        if self.delay_steps == 0:
+            return x
+        history = state.command_history.detach().to(torch.float64).cpu().numpy()
+        n, steps = x.shape[0], min(self.delay_steps, history.shape[1])
+        if n not in self._predict_maps:
+            self._predict_maps[n] = self._predict_step.map(n, "serial")
+        fn = self._predict_maps[n]
+        xs = x.T
+        for k in range(steps - 1, -1, -1):  # oldest first
+            xs = fn(xs, history[:, k].T)
+        return np.asarray(xs).T
 
     def to_action(self, commands: np.ndarray, *, dtype: torch.dtype = torch.float32) -> Tensor:
         collective = commands[:, :1] / self.model.collective_max_mps2 * 2 - 1

@@ -41,7 +41,7 @@ def _qp_options(name: str) -> dict:
     if name == "qpoases":
         return {"printLevel": "none", "sparse": False, "error_on_fail": False}
     if name == "osqp":
-        return {"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "polish": True}, "error_on_fail": False}
+        return {"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": False}, "error_on_fail": False}
     if name == "qrqp":
         return {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
     if name == "proxqp":
