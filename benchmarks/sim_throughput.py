@@ -36,7 +36,9 @@ def _measure(model: str, num_envs: int, mode: str, scope: str, seconds: float, t
     if scope == "physics":
         step = env._physics_step  # noqa: SLF001 - the benchmark measures the bare step (eager or AOT)
         if mode == "jit":  # the env compiles it fused into its race step; here it is compiled alone
-            step = torch.compile(step, dynamic=False)
+            from sim.compiled import jit
+
+            step = jit(step)
         params = env.params
         state = step(params, env.state, hover)
 

@@ -1,7 +1,9 @@
 """Compiled forms of the physics step: torch.compile for batches, ahead-of-time for one env.
 
 * ``compile_step(..., mode="jit")`` - ``torch.compile`` (inductor), one fused C++ loop over the
-  envs; 20-50 s of warm-up on first use per shape. The fast path for thousands of envs.
+  envs, vectorised (:data:`INDUCTOR_OPTIONS`); 20-50 s of warm-up on first use per shape (minutes
+  for the realistic model). The fast path for thousands of envs; :func:`jit` is the same compile
+  for any function of batched tensors (the env's whole race step).
 * ``compile_step(..., mode="aot")`` - AOTInductor: the step is exported for a fixed number of envs
   into a shared library and called without Dynamo's per-call overhead (about 3x less at N = 1:
   the path for one real-time drone). Packages are cached on disk under
@@ -27,6 +29,25 @@ from sim.quadrotor import QuadParams, QuadState
 StepFn = Callable[[QuadParams, QuadState, torch.Tensor], QuadState]
 
 
+INDUCTOR_OPTIONS: dict[str, object] = {"cpp.enable_tiling_heuristics": False}
+"""Inductor settings for the batched jit paths. The physics reads and writes per-component ``[N]``
+views of ``[N, 3]`` / ``[N, 4]`` fields (stride 3 or 4 along the env loop); inductor's CPU tiling
+heuristic counts those strided loads and stores and, past 35 of them (or 12 % of a loop's
+operations), emits scalar C++ instead of SIMD code. Every fused loop of a step crosses that line
+(17-52 strided accesses in loops of 200-850 operations), so the whole step ran scalar. Without the
+heuristic the loop is vectorised over the envs (the strided accesses become gathers into vector
+registers): the realistic physics took 1.4 ms of CPU time instead of 5.3 ms per control step of
+4,096 envs, the nominal 0.9 ms instead of 1.7 ms (BENCHMARKS.md, 2026-12-18). Not applied to the
+one-env AOT path, which has no env loop to vectorise."""
+
+
+def jit(fn: Callable, *, backend: str = "inductor", dynamic: bool | None = False) -> Callable:
+    """``torch.compile(fn)`` for batched physics: inductor with :data:`INDUCTOR_OPTIONS`
+    (other backends, e.g. the tests' ``"eager"``, take no inductor options)."""
+    options = dict(INDUCTOR_OPTIONS) if backend == "inductor" else None
+    return torch.compile(fn, dynamic=dynamic, backend=backend, options=options)
+
+
 def cache_dir() -> Path:
     return Path(os.environ.get("RACING_CACHE_DIR", Path.home() / ".cache" / "racing-sim"))
 
@@ -45,7 +66,7 @@ def compile_step(
     if mode == "eager":
         return bound
     if mode == "jit":
-        return torch.compile(bound, dynamic=False)
+        return jit(bound)
     if mode == "aot":
         if example is None:
             raise ValueError("mode 'aot' needs example inputs (their shapes are baked in)")
