@@ -128,9 +128,16 @@ def test_race_6s_on_a_fresh_pack_reaches_100_kmh_and_10_g():
     assert result["peak_accel_g"] > 10.0
 
 
+STRESS_ENVS = 1_024
+"""Envs of the stress test. Each env takes one end of each of 20 ranges at random; 1,024 rows hold
+every combination of ends of any 4 ranges (checked: 4,845 quadruples x 16 combinations; the chance
+that a random draw misses one is about 2e-24), as the 10,000 envs of its first version did, in a
+tenth of the time (10,000 envs: 77-107 s)."""
+
+
 @pytest.mark.slow
-def test_no_nan_negative_voltage_or_speed_for_10000_envs_over_30_s_at_the_randomisation_ends():
-    n = 10_000
+def test_no_nan_negative_voltage_or_speed_at_every_combination_of_randomisation_ends_over_30_s():
+    n = STRESS_ENVS
     gen = torch.Generator().manual_seed(0)
     nominal = realistic.make_params(load_drone("race_6s"), n)
     params = nominal
@@ -141,12 +148,21 @@ def test_no_nan_negative_voltage_or_speed_for_10000_envs_over_30_s_at_the_random
             "mass_scale": (0.9, 1.2), "battery_resistance_scale": (1.0, 2.5), "battery_capacity_scale": (0.6, 1.0),
             "motor_efficiency_scale": (0.9, 1.1)}
     fields = {"thrust_scale": ("thrust_scale",), "drag_scale": ("drag_coef_nspm",), "mass_scale": ("mass_kg",), **SCALED_PARAMS}
+    high_end = []  # [n] bool per range: which end each env took
     for key, (low, high) in ends.items():
-        pick = torch.where(torch.rand(n, generator=gen) < 0.5, low, high)
+        high_end.append(torch.rand(n, generator=gen) >= 0.5)
+        pick = torch.where(high_end[-1], high, low)
         params = params._replace(**{f: getattr(nominal, f) * pick.view(-1, *([1] * (getattr(nominal, f).dim() - 1)))
                                     for f in fields[key]})
-    params = params._replace(battery_initial_soc=torch.where(torch.rand(n, generator=gen) < 0.5, 0.0, 1.0),
-                             delay_s=torch.where(torch.rand(n, generator=gen) < 0.5, 0.0, 0.05))
+    high_end += [torch.rand(n, generator=gen) >= 0.5, torch.rand(n, generator=gen) >= 0.5]
+    params = params._replace(battery_initial_soc=torch.where(high_end[-2], 1.0, 0.0),
+                             delay_s=torch.where(high_end[-1], 0.05, 0.0))
+    # every combination of ends of any 4 of the 20 ranges is drawn
+    bits = torch.stack(high_end, -1).long()
+    quads = torch.combinations(torch.arange(bits.shape[1]), 4)
+    codes = sum(bits[:, quads[:, k]] << (3 - k) for k in range(4))  # [n, 4845] in 0..15
+    drawn = torch.zeros(quads.shape[0], 16).scatter_add_(1, codes.T, torch.ones(quads.shape[0], n))
+    assert bits.shape[1] == 20 and bool((drawn > 0).all())
     dt, substeps = 0.05, 2  # coarse, eager: 600 control steps
     state = _hover(params, history=quadrotor.history_length(0.05, dt))
     low = torch.tensor([0.0, -12.0, -12.0, -6.0])
