@@ -231,3 +231,36 @@ def test_a_sweep_time_budget_stops_the_trials_and_keeps_their_checkpoints(tmp_pa
     for r in results:
         assert 0 < r["metrics"]["env_steps"] < 64 * 16 * 100_000
         assert Path(r["checkpoint"]).exists()
+
+
+REALISTIC_SPEC = """\
+experiment: models
+track: tests/data/tiny_loop.yaml
+jobs:
+  - kind: evaluate
+    name: table
+    controllers:
+      - {name: baseline, type: baseline}
+    models: [nominal, realistic]
+    initial_states: {count: 2, seed: 7}
+    laps: 1
+    max_time_s: 12
+    rollouts_per_task: 2
+"""
+
+
+def test_an_evaluation_over_both_models_fills_the_battery_views_for_the_realistic_model_only(tmp_path):
+    spec = tmp_path / "models.yaml"
+    spec.write_text(REALISTIC_SPEC)
+    storage = tmp_path / "storage"
+    done = submit([str(spec), "--storage", str(storage)])
+    assert done.returncode == 0, done.stdout + done.stderr
+    drops = query(storage, "SELECT model, count(*) AS laps, min(min_voltage_v) AS low_v, min(voltage_drop_v) AS drop_v "
+                           "FROM voltage_drops GROUP BY model")
+    assert [r["model"] for r in drops] == ["realistic"] and drops[0]["laps"] == 2  # nominal laps: NULL voltage
+    assert 10.0 < drops[0]["low_v"] < 17.0 and drops[0]["drop_v"] > 0.1  # a 4S pack sags under the lap's load
+    saturation = query(storage, "SELECT model, count(*) AS laps, count(throttle_saturation_frac) AS known "
+                                "FROM throttle_saturation GROUP BY model ORDER BY model")
+    assert saturation == [{"model": "nominal", "laps": 2, "known": 2}, {"model": "realistic", "laps": 2, "known": 2}]
+    laps = query(storage, "SELECT model, count(*) AS n FROM lap_times GROUP BY model ORDER BY model")
+    assert laps == [{"model": "nominal", "n": 2}, {"model": "realistic", "n": 2}]  # both models fly the lap
