@@ -3,9 +3,10 @@
     emit({"benchmark": "indexing", "rows_per_s": ...})   # prints one JSON line with the context added
 
 ``git_sha``, ``git_dirty``, ``git_diff_sha256`` (see :mod:`datasets.provenance`), ``cpu_model``,
-``cpu_cores`` (logical CPUs of the machine) and ``cpu_cores_usable`` (those this process may run
-on), so a figure in BENCHMARKS.md can be traced to a commit and compared only with figures
-from the same kind of machine.
+``cpu_cores`` (logical CPUs of the machine), ``cpu_cores_usable`` (those this process may run
+on) and ``load_avg_1m`` (the machine's load average when the line is printed: on a shared machine
+a figure means little without it), so a figure in BENCHMARKS.md can be traced to a commit and
+compared only with figures from the same kind of machine under a similar load.
 """
 
 from __future__ import annotations
@@ -38,8 +39,16 @@ def context() -> dict[str, Any]:
             "cpu_cores_usable": usable}
 
 
+def load_average() -> float | None:
+    """The 1-minute load average (None where the platform has none)."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except (AttributeError, OSError):
+        return None
+
+
 def with_context(line: dict[str, Any]) -> dict[str, Any]:
-    return {**line, **context()}
+    return {**line, **context(), "load_avg_1m": load_average()}
 
 
 def emit(line: dict[str, Any]) -> None:

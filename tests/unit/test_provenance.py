@@ -113,3 +113,4 @@ def test_benchmark_lines_name_the_code_and_the_machine(capsys):
     assert line["benchmark"] == "x" and line["git_sha"] == capture().git_sha
     assert {"git_dirty", "git_diff_sha256"} <= set(line)
     assert line["cpu_cores"] >= 1 and line["cpu_cores_usable"] >= 1 and isinstance(line["cpu_model"], str)
+    assert line["load_avg_1m"] is None or line["load_avg_1m"] >= 0
