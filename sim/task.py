@@ -46,12 +46,23 @@ class Crossings(NamedTuple):
     on_frame: Tensor  # the crossing touches the frame
 
 
+def _gate_from_world(world_from_gate: Tensor, rel: Tensor) -> Tensor:
+    """[N, G, 3] world vectors -> each gate's frame (world_from_gate [G, 3, 3] transposed).
+
+    Written as three broadcast products rather than an einsum: under torch.compile an einsum
+    becomes a separate batched 3x3 GEMM (MKL's small-matrix path, ~15 % of a compiled race step of
+    4,096 envs), while products fuse into the step's loop over the envs.
+    """
+    return (world_from_gate[None, :, 0, :] * rel[..., 0, None] + world_from_gate[None, :, 1, :] * rel[..., 1, None]
+            + world_from_gate[None, :, 2, :] * rel[..., 2, None])
+
+
 def gate_crossings(track: TrackGeometry, p0_world: Tensor, p1_world: Tensor, radius_m: float) -> Crossings:
     """Intersect the segments p0 -> p1 ([N, 3]) with every gate plane."""
     rel0 = p0_world[:, None, :] - track.center_world_m[None]  # [N, G, 3]
     rel1 = p1_world[:, None, :] - track.center_world_m[None]
-    gate0 = torch.einsum("gji,ngj->ngi", track.world_from_gate, rel0)  # gate_from_world
-    gate1 = torch.einsum("gji,ngj->ngi", track.world_from_gate, rel1)
+    gate0 = _gate_from_world(track.world_from_gate, rel0)
+    gate1 = _gate_from_world(track.world_from_gate, rel1)
     x0, x1 = gate0[..., 0], gate1[..., 0]
     forward = (x0 < 0) & (x1 >= 0)
     backward = (x0 >= 0) & (x1 < 0)
