@@ -12,8 +12,8 @@ One JSON object per line (each with the code version and the machine, benchmarks
   finished of ``starts``), ``lap_s_mean`` / ``lap_s_best`` (timed laps), in the nominal sim with the
   40 ms delay from ``--starts`` seeded race starts (Gaussian position noise ``--noise-m``);
 * with ``--compare-solvers``, ``kind: solver`` per tracking-MPC variant (rti with each QP solver,
-  nlp with fatrop and ipopt): one race from the exact race start, the same figures (nlp variants
-  stop after ``--nlp-steps`` control steps: each of their steps costs 50-1000 ms).
+  nlp with fatrop and ipopt, not compiled): one race from the exact race start, the same figures
+  (nlp variants stop after ``--nlp-steps`` control steps: each of their steps costs 50-1000 ms).
 """
 
 from __future__ import annotations
@@ -131,10 +131,12 @@ def run(args: argparse.Namespace, track: str) -> None:
         variants = [{"method": "rti", "qp_solver": qp} for qp in ("daqp", "qrqp", "osqp", "qpoases")]
         variants += [{"method": "nlp", "solver": nlp} for nlp in ("fatrop", "ipopt")]
         for variant in variants:
-            max_steps = args.nlp_steps if variant["method"] == "nlp" else None
-            figures = _race(exact, ref, "mpc", MPCConfig(jit=args.jit, **variant), 1, max_steps)
+            nlp = variant["method"] == "nlp"
+            # jit of a whole NLP (CasADi's shell compiler over the full problem) takes many minutes: off
+            jit = args.jit and not nlp
+            figures = _race(exact, ref, "mpc", MPCConfig(jit=jit, **variant), 1, args.nlp_steps if nlp else None)
             emit({"benchmark": "optimal_control", "kind": "solver", "track": track, "controller": "mpc",
-                  "jit": args.jit, **variant, **figures})
+                  "jit": jit, **variant, **figures})
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -41,10 +41,11 @@ registers): the realistic physics took 1.4 ms of CPU time instead of 5.3 ms per 
 one-env AOT path, which has no env loop to vectorise."""
 
 
-def jit(fn: Callable, *, backend: str = "inductor", dynamic: bool | None = False) -> Callable:
-    """``torch.compile(fn)`` for batched physics: inductor with :data:`INDUCTOR_OPTIONS`
-    (other backends, e.g. the tests' ``"eager"``, take no inductor options)."""
-    options = dict(INDUCTOR_OPTIONS) if backend == "inductor" else None
+def jit(fn: Callable, *, backend: str = "inductor", dynamic: bool | None = False, vectorise: bool = True) -> Callable:
+    """``torch.compile(fn)`` for batched physics: inductor with :data:`INDUCTOR_OPTIONS` when
+    ``vectorise`` (other backends, e.g. the tests' ``"eager"``, take no inductor options). The
+    vectorised compile takes about 1.8x as long; models choose (``DynamicsModel.vectorised_compile``)."""
+    options = dict(INDUCTOR_OPTIONS) if backend == "inductor" and vectorise else None
     return torch.compile(fn, dynamic=dynamic, backend=backend, options=options)
 
 

@@ -103,7 +103,8 @@ class RacingEnv:
         )
         step_fn = functools.partial(race_step, self.rules, physics_step)
         self._physics_step = physics_step  # eager or AOT; under jit it is compiled fused into the race step
-        self._race_step = jit(step_fn, backend=COMPILE_BACKEND) if mode == "jit" else step_fn
+        self._race_step = (jit(step_fn, backend=COMPILE_BACKEND, vectorise=self.model.vectorised_compile)
+                           if mode == "jit" else step_fn)
         self._mark_batch_dynamic = mode == "jit"  # at the first step; see step()
         init = self.config.initial_state
         self.buffer = (

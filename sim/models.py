@@ -44,6 +44,10 @@ class DynamicsModel:
     """``extend_state(quad_state, params) -> state``: the model's state from a
     :class:`~sim.quadrotor.QuadState` (hover starts, buffer samples); None: the state is a QuadState."""
     integrators: tuple[str, ...] = ("euler", "rk4")
+    vectorised_compile: bool = False
+    """The env's compiled race step is vectorised over the envs (sim.compiled.INDUCTOR_OPTIONS): the
+    realistic model runs 2x faster so; the nominal env gains ~10 % for 1.8x the compile time, which
+    a training run's cold start pays (60-75 s -> ~130 s), so it keeps the default compile."""
     """The ``physics.integrator`` values its step supports."""
 
     def initial_state(self, quad_state: Any, params: Any) -> Any:
@@ -92,4 +96,5 @@ MODELS.register("realistic", DynamicsModel(
     signals=("position_m", "velocity_mps", "orientation_xyzw", "body_rates_radps", "motor_thrust_n", "motor_throttle",
              "battery_voltage_v", "battery_current_a"),
     telemetry=realistic.telemetry, extend_state=realistic.extend_state, integrators=("euler",),
+    vectorised_compile=True,
 ))
