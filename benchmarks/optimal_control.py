@@ -19,6 +19,7 @@ One JSON object per line (each with the code version and the machine, benchmarks
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -26,7 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.context import emit
+from benchmarks.context import with_context
+
+_OUT = sys.stdout
+
+
+def emit(line: dict) -> None:
+    """One JSON line (with the code version and the machine) on the benchmark's own output."""
+    print(json.dumps(with_context(line)), file=_OUT, flush=True)
 
 
 class _Recorder:
@@ -156,9 +164,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     # stdout is JSON lines only: the QP solvers' C code prints banners and notes to file descriptor 1,
     # which goes to stderr from here on; the lines go to a duplicate of the original stdout
+    # (CasADi hands its plugins' messages to Python's sys.stdout, so that is pointed at stderr too)
+    global _OUT
     sys.stdout.flush()
-    sys.stdout = os.fdopen(os.dup(1), "w", buffering=1)
+    _OUT = os.fdopen(os.dup(1), "w", buffering=1)
     os.dup2(2, 1)
+    sys.stdout = sys.stderr
     for track in args.tracks:
         run(args, track)
     return 0
