@@ -43,7 +43,7 @@ from controllers.oc.model import (
     reduced_model,
 )
 from controllers.oc.reference import Reference
-from controllers.oc.rti import CondensedRTI, compiled, shift
+from controllers.oc.rti import CondensedRTI, compiled, iterate, shift
 from sim.drone import DroneSpec
 from sim.errors import SolverFailedError
 from sim.quadrotor import GRAVITY_MPS2, QuadState
@@ -312,18 +312,10 @@ class TrackingMPC(_OCPController):
             return input_hessian, (2 * r * (u - ur)).ravel()
 
         started, cpu = time.perf_counter(), time.process_time()
-        ok, qp_iterations, status = True, 0, ""
-        for _ in range(iterations):
-            u_bar = np.clip(u_bar, self.u_lo, self.u_hi)
-            result = self.rti.solve(x0, u_bar, state_cost, input_cost, self.u_lo, self.u_hi)
-            qp_iterations += max(result.iterations, 0)
-            ok, status = result.ok, result.status
-            if not ok:
-                break
-            u_bar = u_bar + result.du
+        ok, u_bar, _, qp_iterations, status = iterate(self.rti, x0, u_bar, state_cost, input_cost, self.u_lo, self.u_hi,
+                                                      iterations)
         solve_ms = (time.perf_counter() - started) * 1e3
         solve_cpu_ms = (time.process_time() - cpu) * 1e3
-        ok = ok and bool(np.isfinite(u_bar).all())
         info = {"solve_ms": solve_ms, "solve_cpu_ms": solve_cpu_ms, "iterations": qp_iterations, "success": ok,
                 "fallback": not ok, "tracking_error_m": self._tracking_error(env, inputs)}
         if ok:
@@ -573,16 +565,7 @@ class ContouringMPC(_OCPController):
     def _iterate(self, xa: np.ndarray, u_bar: np.ndarray, u_prev: np.ndarray, iterations: int):  # noqa: ANN202
         """SQP steps from the augmented state ``xa`` [18]: (ok, u_bar, x_bar, qp iterations, status)."""
         state_cost, input_cost = self._costs(u_prev)
-        ok, qp_iterations, status, x_bar = True, 0, "", None
-        for _ in range(iterations):
-            u_bar = np.clip(u_bar, self.v_lo, self.v_hi)
-            result = self.rti.solve(xa, u_bar, state_cost, input_cost, self.v_lo, self.v_hi)
-            qp_iterations += max(result.iterations, 0)
-            ok, status = result.ok, result.status
-            if not ok:
-                break
-            u_bar, x_bar = u_bar + result.du, result.x_bar + result.dx
-        return ok and bool(np.isfinite(u_bar).all()), u_bar, x_bar, qp_iterations, status
+        return iterate(self.rti, xa, u_bar, state_cost, input_cost, self.v_lo, self.v_hi, iterations)
 
     def horizon_cost(self, x0: np.ndarray, theta_hint_m: float | None = None) -> float:
         """The optimised horizon's cost from the state ``x0`` [17] (cold start, no delay): contouring, lag,

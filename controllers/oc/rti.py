@@ -164,6 +164,22 @@ class CondensedRTI:
                         int(stats.get("iter_count", -1)), float(np.asarray(sol["cost"]).ravel()[0]) if ok else float("nan"))
 
 
+def iterate(rti: CondensedRTI, x0: np.ndarray, u_bar: np.ndarray, state_cost: StateCost, input_cost: InputCost,
+            u_lo: np.ndarray, u_hi: np.ndarray, iterations: int) -> tuple[bool, np.ndarray, np.ndarray | None, int, str]:
+    """``iterations`` SQP steps from ``x0`` around ``u_bar``: (ok, inputs, predicted states, QP
+    iterations, the last QP status); stops at the first failed QP."""
+    ok, qp_iterations, status, x_bar = True, 0, "", None
+    for _ in range(iterations):
+        u_bar = np.clip(u_bar, u_lo, u_hi)
+        result = rti.solve(x0, u_bar, state_cost, input_cost, u_lo, u_hi)
+        qp_iterations += max(result.iterations, 0)
+        ok, status = result.ok, result.status
+        if not ok:
+            break
+        u_bar, x_bar = u_bar + result.du, result.x_bar + result.dx
+    return ok and bool(np.isfinite(u_bar).all()), u_bar, x_bar, qp_iterations, status
+
+
 def shift(values: np.ndarray, fraction: float) -> np.ndarray:
     """``values`` [M, ...] sampled at node times, resampled ``fraction`` of a node later (the last
     one extrapolated linearly)."""
