@@ -26,5 +26,5 @@ jobs:
     initial_states: {count: 10, seed: 7, noise_m: 0.3}   # the same 10 starts for every controller
     delay_s: 0.04
     laps: 2
-    max_time_s: 30
+    max_time_s: 70   # the baseline needs ~31 s a lap
     rollouts_per_task: 5
