@@ -60,12 +60,7 @@ def compiled(fn: ca.Function, jit_dir: str | Path | None) -> ca.Function:
         c_file = Path(tmp) / f"{fn.name()}.c"
         gen = ca.CodeGenerator(c_file.name, {"with_header": False})
         gen.add(fn)
-        cwd = os.getcwd()
-        try:
-            os.chdir(tmp)
-            gen.generate()
-        finally:
-            os.chdir(cwd)
+        gen.generate(f"{tmp}/")  # into the temporary folder (a prefix; no chdir of the process)
         code = c_file.read_bytes()
         key = hashlib.sha256(code + ca.__version__.encode()).hexdigest()[:16]
         lib = jit_dir / f"{fn.name()}-{key}.so"
@@ -86,7 +81,6 @@ class QPResult:
     status: str
     ok: bool
     iterations: int
-    objective: float
 
 
 class CondensedRTI:
@@ -106,7 +100,6 @@ class CondensedRTI:
         # single shooting: the inputs rolled out from x0 through the nonlinear model, with each node's
         # Jacobians on the way (mapaccum: x_next feeds the next node; A and B are mapped outputs)
         self.rollout = node.mapaccum("rti_rollout", horizon_nodes, 1)
-        self.step = compiled(ca.Function(f"{step.name()}_step", [x, u], [x_next]), jit_dir)
         nv = nu * horizon_nodes
         h = ca.Sparsity.dense(nv, nv)
         self.qp_solver = qp_solver
@@ -161,7 +154,7 @@ class CondensedRTI:
         du = np.clip(du, lo, hi) if ok else np.zeros_like(du)
         dx = (g_flat @ du).reshape(x_bar.shape)
         return QPResult(du.reshape(n, nu), dx, x_bar, str(stats.get("return_status", "")), ok,
-                        int(stats.get("iter_count", -1)), float(np.asarray(sol["cost"]).ravel()[0]) if ok else float("nan"))
+                        int(stats.get("iter_count", -1)))
 
 
 def iterate(rti: CondensedRTI, x0: np.ndarray, u_bar: np.ndarray, state_cost: StateCost, input_cost: InputCost,
