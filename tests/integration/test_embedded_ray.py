@@ -18,12 +18,14 @@ import stat
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import psutil
 import pytest
 
 from tests.conftest import REPO_ROOT
+from tests.processes import descendants, kill
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
@@ -128,18 +130,26 @@ def test_the_embedded_ray_starts_its_own_instance_beside_a_ray_started_on_this_m
     ray_cli = str(Path(sys.executable).parent / "ray")
     port = _free_port()
     env = {**os.environ, "RAY_TMPDIR": str(base), "RAY_AUTH_MODE": "token"}
+    log = (base / "ray-start.log").open("w")
+    # --block: the CLI stays up as the parent of every process of that Ray, so the test knows their
+    # PIDs (its descendants) and signals only those; never `ray stop` or a machine-wide match
+    head = subprocess.Popen([ray_cli, "start", "--head", "--block", f"--port={port}", "--num-cpus=0",
+                             "--include-dashboard=false", f"--dashboard-agent-listen-port={_free_port()}",
+                             "--disable-usage-stats", f"--temp-dir={base / 'ray'}"], env=env, stdout=log,
+                            stderr=subprocess.STDOUT, start_new_session=True)
     try:
-        started = subprocess.run([ray_cli, "start", "--head", f"--port={port}", "--num-cpus=0", "--include-dashboard=false",
-                                  f"--dashboard-agent-listen-port={_free_port()}", "--disable-usage-stats",
-                                  f"--temp-dir={base / 'ray'}"], env=env, capture_output=True, text=True, timeout=240)
-        assert started.returncode == 0, started.stdout[-2000:] + started.stderr[-2000:]
-        assert (base / "ray" / "ray_current_cluster").read_text().strip().endswith(f":{port}")
+        address_file = base / "ray" / "ray_current_cluster"
+        deadline = time.monotonic() + 240
+        while not (address_file.is_file() and address_file.read_text().strip().endswith(f":{port}")):
+            assert head.poll() is None and time.monotonic() < deadline, (base / "ray-start.log").read_text()[-3000:]
+            time.sleep(0.5)
         done, report = run_probe(tmp_path / "storage", {"RAY_TMPDIR": str(base)})
         assert done.returncode == 0 and report is not None, done.stdout[-3000:] + done.stderr[-3000:]
         assert report["gcs_address"].rsplit(":", 1)[1] != str(port)
-    finally:  # only the processes of that Ray (their command lines name its temp dir); never `ray stop`
-        for proc in psutil.process_iter(["cmdline"]):
-            if any(str(base) in part for part in proc.info["cmdline"] or []):
-                with contextlib.suppress(psutil.Error):
-                    proc.kill()
+    finally:  # the head CLI and what it started, by PID
+        started = descendants(head.pid)
+        with contextlib.suppress(psutil.Error):
+            started.append(psutil.Process(head.pid))
+        kill(started)
+        log.close()
         shutil.rmtree(base, ignore_errors=True)
