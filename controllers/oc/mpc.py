@@ -325,14 +325,8 @@ class TrackingMPC(_OCPController):
         return self._failure(env, status or "qp failed", "tracking QP"), info
 
     def _solve_nlp(self, env: int, x0: np.ndarray, t_s: float, inputs: ControllerInput) -> tuple[np.ndarray, dict]:
-        xr, ur = self.reference.sample(t_s + self._node_t)
-        if self._nx == 14:  # the reduced model
-            x0, xr = reduce_state(x0, self.model.mass_kg), reduce_state(xr, self.model.mass_kg)
+        x0, xr, ur = self._reference_window(x0, t_s)
         NX_MPC = self._nx
-        ur = ur[:-1]
-        # quaternion signs: the reference's hemisphere follows the predicted state
-        sign = np.where(np.sum(xr[:, 6:10] * x0[6:10], 1) < 0, -1.0, 1.0)
-        xr[:, 6:10] *= sign[:, None]
         warm = self._warm.get(env)
         guess = warm["w"] if warm is not None else self._pack(xr, ur)
         guess = guess.copy()
@@ -346,10 +340,8 @@ class TrackingMPC(_OCPController):
         stats = self.solver.stats()
         w = np.asarray(sol["x"]).ravel()
         ok = bool(stats.get("success", False)) and np.isfinite(w).all()
-        p_now = inputs.state.p_world_m[env].detach().double().cpu().numpy()
-        x_now, _ = self.reference.sample(float(inputs.t_s[env]) - self.reference_lag_s)
         info = {"solve_ms": solve_ms, "solve_cpu_ms": solve_cpu_ms, "iterations": int(stats.get("iter_count", -1)), "success": ok,
-                "fallback": not ok, "tracking_error_m": float(np.linalg.norm(p_now - x_now[0:3]))}
+                "fallback": not ok, "tracking_error_m": self._tracking_error(env, inputs)}
         if ok:
             xs, us = self._unpack(w)
             self._warm[env] = {"w": w, "u": us, "age": 0}
