@@ -3,6 +3,7 @@ plain ``pytest`` would import the stdlib ``platform`` first)."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -54,7 +55,11 @@ def small_loop_reference_file(tmp_path_factory) -> Path:
     from sim.track import TrackSpec
     from tests.unit.test_optimal_control import FAST, SMALL_TRACK
 
-    cache = tmp_path_factory.mktemp("small-loop-references")
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # one plan for all of pytest-xdist's workers (plan_cached locks)
+        base = base.parent
+    cache = base / "small-loop-references"
+    cache.mkdir(exist_ok=True)
     ref = plan_cached(TrackSpec.model_validate(SMALL_TRACK), load_drone("race_4s"), FAST, cache,
                       meta={"code_version": CodeVersion(git_sha="0123abc").as_dict()})
     return Path(ref.meta["cache_path"])

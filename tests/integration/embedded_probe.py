@@ -14,6 +14,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 import urllib.error
 import urllib.request
 
@@ -55,14 +56,20 @@ def unauthenticated_client(gcs_address: str) -> dict:
             "tail": (done.stdout + done.stderr)[-1500:]}
 
 
-def http_status(url: str) -> int | None:
-    try:
-        with urllib.request.urlopen(url, timeout=10) as response:  # noqa: S310 - loopback only
-            return response.status
-    except urllib.error.HTTPError as exc:
-        return exc.code
-    except OSError:
-        return None
+def http_status(url: str, wait_s: float = 60.0) -> int | None:
+    """The HTTP status of ``url``; None if nothing answered within ``wait_s`` (the dashboard agent
+    starts its HTTP server some seconds after ``ray.init`` returns, later still on a loaded machine)."""
+    end = time.monotonic() + wait_s
+    while True:
+        try:
+            with urllib.request.urlopen(url, timeout=10) as response:  # noqa: S310 - loopback only
+                return response.status
+        except urllib.error.HTTPError as exc:
+            return exc.code
+        except OSError:
+            if time.monotonic() > end:
+                return None
+            time.sleep(0.5)
 
 
 def _worker_pid() -> int:

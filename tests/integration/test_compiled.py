@@ -24,7 +24,8 @@ def _trajectory(env, steps=50):
 @pytest.mark.parametrize("mode", ["jit", "aot"])
 def test_compiled_step_matches_eager(mode, tmp_path, monkeypatch):
     monkeypatch.setenv("RACING_CACHE_DIR", str(tmp_path))
-    config = RacingConfig(randomize={"thrust_scale": [0.9, 1.1], "delay_s": [0.0, 0.04]})
+    # two substeps: the compiled graph unrolls the substep loop, and its compile time grows with it
+    config = RacingConfig(physics={"substeps": 2}, randomize={"thrust_scale": [0.9, 1.1], "delay_s": [0.0, 0.04]})
     eager = _trajectory(RacingEnv(config, num_envs=3, seed=0))
     compiled = _trajectory(RacingEnv(config, num_envs=3, seed=0, compile=mode))
     assert torch.allclose(compiled, eager, atol=1e-4, rtol=1e-4)
