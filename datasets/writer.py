@@ -130,7 +130,7 @@ def gate_scene(track: TrackSpec) -> fm.SceneUpdate:
 
 
 class _RolloutFile:
-    def __init__(self, path: Path, info: RolloutInfo, track: TrackSpec, signals: SignalSet,
+    def __init__(self, path: Path, info: RolloutInfo, track: TrackSpec | None, signals: SignalSet,
                  attachments: dict[str, tuple[str, bytes]], options: MCAPWriteOptions, has_pose: bool) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
@@ -154,8 +154,9 @@ class _RolloutFile:
         self.telemetry = channel(TOPICS["telemetry"], "Telemetry")
         self.block = channel(TOPICS["block"], "TelemetryBlock")
         self.events = channel(TOPICS["events"], "RaceEvent")
-        gates = foxglove.channels.SceneUpdateChannel(TOPICS["gates"], context=ctx)
-        gates.log(gate_scene(track), log_time=0)
+        if track is not None:  # an imported log flown without a track has no gates
+            gates = foxglove.channels.SceneUpdateChannel(TOPICS["gates"], context=ctx)
+            gates.log(gate_scene(track), log_time=0)
         self.pending_events: list[tuple[bytes, int]] = []
         self.open = True
 
@@ -165,11 +166,20 @@ class _RolloutFile:
             os.replace(self.tmp, self.path)
             self.open = False
 
+    def abort(self) -> None:
+        """Close without publishing: the partial file is removed, ``path`` is left as it was."""
+        if self.open:
+            self.open = False
+            try:
+                self.writer.close()
+            finally:
+                self.tmp.unlink(missing_ok=True)
+
 
 class _Sink:
     """The file side of a RolloutWriter: per-step matrices and events in, MCAP files out (numpy only)."""
 
-    def __init__(self, paths: list[Path], infos: list[RolloutInfo], track: TrackSpec, signals: SignalSet, *,
+    def __init__(self, paths: list[Path], infos: list[RolloutInfo], track: TrackSpec | None, signals: SignalSet, *,
                  period_s: float, attachments: dict[str, tuple[str, bytes]], flush_every_s: float, compression: str) -> None:
         options = write_options(compression=compression)
         self.signals = signals
@@ -283,6 +293,7 @@ class RolloutWriter:
         writer = RolloutWriter(paths, infos, track, produces=["position_m", "velocity_mps"], period_s=0.01)
         writer.log(t_ns, {"position_m": p, "velocity_mps": v})    # [N, 3] arrays; [N] for scalars
 
+    ``track``: the track whose gates go to ``/track/gates`` (None: a log flown without one, no gates).
     ``produces``: the signals the source has, by their names in :data:`sim.signals.TELEMETRY` or as
     the source's own :class:`~sim.signals.Signal` declarations; every other standard signal is
     NULL in the index. The writer fills ``t_ns`` (given to :meth:`log`), ``step`` (rows logged
@@ -295,7 +306,7 @@ class RolloutWriter:
     cannot be pickled: create them in the process that writes.
     """
 
-    def __init__(self, paths: list[Path], infos: list[RolloutInfo], track: TrackSpec, *,
+    def __init__(self, paths: list[Path], infos: list[RolloutInfo], track: TrackSpec | None, *,
                  produces: Iterable[str | Signal], period_s: float, attachments: dict[str, tuple[str, bytes]] | None = None,
                  flush_every_s: float = 1.0, compression: str = "lz4") -> None:
         if len(paths) != len(infos):
@@ -382,6 +393,14 @@ class RolloutWriter:
         """Finish every rollout still open and close the files."""
         self.end(np.flatnonzero(self.active))
         self._sink.close()
+
+    def abort(self) -> None:
+        """Give up every rollout still open: their partial files are removed, never renamed into
+        place (an importer that fails half-way leaves the previous file of that name, if any)."""
+        for i in np.flatnonzero(self.active):
+            self._sink.files[i].abort()
+        self.active[:] = False
+        self._sink.open[:] = False
 
     def __enter__(self) -> RolloutWriter:
         return self
