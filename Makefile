@@ -32,6 +32,7 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.logging --json
 	$(PY) -m benchmarks.scheduling --json
 	$(PY) -m benchmarks.replay_report --json
+	$(PY) -m benchmarks.ingest --json
 
 bench-train: $(STAMP)
 	$(PY) -m benchmarks.train_to_lap --track split_s --json
