@@ -61,6 +61,13 @@ class PlannerConfig(_Strict):
     before by the smallest rotation that aligns the thrust; heading keeps the start's heading."""
     mu_strategy: Literal["adaptive", "monotone"] = "adaptive"
     """IPOPT's barrier parameter update."""
+    expand: bool = True
+    """Expand the problem's MX graph to SX before solving: its Jacobians and Hessians evaluate ~10x
+    faster (split_s: 4 s of function evaluations instead of 48 s), for ~4 s more to build."""
+    mumps_ordering: Literal["auto", "amd", "amf", "pord", "qamd"] = "qamd"
+    """The fill-reducing ordering of MUMPS, IPOPT's linear solver (``mumps_pivot_order``). On split_s
+    qamd and amd factorise the KKT system 1.5-2x faster per iteration than auto's choice, and took
+    191 iterations instead of 335 to the same optimum (BENCHMARKS.md, optimal control)."""
 
     @model_validator(mode="after")
     def _dt_range(self) -> PlannerConfig:

@@ -559,18 +559,43 @@ class ContouringMPC(_OCPController):
         state_cost, input_cost = self._costs(u_prev)
         return iterate(self.rti, xa, u_bar, state_cost, input_cost, self.v_lo, self.v_hi, iterations)
 
-    def horizon_cost(self, x0: np.ndarray, theta_hint_m: float | None = None) -> float:
+    def horizon_cost(self, x0: np.ndarray, theta_hint_m: float | None = None, max_iterations: int = 60) -> float:
         """The optimised horizon's cost from the state ``x0`` [17] (cold start, no delay): contouring, lag,
         body rates, inputs minus rho x progress, evaluated on the nonlinear rollout. Its negative is the
-        MPCC's counterpart of a critic's value. NaN when the solve fails."""
-        c: MPCCConfig = self.config  # type: ignore[assignment]
+        MPCC's counterpart of a critic's value. NaN when the first QP fails.
+
+        Solved offline (the report's figure), not in real time: Gauss-Newton SQP steps with a
+        backtracking line search on this cost until it stops decreasing. Full steps from a cold start
+        (the real-time scheme, which a warm start keeps near the solution) overshoot, and the cost
+        they leave after a fixed number of steps varies by orders of magnitude between neighbouring
+        states."""
         theta0 = self._project(x0[0:3], theta_hint_m)
         xa = np.concatenate((x0, [theta0]))
-        u_bar = self._cold_inputs(x0, theta0)
-        ok, u_bar, _, _, _ = self._iterate(xa, u_bar, u_bar[0].copy(), c.first_sqp_iterations)
-        if not ok:
-            return float("nan")
-        u_bar = np.clip(u_bar, self.v_lo, self.v_hi)
+        u_bar = np.clip(self._cold_inputs(x0, theta0), self.v_lo, self.v_hi)
+        u_prev = u_bar[0].copy()
+        state_cost, input_cost = self._costs(u_prev)
+        best = self._rollout_cost(xa, u_bar, u_prev)
+        for k in range(max_iterations):
+            result = self.rti.solve(xa, u_bar, state_cost, input_cost, self.v_lo, self.v_hi)
+            if not result.ok:
+                return float("nan") if k == 0 else best
+            step = 1.0
+            while step >= 1 / 64:
+                trial = np.clip(u_bar + step * result.du, self.v_lo, self.v_hi)
+                cost = self._rollout_cost(xa, trial, u_prev)
+                if np.isfinite(cost) and cost < best:
+                    break
+                step /= 2
+            else:
+                break  # no descent along the QP's step: a (local) minimum
+            decrease, u_bar, best = best - cost, trial, cost
+            if decrease <= 1e-6 * max(1.0, abs(best)):
+                break
+        return best
+
+    def _rollout_cost(self, xa: np.ndarray, u_bar: np.ndarray, u_prev: np.ndarray) -> float:
+        """The horizon's cost of the inputs ``u_bar`` on the nonlinear rollout from ``xa``."""
+        c: MPCCConfig = self.config  # type: ignore[assignment]
         x_bar, _, _ = self.rti.linearised(xa, u_bar)
         p_k, t_k = self._path_at(x_bar[:, NX])
         e = x_bar[:, 0:3] - p_k
@@ -581,7 +606,7 @@ class ContouringMPC(_OCPController):
                              + c.q_omega_per_rad2ps2 * np.sum(x_bar[:, 10:13] ** 2, 1)))
         flat = u_bar.ravel()
         change = self._diff @ flat
-        change[: self._nu] -= u_bar[0]
+        change[: self._nu] -= u_prev
         inputs = np.sum(self._diag_u * (flat - self._u_target) ** 2) + np.sum(self._change_u * change**2)
         return float(states + inputs - self._progress_gain @ flat)
 

@@ -180,9 +180,13 @@ def _solve(nlp: dict, x0: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, lbg: np.
     return np.asarray(sol["x"]).ravel(), info
 
 
+MUMPS_PIVOT_ORDER = {"amd": 0, "amf": 2, "pord": 4, "qamd": 6, "auto": 7}
+
+
 def _ipopt_options(config: PlannerConfig) -> dict:
     return {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": config.max_iter,
-            "ipopt.tol": config.tol, "ipopt.mu_strategy": config.mu_strategy}
+            "ipopt.tol": config.tol, "ipopt.mu_strategy": config.mu_strategy, "expand": config.expand,
+            "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER[config.mumps_ordering]}
 
 
 # --- point mass ---------------------------------------------------------------------------------
