@@ -467,7 +467,7 @@ def _task_dict(task: EvalTaskPlan | FlightPlan, plan: Plan) -> dict[str, Any]:
 def run_flight_job(plan: Plan, spec: Spec, job: FlightJob, settings: RunSettings, progress: Progress) -> list[dict[str, Any]]:
     import ray
 
-    from workers.flight import run_flight
+    from workers.flight.session import run_flight
 
     store = settings.store
     done = done_summaries(store, plan.experiment_id)

@@ -1,0 +1,175 @@
+"""The flight stack's pure parts, no link, no Ray: frames, connection strings, faults, the supervisor."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from workers.flight import frames
+from workers.flight.connection import parse_connection
+from workers.flight.faults import ActiveFaults, Fault, parse_faults
+from workers.flight.supervisor import SafetyConfig, Supervisor
+
+
+def random_quaternions(n: int, seed: int = 0) -> np.ndarray:
+    q = np.random.default_rng(seed).normal(size=(n, 4))
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def test_frames_round_trip_enu_flu_ned_frd():
+    rng = np.random.default_rng(1)
+    v = rng.normal(size=(50, 3))
+    assert np.allclose(frames.ned_to_enu(frames.enu_to_ned(v)), v)
+    assert np.allclose(frames.frd_to_flu(frames.flu_to_frd(v)), v)
+    q = random_quaternions(50)
+    q = np.where(q[:, 3:] < 0, -q, q)
+    back = frames.q_enu_flu_from_ned_frd(frames.q_ned_frd_from_enu_flu(q))
+    assert np.allclose(back, q, atol=1e-12)
+    # the attitude maps a body vector to the same world vector in both conventions
+    for qi, bi in zip(q, v, strict=False):
+        world_enu = frames.rotate_xyzw(qi, bi)
+        world_ned = frames.rotate_xyzw(frames.q_ned_frd_from_enu_flu(qi), frames.flu_to_frd(bi))
+        assert np.allclose(frames.ned_to_enu(world_ned), world_enu)
+    # MAVLink's w, x, y, z order
+    assert frames.xyzw_to_wxyz([0.1, 0.2, 0.3, 0.9]) == [0.9, 0.1, 0.2, 0.3]
+    assert np.allclose(frames.wxyz_to_xyzw([0.9, 0.1, 0.2, 0.3]), [0.1, 0.2, 0.3, 0.9])
+
+
+def test_known_manoeuvres_keep_their_sign():
+    # north is ENU +y and NED +x; up is ENU +z and NED -z
+    assert np.allclose(frames.enu_to_ned([0.0, 1.0, 2.0]), [1.0, 0.0, -2.0])
+    # level, nose east (ENU yaw 0) reads yaw +90 deg in NED; nose north (ENU yaw +90) reads yaw 0
+    assert np.allclose(frames.euler_frd_rpy(frames.q_ned_frd_from_enu_flu([0, 0, 0, 1.0])), [0, 0, math.pi / 2])
+    north = [0, 0, math.sin(math.pi / 4), math.cos(math.pi / 4)]
+    assert np.allclose(frames.euler_frd_rpy(frames.q_ned_frd_from_enu_flu(north)), [0, 0, 0], atol=1e-12)
+    # rolling right: FLU roll rate +x lifts the left side (the same p in FRD); pitching nose down is
+    # +q in FLU (about the left axis) and -q in FRD (about the right axis); yawing left (CCW seen
+    # from above) is +r in FLU, -r in FRD
+    assert np.allclose(frames.flu_to_frd([1.0, 0.5, 0.2]), [1.0, -0.5, -0.2])
+    # banked 30 deg to the right, nose north: NED roll +30 deg, and the lift leans east
+    half = math.radians(30) / 2
+    roll_right_flu = frames.quat_multiply_xyzw(north, [math.sin(half), 0, 0, math.cos(half)])  # about forward
+    roll, pitch, _ = frames.euler_frd_rpy(frames.q_ned_frd_from_enu_flu(roll_right_flu))
+    assert roll == pytest.approx(math.radians(30)) and pitch == pytest.approx(0, abs=1e-12)
+    thrust_world = frames.rotate_xyzw(roll_right_flu, [0, 0, 1.0])
+    assert thrust_world[0] > 0.4  # ENU +x: east
+
+
+@pytest.mark.parametrize(("text", "url", "baud"), [
+    ("udpin:0.0.0.0:14540", "udpin:0.0.0.0:14540", None),
+    ("udp:127.0.0.1:14550", "udpin:127.0.0.1:14550", None),
+    ("udpout:10.0.0.2:14550", "udpout:10.0.0.2:14550", None),
+    ("tcp:localhost:5760", "tcp:localhost:5760", None),
+    ("/dev/ttyACM0:921600", "/dev/ttyACM0", 921600),
+    ("/dev/serial/by-id/usb-PX4_FMU_v5-if00", "/dev/serial/by-id/usb-PX4_FMU_v5-if00", 57600),
+])
+def test_connection_strings_as_mavlink_users_write_them(text, url, baud):
+    parsed = parse_connection(text)
+    assert parsed.url == url
+    if baud is not None:
+        assert parsed.baud == baud
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("", "a connection string is required"),
+    ("udpin:0.0.0.0", "expected udpin:HOST:PORT"),
+    ("udpin:0.0.0.0:70000", "port '70000' is not a number in 0..65535"),
+    ("udpout:127.0.0.1:0", "needs the peer's port"),
+    ("serial:/dev/ttyACM0", "expected one of udpin:HOST:PORT"),
+    ("/dev/ttyACM0:1234", "baud rate '1234' is not one of"),
+    ("/tmp/ttyACM0:57600", "a serial device is a path under /dev"),
+    ("udpin:bad host!:14540", "is not an IP address or host name"),
+])
+def test_bad_connection_strings_say_why(text, message):
+    with pytest.raises(ValueError, match=message):
+        parse_connection(text)
+
+
+def test_fault_schedules_count_from_the_flight_start():
+    faults = ActiveFaults(parse_faults('[{"kind": "link_drop", "at_s": 1, "duration_s": 0.5},'
+                                       ' {"kind": "weak_battery", "at_s": 2}, {"kind": "motor_failure", "magnitude": 2}]'))
+    assert not faults.link_down(100.0)  # nothing before the flight starts
+    faults.start_flight(100.0)
+    assert not faults.link_down(100.9) and faults.link_down(101.2) and not faults.link_down(101.6)
+    assert faults.battery_drop_v(101.9) == 0 and faults.battery_drop_v(102.1) == 3.0
+    assert faults.failed_motors(100.0) == {2}
+    faults.command(Fault("delay_spike", duration_s=1.0, magnitude=0.3), 105.0)
+    assert faults.delay_s(105.5) == 0.3 and faults.delay_s(106.5) == 0.0
+    with pytest.raises(ValueError, match="unknown fault 'gremlin'"):
+        Fault("gremlin")
+    with pytest.raises(ValueError, match="probability"):
+        Fault("packet_loss", magnitude=2.0)
+
+
+def supervisor(**overrides) -> Supervisor:
+    return Supervisor(SafetyConfig(**overrides), np.array([-10.0, -10.0, 0.0]), np.array([10.0, 10.0, 6.0]))
+
+
+def nominal(now: float, **over) -> dict:
+    args = {"p_world_m": np.array([0.0, 0.0, 2.0]), "v_world_mps": np.zeros(3), "state_rx_s": now, "last_rx_s": now,
+            "battery_v": 16.0, "consecutive_misses": 0}
+    return {**args, **over}
+
+
+def test_supervisor_triggers_and_their_responses():
+    s = supervisor()
+    assert s.check(10.0, **nominal(10.0)) is None
+    assert s.check(10.0, **nominal(10.0, p_world_m=np.array([9.6, 0.0, 2.0]))).reason == "geofence"
+    assert s.tripped.response == "hover_land"
+    # the first trigger stays
+    assert s.check(10.1, **nominal(10.1, battery_v=1.0)).reason == "geofence"
+    cases = [
+        (dict(p_world_m=np.array([0.0, 0.0, 5.6])), "geofence"),  # the ceiling less the margin
+        (dict(v_world_mps=np.array([31.0, 0.0, 0.0])), "speed_limit"),
+        (dict(last_rx_s=9.7, state_rx_s=9.7), "link_loss"),
+        (dict(state_rx_s=9.85), "stale_state"),  # other messages still arrive
+        (dict(consecutive_misses=25), "deadline_misses"),
+    ]
+    for over, reason in cases:
+        assert supervisor().check(10.0, **nominal(10.0, **over)).reason == reason, reason
+    # nothing at all for less than the link timeout: not yet a trigger (a short gap of a lossy link)
+    assert supervisor().check(10.0, **nominal(10.0, last_rx_s=9.85, state_rx_s=9.85)) is None
+    assert supervisor(responses={"link_loss": "disarm"}).check(10.0, **nominal(10.0, last_rx_s=9.0)).response == "disarm"
+    nan = supervisor().check_command(np.array([0.0, math.nan, 0.0, 0.0]), 1.0)
+    assert nan.reason == "controller_nan" and nan.response == "hover_land"
+    assert supervisor().trip("kill", "Ctrl-C").response == "disarm"
+
+
+def test_low_battery_is_debounced():
+    s = supervisor(battery_debounce_s=0.3)
+    assert s.check(10.0, **nominal(10.0, battery_v=13.0)) is None
+    assert s.check(10.2, **nominal(10.2, battery_v=13.0)) is None
+    assert s.check(10.25, **nominal(10.25, battery_v=14.0)) is None  # a sag that recovers
+    assert s.check(10.3, **nominal(10.3, battery_v=13.0)) is None
+    trigger = s.check(10.61, **nominal(10.61, battery_v=13.0))
+    assert trigger.reason == "low_battery" and trigger.response == "land"
+
+
+def test_preflight_checks():
+    s = supervisor()
+    ok = dict(link_alive=True, battery_v=16.0, p_world_m=np.array([0.0, 0.0, 1.0]), first_call_s=0.001, period_s=0.01)
+    assert s.preflight(**ok) == []
+    problems = s.preflight(**{**ok, "link_alive": False, "battery_v": 13.5, "p_world_m": np.array([20.0, 0, 1]),
+                              "first_call_s": 0.009})
+    assert [p.split(":")[0].split(" ")[0] for p in problems] == ["link", "battery", "position", "controller"]
+    assert s.preflight(**{**ok, "battery_v": math.nan})  # no battery reading is no battery
+
+
+def test_the_watchdog_trips_a_stalled_call_from_its_own_thread():
+    s = supervisor(stall_s=0.05)
+    busy = {"since": None}
+    tripped = []
+    s.start_watchdog(lambda: busy["since"], lambda trigger: tripped.append((trigger, time.monotonic())))
+    try:
+        time.sleep(0.1)
+        assert not tripped  # idle between calls is no stall
+        busy["since"] = time.monotonic()
+        time.sleep(0.2)  # the "controller" is stuck; the loop could not react
+    finally:
+        s.stop_watchdog()
+    (trigger, when), = tripped
+    assert trigger.reason == "controller_stall"
+    assert 0.05 <= when - busy["since"] <= 0.05 + 0.05  # stall_s + the 10 ms poll (+ a loaded machine's slack)
