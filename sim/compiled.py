@@ -87,6 +87,25 @@ class _FlatStep(torch.nn.Module):
         return tuple(self.bound(params, state, flat[-1]))
 
 
+def aot_package(model_step: Callable[..., QuadState], example: tuple[QuadParams, QuadState, torch.Tensor], *,
+                control_dt_s: float, substeps: int, integrator: str) -> Path:
+    """Where ``compile_step(mode="aot")`` caches the package of these settings and shapes (whether
+    it exists tells if the compile is paid already)."""
+    flat = tuple(t.contiguous() for t in (*example[0], *example[1], example[2]))
+    return _aot_path(model_step, flat, f"{control_dt_s}-{substeps}-{integrator}")
+
+
+def _aot_path(model_step: Callable[..., QuadState], flat: tuple[torch.Tensor, ...], key: str) -> Path:
+    digest = hashlib.sha256()
+    digest.update(inspect.getsource(inspect.getmodule(model_step) or quadrotor).encode())
+    digest.update(inspect.getsource(quadrotor).encode())  # models build on its kernels
+    digest.update(torch.__version__.encode())
+    digest.update(f"{key}-contiguous".encode())
+    for t in flat:
+        digest.update(f"{tuple(t.shape)}{t.dtype}{t.device}".encode())
+    return cache_dir() / f"step-{digest.hexdigest()[:20]}.pt2"
+
+
 def _aot_step(
     model_step: Callable[..., QuadState],
     bound: Callable[..., QuadState],
@@ -95,14 +114,7 @@ def _aot_step(
     key: str,
 ) -> StepFn:
     flat = tuple(t.contiguous() for t in (*example[0], *example[1], example[2]))  # strides get baked in
-    digest = hashlib.sha256()
-    digest.update(inspect.getsource(inspect.getmodule(model_step) or quadrotor).encode())
-    digest.update(inspect.getsource(quadrotor).encode())  # models build on its kernels
-    digest.update(torch.__version__.encode())
-    digest.update(f"{key}-contiguous".encode())
-    for t in flat:
-        digest.update(f"{tuple(t.shape)}{t.dtype}{t.device}".encode())
-    path = cache_dir() / f"step-{digest.hexdigest()[:20]}.pt2"
+    path = _aot_path(model_step, flat, key)
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
         program = torch.export.export(_FlatStep(bound, type(example[0]), type(example[1])), flat)
