@@ -62,6 +62,11 @@ NAMED_VIEWS = {
                MAX(t.max_speed_kmh) AS max_speed_kmh, COUNT(*) AS laps
         FROM timed t LEFT JOIN three USING (track, pilot)
         GROUP BY t.track, t.pilot""",
+    "flight_loops": """
+        SELECT experiment_id, run_id, rollout_id, controller, pilot_kind, model, track, outcome, failsafe_reason,
+               duration_s, laps_completed, cycles, loop_time_p50_ms, loop_time_p99_ms, loop_time_max_ms,
+               loop_jitter_p99_ms, deadline_misses, missed_per_1000, link_latency_p50_ms, link_latency_p99_ms
+        FROM rollouts WHERE kind = 'flight'""",
     "lap_time_to_limit": """
         WITH limits AS (
             SELECT track, drone, 'first' AS reference_lap, min(first_lap_s) AS optimal_lap_s,

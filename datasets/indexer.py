@@ -92,6 +92,28 @@ def _mean_or_none(flags: np.ndarray | None, rows: slice | np.ndarray) -> float |
     return None if flags is None else float(flags[rows].mean())
 
 
+def _quantile(values: np.ndarray | None, q: float) -> float | None:
+    if values is None:
+        return None
+    finite = values[np.isfinite(values)]
+    return float(np.quantile(finite, q)) if finite.size else None
+
+
+def loop_figures(tel: dict[str, np.ndarray]) -> dict[str, float | int | None]:
+    """A flight's real-time loop in figures (rollouts columns), from its loop signals; NULL without them."""
+    loop, missed = tel.get("loop_time_ms"), tel.get("deadline_missed")
+    if loop is None or missed is None or not np.isfinite(loop).any():
+        return dict.fromkeys(("cycles", "loop_time_p50_ms", "loop_time_p99_ms", "loop_time_max_ms", "loop_jitter_p99_ms",
+                              "deadline_misses", "missed_per_1000", "link_latency_p50_ms", "link_latency_p99_ms"))
+    flying = np.isfinite(loop)  # rows of the control loop (a failsafe's rows have no controller cycle)
+    cycles, misses = int(flying.sum()), int(np.nansum(missed[flying]))
+    return {"cycles": cycles, "loop_time_p50_ms": _quantile(loop, 0.5), "loop_time_p99_ms": _quantile(loop, 0.99),
+            "loop_time_max_ms": float(np.nanmax(loop)), "loop_jitter_p99_ms": _quantile(tel.get("loop_jitter_ms"), 0.99),
+            "deadline_misses": misses, "missed_per_1000": 1000.0 * misses / cycles,
+            "link_latency_p50_ms": _quantile(tel.get("link_latency_ms"), 0.5),
+            "link_latency_p99_ms": _quantile(tel.get("link_latency_ms"), 0.99)}
+
+
 def rollout_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict] | pa.Table]:
     """The rows one rollout contributes to each table (telemetry as an Arrow table)."""
     key = _rollout_key(data)
@@ -99,7 +121,7 @@ def rollout_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict
     tel = data.telemetry
     n = len(tel.get("t_ns", ()))
     events = data.events
-    outcome_event = next((e for e in reversed(events) if e["kind"] in ("finished", "crash", "timeout")), None)
+    outcome_event = next((e for e in reversed(events) if e["kind"] in ("finished", "crash", "timeout", "failsafe")), None)
     outcome = outcome_event["kind"] if outcome_event else ("incomplete" if not data.complete else "unknown")
     gate_events = [e for e in events if e["kind"] == "gate_passed"]
     lap_events = {e["lap_index"]: e for e in events if e["kind"] == "lap_completed"}
@@ -111,6 +133,8 @@ def rollout_tables(data: RolloutData, experiment_id: str) -> dict[str, list[dict
         "success": outcome == "finished", "duration_s": float(tel["t_ns"][-1] / 1e9) if n else 0.0,
         "gates_passed": len(gate_events), "laps_completed": len(lap_events), "n_telemetry_rows": n,
         "metadata_json": json.dumps({k: v for k, v in meta.items() if k not in RUN_METADATA_KEYS}, sort_keys=True),
+        "failsafe_reason": next((e["reason"] for e in events if e["kind"] == "failsafe"), None),
+        **loop_figures(tel),
     }
     laps, passes = [], []
     lap_ids = {}

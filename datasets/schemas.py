@@ -69,7 +69,7 @@ _MESSAGES: dict[str, list[tuple[str, int, int, str]]] = {
     "RaceEvent": [
         ("t_ns", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
         ("step", FDP.TYPE_SFIXED64, FDP.LABEL_OPTIONAL, ""),
-        ("kind", FDP.TYPE_STRING, FDP.LABEL_OPTIONAL, ""),  # gate_passed | crash | lap_completed | finished | timeout
+        ("kind", FDP.TYPE_STRING, FDP.LABEL_OPTIONAL, ""),  # gate_passed | crash | lap_completed | finished | timeout | failsafe
         ("gate_index", FDP.TYPE_INT32, FDP.LABEL_OPTIONAL, ""),
         ("speed_mps", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
         ("margin_m", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
@@ -77,6 +77,9 @@ _MESSAGES: dict[str, list[tuple[str, int, int, str]]] = {
         ("lap_index", FDP.TYPE_INT32, FDP.LABEL_OPTIONAL, ""),
         ("lap_time_s", FDP.TYPE_DOUBLE, FDP.LABEL_OPTIONAL, ""),
         ("lap_timed", FDP.TYPE_BOOL, FDP.LABEL_OPTIONAL, ""),
+        ("reason", FDP.TYPE_STRING, FDP.LABEL_OPTIONAL, ""),  # failsafe: its trigger (workers.flight.supervisor)
+        ("response", FDP.TYPE_STRING, FDP.LABEL_OPTIONAL, ""),  # failsafe: hover_land | land | disarm
+        ("detail", FDP.TYPE_STRING, FDP.LABEL_OPTIONAL, ""),
     ],
 }
 

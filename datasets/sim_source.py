@@ -12,6 +12,7 @@ step's :class:`~sim.race.StepInfo` into race events. Everything then goes throug
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -37,11 +38,15 @@ class RolloutLogger:
 
     def __init__(self, paths: list[Path], infos: list[RolloutInfo], track: TrackSpec, *, control_dt_s: float,
                  model: str = "nominal", diagnostics: tuple[str, ...] = (), attachments: dict[str, tuple[str, bytes]] | None = None,
-                 flush_every_s: float = 1.0, compression: str = "lz4") -> None:
+                 flush_every_s: float = 1.0, compression: str = "lz4",
+                 state_signals: tuple[str, ...] | None = None, telemetry: Callable[[object, object], dict] | None = None) -> None:
         self.model = MODELS.get(model)
         self.diagnostics = tuple(diagnostics)
         """The controller's per-step diagnostics (signal names: solve time, iterations, errors) to log."""
-        self.writer = RolloutWriter(paths, infos, track, produces=(*self.model.signals, *RACE_SIGNALS, *self.diagnostics),
+        self.state_signals = tuple(self.model.signals if state_signals is None else state_signals)
+        self.telemetry = self.model.telemetry if telemetry is None else telemetry
+        """``(params, state) -> {signal: [N] or [N, k] tensor}``: the model's, or a flight's measured state."""
+        self.writer = RolloutWriter(paths, infos, track, produces=(*self.state_signals, *RACE_SIGNALS, *self.diagnostics),
                                     period_s=control_dt_s, attachments=attachments, flush_every_s=flush_every_s,
                                     compression=compression)
         self.n = self.writer.n
@@ -58,20 +63,21 @@ class RolloutLogger:
         self._log(state, params, command, zero, None)
 
     def log_step(self, state: object, params: object, command: torch.Tensor, reward: torch.Tensor, info: StepInfo,
-                 diagnostics: dict[str, np.ndarray] | None = None) -> None:
+                 diagnostics: dict[str, np.ndarray] | None = None, *, t_ns: int | None = None) -> None:
         """Log the state after a step for every active rollout, and its race events; ``diagnostics``:
-        the controller's values of the step ([N] arrays by signal name; NaN where it has none)."""
+        the controller's values of the step ([N] arrays by signal name; NaN where it has none).
+        ``t_ns``: the measured time of the row (flights); default the simulated time, steps x dt."""
         self.step += 1
-        self._log(state, params, command, reward, info, diagnostics)
+        self._log(state, params, command, reward, info, diagnostics, t_ns)
 
     def _log(self, state: object, params: object, command: torch.Tensor, reward: torch.Tensor, info: StepInfo | None,
-             diagnostics: dict[str, np.ndarray] | None = None) -> None:
+             diagnostics: dict[str, np.ndarray] | None = None, t_ns: int | None = None) -> None:
         if info is None:
             flags = torch.full((self.n, 4), -1.0, dtype=command.dtype)  # target gate -1, no events
         else:
             flags = torch.stack([t.to(command.dtype) for t in (info.next_gate, info.gate_passed, info.success,
                                                                info.crash_reason)], -1)
-        parts = {**self.model.telemetry(params, state), "_command": command, "reward": reward, "_flags": flags}
+        parts = {**self.telemetry(params, state), "_command": command, "reward": reward, "_flags": flags}
         # one tensor, one copy out of torch per step: the simulator's loop pays for little else
         xn = torch.cat([p if p.dim() == 2 else p[:, None] for p in parts.values()], -1).detach().cpu().numpy()
         out, at = {}, 0
@@ -86,22 +92,27 @@ class RolloutLogger:
         for name in self.diagnostics:  # NaN (NULL) where the controller reported nothing
             value = None if diagnostics is None else diagnostics.get(name)
             out[name] = np.full(self.n, np.nan) if value is None else np.asarray(value, dtype=np.float64).reshape(self.n)
+        t_ns = self.step * self.dt_ns if t_ns is None else int(t_ns)
         if info is not None and flags_np[:, 1:].any():  # gate passed, finished, crash reason
-            self._events(info)
-        self.writer.log(self.step * self.dt_ns, out)
+            self._events(info, t_ns)
+        self.writer.log(t_ns, out)
 
-    def _events(self, info: StepInfo) -> None:
+    def event(self, i: int, kind: str, t_ns: int, **fields: object) -> None:
+        """A race event of the next row that no StepInfo carries (a flight's failsafe)."""
+        self.writer.event(i, kind, t_ns, **fields)
+
+    def _events(self, info: StepInfo, t_ns: int) -> None:
         """The race events of a step in which something happened (the caller checked)."""
         active = self.writer.active
         passed = info.gate_passed.cpu().numpy() & active
         crash = info.crash_reason.cpu().numpy()
         lap = info.lap_completed.cpu().numpy() & active
         success = info.success.cpu().numpy() & active
-        t_ns = self.step * self.dt_ns
         pass_t = info.pass_time_s.cpu().double().numpy()
         write = self.writer.event
         for i in np.flatnonzero(passed):
-            event_t = int(round(pass_t[i] * 1e9))
+            # the race's interpolated time; a flight's rows carry measured time, so its events do too
+            event_t = int(round(pass_t[i] * 1e9)) if t_ns == self.step * self.dt_ns else t_ns
             write(i, "gate_passed", event_t, gate_index=int(info.passed_gate[i]), speed_mps=float(info.pass_speed_mps[i]),
                   margin_m=float(info.pass_margin_m[i]))
             if lap[i]:

@@ -45,6 +45,11 @@ SCHEMAS: dict[str, pa.Schema] = {
         ("path", pa.string()), ("complete_file", pa.bool_()), ("outcome", pa.string()), ("crash_reason", pa.string()),
         ("success", pa.bool_()), ("duration_s", pa.float64()), ("gates_passed", pa.int64()), ("laps_completed", pa.int64()),
         ("n_telemetry_rows", pa.int64()), ("metadata_json", pa.string()),
+        # flights (NULL otherwise): the safety supervisor's trigger and the real-time loop's figures
+        ("failsafe_reason", pa.string()), ("cycles", pa.int64()), ("loop_time_p50_ms", pa.float64()),
+        ("loop_time_p99_ms", pa.float64()), ("loop_time_max_ms", pa.float64()), ("loop_jitter_p99_ms", pa.float64()),
+        ("deadline_misses", pa.int64()), ("missed_per_1000", pa.float64()), ("link_latency_p50_ms", pa.float64()),
+        ("link_latency_p99_ms", pa.float64()),
     ]),
     "laps": pa.schema([  # drone: since 2026-12 (issue 17); older fragments read it as NULL (catalog._table_view)
         *ROLLOUT_COLUMNS, ("drone", pa.string()), ("lap_id", pa.string()), ("lap_index", pa.int64()), ("complete", pa.bool_()),

@@ -46,7 +46,7 @@ from datasets.fixed_encoding import FRAME_TRANSFORM, POSE_IN_FRAME, Layout, tele
 from sim.signals import TELEMETRY, Signal, SignalSet
 from sim.track import TrackSpec
 
-EVENT_KINDS = ("gate_passed", "lap_completed", "crash", "finished", "timeout")
+EVENT_KINDS = ("gate_passed", "lap_completed", "crash", "finished", "timeout", "failsafe")
 
 
 def file_signals(produces: Iterable[str | Signal]) -> SignalSet:
@@ -350,7 +350,8 @@ class RolloutWriter:
     def event(self, i: int, kind: str, t_ns: int, **fields: object) -> None:
         """A race event of rollout ``i`` in the row about to be logged: ``gate_passed`` (gate_index,
         speed_mps, margin_m), ``lap_completed`` (lap_time_s, lap_timed), ``crash`` (crash_reason),
-        ``finished``, ``timeout``. The writer adds the step and the lap index."""
+        ``finished``, ``timeout``, ``failsafe`` (reason, response: a flight's safety supervisor stepped in).
+        The writer adds the step and the lap index."""
         if kind not in EVENT_KINDS:
             raise ValueError(f"unknown event kind {kind!r}; known: {', '.join(EVENT_KINDS)}")
         i = int(i)
@@ -358,6 +359,11 @@ class RolloutWriter:
         self._events_out.append((i, event.SerializeToString(), int(t_ns)))
         if kind == "lap_completed":
             self.laps[i] += 1
+
+    def context(self, i: int = 0) -> foxglove.Context:
+        """The foxglove context of rollout ``i``'s file: a live server started on it
+        (``foxglove.start_server(context=...)``) serves the same channels and messages as the file."""
+        return self._sink.files[i].context
 
     def end(self, indices: Iterable[int] | np.ndarray, *, outcome: list[str] | None = None) -> None:
         """Finish the rollouts in ``indices``: write their last block (and a ``timeout`` event where

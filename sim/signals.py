@@ -173,6 +173,12 @@ TELEMETRY = SignalSet([
     Signal("tracking_error_m", ("tracking_error_m",), "m", "world", description="distance to the tracked reference point"),
     Signal("contouring_error_m", ("contouring_error_m",), "m", "world", description="MPCC: distance normal to the path"),
     Signal("lag_error_m", ("lag_error_m",), "m", "world", description="MPCC: distance along the path behind the progress"),
+    # the real-time loop of flights (workers.flight.session; NULL for simulated rollouts)
+    Signal("loop_time_ms", ("loop_time_ms",), "ms", description="flight: wall time of the cycle (read state, compute, send)"),
+    Signal("loop_jitter_ms", ("loop_jitter_ms",), "ms", description="flight: how late the cycle began after its deadline"),
+    Signal("link_latency_ms", ("link_latency_ms",), "ms", description="flight: half the last TIMESYNC round trip"),
+    Signal("state_age_ms", ("state_age_ms",), "ms", description="flight: age of the vehicle state the cycle used"),
+    Signal("deadline_missed", ("deadline_missed",), "", dtype="int64", description="flight: 1 if the cycle overran its period"),
 ])  # fmt: skip
 """The standard telemetry signals (the ``telemetry`` table's columns, in this order)."""
 

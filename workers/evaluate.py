@@ -97,7 +97,10 @@ def track_file(config: RacingConfig) -> Path:
 
 def rollout_logger(root: Path, experiment_id: str, run_id: str, rollout_ids: list[str], env: RacingEnv,
                    controller: Controller, *, kind: str, controller_type: str, seeds: list[int],
-                   attachments_json: str, code: CodeVersion | None = None) -> RolloutLogger:
+                   attachments_json: str, code: CodeVersion | None = None, loop_signals: tuple[str, ...] = (),
+                   **source: Any) -> RolloutLogger:
+    """The rollout files of a batched env's rollouts (or of a flight: ``source`` names the measured
+    state's signals and telemetry, ``loop_signals`` the real-time loop's, see workers.flight.session)."""
     track = env.track.spec
     code = code or code_version()
     infos = [
@@ -109,9 +112,10 @@ def rollout_logger(root: Path, experiment_id: str, run_id: str, rollout_ids: lis
     ]
     return RolloutLogger(
         [rollout_path(root, experiment_id, run_id, info.rollout_id) for info in infos], infos, track,
-        control_dt_s=env.control_dt_s, model=env.config.model, diagnostics=CONTROLLERS.get(controller_type).signals,
+        control_dt_s=env.control_dt_s, model=env.config.model,
+        diagnostics=(*CONTROLLERS.get(controller_type).signals, *loop_signals),
         attachments={"spec.json": ("application/json", attachments_json.encode()),
-                     "track.yaml": ("text/yaml", track_file(env.config).read_bytes())},
+                     "track.yaml": ("text/yaml", track_file(env.config).read_bytes())}, **source,
     )
 
 
