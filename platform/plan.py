@@ -69,6 +69,10 @@ class FlightPlan:
     max_speed_mps: float
     max_time_s: float
     seed: int
+    drone: dict[str, Any] = field(default_factory=lambda: {"driver": "virtual"})
+    safety: dict[str, Any] = field(default_factory=dict)
+    live: dict[str, Any] = field(default_factory=dict)
+    compile: bool = False
 
 
 @dataclass
@@ -294,7 +298,9 @@ def make_plan(spec: Spec, experiment_id: str, *, data: Any = None, source: str =
                               physics={"control_hz": job.rate_hz})
             plan.flights.append(FlightPlan(f"{job.name}-000", job.name, job.controller.plan_entry(),
                                            env.model_dump(mode="json"), job.rate_hz, job.safety.max_speed_mps,
-                                           job.safety.max_time_s, job.seed))
+                                           job.safety.max_time_s, job.seed, job.drone.model_dump(mode="json"),
+                                           job.safety.model_dump(mode="json"), job.live.model_dump(mode="json"),
+                                           job.compile))
     return plan
 
 

@@ -232,21 +232,116 @@ class EvaluateJob(_Strict):
         return list(self.delay_s) if isinstance(self.delay_s, list) else [self.delay_s]
 
 
-class DroneDriver(_Strict):
-    driver: Literal["virtual", "mavlink"] = "virtual"
-    url: str | None = None
+class FaultSpec(_Strict):
+    """A fault the virtual drone injects (workers.flight.faults): ``at_s`` after the flight's start."""
+
+    kind: Literal["link_drop", "delay_spike", "packet_loss", "weak_battery", "motor_failure"]
+    at_s: Annotated[float, Field(ge=0)] = 0.0
+    duration_s: Annotated[float, Field(gt=0)] | None = None
+    """None: until the session ends."""
+    magnitude: float | None = None
+    """delay_spike: seconds (0.2); packet_loss: probability (0.5); weak_battery: volts less (3.0);
+    motor_failure: the motor's index (0)."""
 
     @model_validator(mode="after")
-    def _url(self) -> DroneDriver:
-        if self.driver == "mavlink":
-            raise ValueError("the mavlink driver is not available yet (use driver: virtual)")
+    def _magnitude(self) -> FaultSpec:
+        if self.kind == "packet_loss" and self.magnitude is not None and not 0 <= self.magnitude <= 1:
+            raise ValueError("packet_loss: magnitude is a probability in [0, 1]")
+        if self.kind == "motor_failure" and self.magnitude is not None and self.magnitude not in (0, 1, 2, 3):
+            raise ValueError("motor_failure: magnitude is the motor's index, 0..3")
         return self
 
 
+class VirtualDroneSpec(_Strict):
+    """The virtual drone process (workers.flight.virtual_drone) the job starts on 127.0.0.1."""
+
+    model: ModelName | None = None
+    """Its dynamics model; default the job's (nominal). realistic has a battery that sags."""
+    rate_hz: Annotated[float, Field(gt=0, le=1000)] = 100.0
+    compile: Literal["auto", "aot", "eager"] = "auto"
+    """Its physics: aot (compiled once, about 80 s, cached on disk), eager, auto (aot when cached)."""
+    faults: list[FaultSpec] = Field(default_factory=list)
+    land_speed_mps: Annotated[float, Field(gt=0, le=5)] = 1.0
+    offboard_loss_s: Annotated[float, Field(gt=0, le=10)] = 0.5
+    """It lands by itself when setpoints stop this long (PX4's COM_OF_LOSS_T)."""
+
+
+class DroneDriver(_Strict):
+    driver: Literal["virtual", "mavlink"] = "virtual"
+    connection: str | None = None
+    """As MAVLink users write it: udpin:0.0.0.0:14540 (PX4 SITL's offboard port), udpout:HOST:PORT,
+    tcp:HOST:PORT, /dev/ttyACM0:921600. Required for mavlink; for virtual, a virtual drone already
+    running (by hand) instead of one the job starts."""
+    autopilot: Literal["px4", "ardupilot"] = "px4"
+    hover_thrust: Annotated[float, Field(gt=0, lt=1)] | None = None
+    """The normalised thrust that hovers (PX4's MPC_THR_HOVER): thrust = collective / g x hover_thrust.
+    None: collective / the drone's collective maximum (right for the virtual drone)."""
+    connect_timeout_s: Annotated[float, Field(gt=0, le=300)] = 30.0
+    ack_timeout_s: Annotated[float, Field(gt=0, le=30)] = 1.0
+    virtual: VirtualDroneSpec | None = None
+
+    @field_validator("connection")
+    @classmethod
+    def _connection(cls, value: str | None) -> str | None:
+        if value is not None:
+            from workers.flight.connection import parse_connection
+
+            parse_connection(value)  # ValueError with the reason; reported with the field and line
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> DroneDriver:
+        if self.driver == "mavlink" and self.connection is None:
+            raise ValueError("the mavlink driver needs connection: (e.g. udpin:0.0.0.0:14540 or /dev/ttyACM0:921600)")
+        if self.driver == "mavlink" and self.virtual is not None:
+            raise ValueError("virtual: is for driver virtual")
+        return self
+
+
+Response = Literal["hover_land", "land", "disarm"]
+Trigger = Literal["geofence", "speed_limit", "stale_state", "link_loss", "deadline_misses", "controller_error",
+                  "controller_nan", "controller_stall", "low_battery", "kill", "crash"]
+
+
 class SafetyLimits(_Strict):
+    """The safety supervisor's limits (workers.flight.supervisor states each trigger's deadline)."""
+
     max_speed_mps: Annotated[float, Field(gt=0)] = 30.0
     max_time_s: Annotated[float, Field(gt=0)] = 120.0
     """The session ends after this long, whatever happens."""
+    geofence_margin_m: Annotated[float, Field(ge=0)] = 0.5
+    min_battery_v: Annotated[float, Field(ge=0)] = 14.0
+    """Pre-flight: the pack must read at least this (14.0: 3.5 V a cell of a 4S pack)."""
+    land_battery_v: Annotated[float, Field(ge=0)] = 13.2
+    """In flight: land when below this for battery_debounce_s."""
+    battery_debounce_s: Annotated[float, Field(ge=0)] = 0.3
+    stale_state_s: Annotated[float, Field(gt=0)] = 0.1
+    link_timeout_s: Annotated[float, Field(gt=0)] = 0.25
+    max_consecutive_misses: Annotated[int, Field(ge=1)] = 25
+    stall_s: Annotated[float, Field(gt=0)] = 0.1
+    """The watchdog: one controller call longer than this stops the flight."""
+    hover_s: Annotated[float, Field(ge=0)] = 1.0
+    land_timeout_s: Annotated[float, Field(gt=0)] = 20.0
+    """After a response: log until landed and disarmed, at most this long."""
+    on_end: Response = "hover_land"
+    """What the vehicle does when the session ends normally (laps done, time limit)."""
+    responses: dict[Trigger, Response] = Field(default_factory=dict)
+    """Per trigger, instead of the default (supervisor.DEFAULT_RESPONSES)."""
+
+    @model_validator(mode="after")
+    def _battery(self) -> SafetyLimits:
+        if self.land_battery_v > self.min_battery_v:
+            raise ValueError(f"land_battery_v {self.land_battery_v} is above min_battery_v {self.min_battery_v}")
+        return self
+
+
+class LiveView(_Strict):
+    """Serve the session to the Foxglove app while it flies (foxglove-sdk's WebSocket server)."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    """Loopback unless the arena network is meant."""
+    port: Annotated[int, Field(ge=0, le=65535)] = 8765
 
 
 class FlightJob(_Strict):
@@ -258,6 +353,10 @@ class FlightJob(_Strict):
     rate_hz: Annotated[float, Field(gt=0, le=1000)] = 100.0
     """Control rate, paced to the wall clock."""
     safety: SafetyLimits = SafetyLimits()
+    live: LiveView = LiveView()
+    compile: bool = False
+    """Compile the loop's race bookkeeping (torch.compile: about 30 s once, then cached): 0.3 ms a
+    cycle instead of about 1.8 ms."""
     seed: int = 0
 
 

@@ -1,92 +1,432 @@
-"""Flight sessions: a controller flies laps paced to the wall clock (a virtual drone for now).
+"""Flight sessions: a controller flies a vehicle over MAVLink in real time, under a safety supervisor.
 
     summary = run_flight(flight, storage_root, experiment_id, policies)
 
-The loop runs at ``rate_hz`` against wall-clock deadlines, as the real flight worker will against
-a MAVLink drone; the virtual drone is the simulator with one env. The session is logged like
-any rollout (kind ``flight``) and ends on finishing the laps, a crash, the safety speed limit or
-the session time limit. Deadline misses are counted. Run as a Ray task holding ``{"arena": 1}``
-and never retried.
+One cycle every 1 / rate_hz seconds of wall clock: read the vehicle's state (workers.flight.driver),
+advance the race's bookkeeping on the measured positions (sim.race.race_step with the vehicle as
+its physics: gates, laps, crashes exactly as in simulation), let the supervisor check it, compute
+the command (policy, MPC, scripted pilot), send it, and log the row like any rollout (kind
+``flight``, through datasets.sim_source.RolloutLogger, measured time) with the loop's own signals
+(loop time, jitter, link latency, state age, missed deadline). The session ends on finishing the
+laps, the time limit, or a supervisor trigger (workers.flight.supervisor), whose response (hover
+then land, land, disarm) the autopilot flies while the session keeps logging; the trigger is a
+``failsafe`` race event and the summary names it. ``drone.driver: virtual`` starts the virtual
+drone process (workers.flight.virtual_drone) on a free UDP port of 127.0.0.1, unless a connection
+names one already running. Run as a Ray task holding ``{"arena": 1}``, never retried.
 """
 
 from __future__ import annotations
 
+import functools
 import json
+import logging
+import math
+import subprocess
+import sys
 import time
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from controllers.base import ControllerInput
 from controllers.registry import CONTROLLERS
-from datasets.indexer import index_run, publish_run
 from datasets.provenance import code_version
 from datasets.storage import Storage
+from sim import task
 from sim.config import RacingConfig
 from sim.env import RacingEnv
+from sim.errors import LinkLostError
+from sim.quadrotor import QuadState, clip_command
+from sim.race import race_step
 from sim.task import CrashReason
 from workers.evaluate import controller_type, local_policies, make_controller, node_id, rollout_logger
+from workers.flight.driver import CommandFailed, MavlinkDriver, VehicleState
+from workers.flight.mavlink_io import bound_port
+from workers.flight.supervisor import SafetyConfig, Supervisor, Trigger
+
+log = logging.getLogger(__name__)
+
+MEASURED_SIGNALS = ("position_m", "velocity_mps", "orientation_xyzw", "body_rates_radps", "battery_voltage_v",
+                    "battery_current_a")
+"""What a flight's vehicle gives (the rest of a model's signals, motor thrusts, are not measured)."""
+LOOP_SIGNALS = ("loop_time_ms", "loop_jitter_ms", "link_latency_ms", "state_age_ms", "deadline_missed")
+
+
+@dataclass
+class Sample:
+    """One row's measured state: the QuadState the race and the controller see, plus the battery."""
+
+    quad: QuadState
+    battery_voltage_v: float
+    battery_current_a: float
+
+
+def measured_telemetry(params: object, sample: Sample) -> dict[str, torch.Tensor]:
+    q = sample.quad
+    return {"position_m": q.p_world_m, "velocity_mps": q.v_world_mps, "orientation_xyzw": q.q_world_from_body_xyzw,
+            "body_rates_radps": q.omega_body_radps, "battery_voltage_v": torch.tensor([sample.battery_voltage_v]),
+            "battery_current_a": torch.tensor([sample.battery_current_a])}
+
+
+def measured_quad(state: VehicleState, previous: QuadState, command: torch.Tensor) -> QuadState:
+    """The vehicle's state as a QuadState; motor thrusts kept from before (not measured), the
+    command history shifted by the command just sent (model-based controllers read it)."""
+    dtype = previous.p_world_m.dtype
+
+    def t(x: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=dtype)[None]
+
+    history = torch.cat((command[:, None, :].to(dtype), previous.command_history[:, :-1]), 1)
+    return QuadState(t(state.p_world_m), t(state.v_world_mps), t(state.q_world_from_body_xyzw), t(state.omega_body_radps),
+                     previous.motor_thrust_n, history)
+
+
+def measured_race_step(rules: object, params: object, quad: QuadState, race: object, action: torch.Tensor,
+                       measured: QuadState) -> object:
+    """The race's step with the vehicle as its physics: gates, laps and crashes from measured positions."""
+    return race_step(rules, lambda _p, _q, _c: measured, params, quad, race, action)
+
+
+class VirtualDroneProcess:
+    """``python -m workers.flight.virtual_drone`` sending to our port; stopped by its PID."""
+
+    def __init__(self, port: int, env: RacingConfig, drone: dict[str, Any], events: Path, seed: int) -> None:
+        virtual = drone.get("virtual") or {}
+        cmd = [sys.executable, "-m", "workers.flight.virtual_drone", "--connection", f"udpout:127.0.0.1:{port}",
+               "--track", str(env.track), "--drone", env.drone, "--model", virtual.get("model") or env.model,
+               "--rate-hz", str(virtual.get("rate_hz", 100.0)), "--faults", json.dumps(virtual.get("faults", [])),
+               "--events", str(events), "--seed", str(seed), "--parent-pid", str(__import__("os").getpid()),
+               "--land-speed-mps", str(virtual.get("land_speed_mps", 1.0)),
+               "--offboard-loss-s", str(virtual.get("offboard_loss_s", 0.5))]
+        events.parent.mkdir(parents=True, exist_ok=True)
+        self.process = subprocess.Popen(cmd, cwd=Path(__file__).resolve().parents[2], stdout=subprocess.DEVNULL,
+                                        stderr=events.with_suffix(".stderr").open("w"))
+        self.pid = self.process.pid
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+
+
+def safety_config(flight: dict[str, Any]) -> SafetyConfig:
+    safety = dict(flight.get("safety") or {})
+    fields = SafetyConfig.__dataclass_fields__
+    return SafetyConfig(**{k: v for k, v in safety.items() if k in fields})
 
 
 def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, policies: dict[str, str]) -> dict[str, Any]:
+    """Fly one session, log and index it; returns its summary (outcome, laps, failsafe, loop figures)."""
+    from datasets.indexer import index_run, publish_run
+
     torch.set_num_threads(1)
     store = Storage.open(storage_root)
     root = store.local
     if store.remote and CONTROLLERS.get(controller_type(flight["controller"])).plan_ahead is not None:
         store.pull("references")  # what the job's plan-ahead step made (workers.planning)
+    summary = fly_session(flight, root, experiment_id, local_policies(store, policies))
+    if summary.get("logged"):
+        summary["rows_indexed"] = index_run(root, experiment_id, flight["task_id"]).telemetry_rows
+        publish_run(store, experiment_id, flight["task_id"])
+    return summary
+
+
+def kill_file(root: Path, experiment_id: str, task_id: str) -> Path:
+    """Touch it to stop a running session (the kill switch's command form): ``<root>/experiments/<id>/kill/<task>``."""
+    return Path(root) / "experiments" / experiment_id / "kill" / task_id
+
+
+def fly_session(flight: dict[str, Any], root: Path, experiment_id: str, policies: dict[str, str]) -> dict[str, Any]:
+    """The session itself (no Ray, no index): connect, check, fly, respond, log."""
+    drone = dict(flight.get("drone") or {"driver": "virtual"})
+    config = safety_config(flight)
     env_config = RacingConfig.model_validate(flight["env"])
-    build, env_config = make_controller(flight["controller"], env_config, local_policies(store, policies), root / "references")
-    env = RacingEnv(env_config, num_envs=1, seed=flight["seed"])
-    controller = build(env)
-    logger = rollout_logger(root, experiment_id, flight["task_id"], ["session"], env, controller, kind="flight",
-                            controller_type=controller_type(flight["controller"]), seeds=[flight["seed"]],
-                            attachments_json=json.dumps(flight, indent=1), code=code_version(flight))
-    period_s = env.control_dt_s  # the flight's rate_hz, or the rate a trained policy flies at
-    obs = env.reset(seed=flight["seed"])
-    controller.reset()
-    logger.log_reset(env.state, env.params)
-    outcome, laps, misses, worst_late_s = "time_limit", [], 0, 0.0
-    started = time.monotonic()
+    run_dir = root / "logs" / experiment_id / flight["task_id"]
     started_unix_s = time.time()
-    deadline = started
-    steps = 0
+    virtual = None
+    driver = MavlinkDriver(drone.get("connection") or "udpin:127.0.0.1:0", autopilot=drone.get("autopilot", "px4"),
+                           collective_max_mps2=math.nan, hover_thrust=drone.get("hover_thrust"),
+                           ack_timeout_s=drone.get("ack_timeout_s", 1.0))
+    summary: dict[str, Any] = {"task_id": flight["task_id"], "job": flight["job"], "controller": flight["controller"]["name"],
+                               "driver": drone.get("driver", "virtual"), "laps_s": [], "steps": 0, "deadline_misses": 0,
+                               "failsafe": None, "logged": False, "node_id": node_id(), "started_unix_s": started_unix_s}
     try:
-        while True:
-            action = controller.act(ControllerInput(obs, env.state, env.next_gate, env.t_s))
-            result = env.step(action)
-            logger.log_step(env.state, env.params, result.command, result.reward, result.info,
-                            getattr(controller, "diagnostics", None))
-            obs, info = result.observation, result.info
-            steps += 1
-            if bool(info.lap_completed[0] & info.lap_timed[0]):
-                laps.append(float(info.lap_time_s[0]))
-            if bool(info.success[0]):
-                outcome = "finished"
-            elif int(info.crash_reason[0]):
-                outcome = f"crash: {CrashReason(int(info.crash_reason[0])).label}"
-            elif float(env.state.v_world_mps[0].norm()) > flight["max_speed_mps"]:
-                outcome = "safety: speed limit"
-            elif bool(result.truncated[0]) or time.monotonic() - started >= flight["max_time_s"]:
-                outcome = "time_limit"
-            else:
-                deadline += period_s
-                late = time.monotonic() - deadline
-                if late > 0:
-                    misses += 1
-                    worst_late_s = max(worst_late_s, late)
-                else:
-                    time.sleep(-late)
-                continue
-            break
+        if drone.get("driver", "virtual") == "virtual" and not drone.get("connection"):
+            # started first: its few seconds of start-up overlap the controller's build and warm-up
+            virtual = VirtualDroneProcess(bound_port(driver.conn), env_config, drone, run_dir / "virtual_drone.jsonl",
+                                          flight["seed"])
+            summary["virtual_drone_pid"] = virtual.pid
+        build, env_config = make_controller(flight["controller"], env_config, policies, root / "references")
+        env = RacingEnv(env_config, num_envs=1, seed=flight["seed"])
+        controller = build(env)
+        summary["controller"] = controller.name
+        kind = controller_type(flight["controller"])
+        period_s = env.control_dt_s
+        obs = env.reset(seed=flight["seed"])
+        params, quad0, race = env.params, env.state, env.race
+        driver.collective_max_mps2 = float(params.collective_max_mps2[0])
+        supervisor = Supervisor(config, env.track.arena_min_m.double().numpy(), env.track.arena_max_m.double().numpy())
+        # warm-up on the simulated start (a compiled policy compiles here, not in the first cycle) while
+        # the link comes up; then once more on the measured state, timed for the pre-flight check
+        inputs = ControllerInput(obs, quad0, race.next_gate, race.t_s)
+        race_fn = functools.partial(measured_race_step, env.rules)
+        if flight.get("compile"):
+            race_fn = torch.compile(race_fn, dynamic=False)
+        with torch.inference_mode():  # as the loop runs
+            for _ in range(3):
+                race_fn(params, quad0, race, torch.zeros(1, 4), quad0)
+            for _ in range(int(flight.get("warmup_calls", 5))):
+                controller.act(inputs)
+        try:
+            driver.wait_heartbeat(drone.get("connect_timeout_s", 30.0))
+            link_alive = True
+        except LinkLostError:
+            link_alive = False
+        state = driver.state
+        quad = measured_quad(state, quad0, quad0.command_history[:, 0]) if state.complete else quad0
+        inputs = ControllerInput(_observe(env, quad, race), quad, race.next_gate, race.t_s)
+        with torch.inference_mode():
+            t0 = time.perf_counter()
+            controller.act(inputs)
+            first_call_s = time.perf_counter() - t0
+        controller.reset()
+        problems = supervisor.preflight(link_alive=link_alive, battery_v=state.battery_voltage_v, p_world_m=state.p_world_m,
+                                        first_call_s=first_call_s, period_s=period_s)
+        summary["first_call_ms"] = first_call_s * 1e3
+        if problems:
+            summary.update(outcome="preflight_failed", preflight=problems, ended_unix_s=time.time())
+            return summary
+        logger = rollout_logger(root, experiment_id, flight["task_id"], ["session"], env, controller, kind="flight",
+                                controller_type=kind, seeds=[flight["seed"]], attachments_json=json.dumps(flight, indent=1),
+                                code=code_version(flight), state_signals=MEASURED_SIGNALS, telemetry=measured_telemetry,
+                                loop_signals=LOOP_SIGNALS, flush_every_s=0.25)
+        summary["logged"] = True
+        live = _live_server(flight.get("live") or {}, logger)
+        try:
+            hover = float(quad0.command_history[0, 0, 0])
+            driver.start_offboard(hover, stream_s=drone.get("setpoint_stream_s", 0.5),
+                                  timeout_s=drone.get("offboard_timeout_s", 5.0))
+            Loop(flight, env, controller, driver, supervisor, logger, config, period_s,
+                 kill_file(root, experiment_id, flight["task_id"]), summary, race_fn).run(quad, race, obs)
+        finally:
+            logger.close()
+            if live is not None:
+                live.stop()
+        return summary
     finally:
-        # crashes and the finish are race events already; a stopped session ends with a timeout event
-        logger.end([0], outcome=["" if outcome.startswith(("finished", "crash")) else "timeout"])
-        logger.close()
-    rows = index_run(root, experiment_id, flight["task_id"]).telemetry_rows
-    publish_run(store, experiment_id, flight["task_id"])
-    return {
-        "task_id": flight["task_id"], "job": flight["job"], "controller": controller.name, "outcome": outcome,
-        "laps_s": laps, "steps": steps, "wall_s": time.monotonic() - started, "deadline_misses": misses,
-        "worst_late_ms": worst_late_s * 1e3, "rows_indexed": rows, "node_id": node_id(),
-        "started_unix_s": started_unix_s, "ended_unix_s": time.time(),
-    }
+        summary.setdefault("outcome", "aborted")
+        summary["ended_unix_s"] = time.time()
+        driver.close()
+        if virtual is not None:
+            virtual.stop()
+        summary["link_texts"] = driver.texts[-10:]
+
+
+def _observe(env: RacingEnv, quad: QuadState, race: object) -> torch.Tensor:
+    from sim.race import observe
+
+    return observe(env.rules, quad, race)
+
+
+def _live_server(live: dict[str, Any], logger: object) -> object | None:
+    """foxglove-sdk's WebSocket server on the session file's context: the same channels, live."""
+    if not live.get("enabled", False):
+        return None
+    import foxglove
+
+    return foxglove.start_server(name="drone-racing flight", host=live.get("host", "127.0.0.1"),
+                                 port=int(live.get("port", 8765)), context=logger.writer.context(0))
+
+
+class Loop:
+    """The real-time loop and the failsafe phase of one session (fields: its parts)."""
+
+    def __init__(self, flight: dict[str, Any], env: RacingEnv, controller: object, driver: MavlinkDriver,
+                 supervisor: Supervisor, logger: object, config: SafetyConfig, period_s: float, kill_path: Path,
+                 summary: dict[str, Any], race_fn: object) -> None:
+        self.race_fn = race_fn
+        self.flight, self.env, self.controller, self.driver = flight, env, controller, driver
+        self.supervisor, self.logger, self.config, self.period_s = supervisor, logger, config, period_s
+        self.kill_path, self.summary = kill_path, summary
+        self.params = env.params
+        self.busy_since: float | None = None
+        self.response_sent_s: float | None = None
+        self.laps: list[float] = []
+
+    # -- the watchdog's response, from its thread ------------------------------------------------------
+
+    def _respond_now(self, trigger: Trigger) -> None:
+        try:
+            first = "hold" if trigger.response == "hover_land" else trigger.response
+            if first == "disarm":
+                self.driver.disarm(wait=False)
+            else:
+                self.driver.set_mode(first, wait=False)
+            self.response_sent_s = time.monotonic()
+        except Exception:  # noqa: BLE001 - the loop's own response follows
+            log.exception("watchdog response failed")
+
+    def run(self, quad: QuadState, race: object, obs: torch.Tensor) -> None:
+        driver, supervisor = self.driver, self.supervisor
+        period, params = self.period_s, self.params
+        started = time.monotonic()
+        self.started = started
+        deadline = started
+        max_time_s = float(self.flight["max_time_s"])
+        last_action = torch.zeros(1, 4)
+        command = quad.command_history[:, 0]
+        misses = consecutive = cycles = 0
+        outcome = None
+        supervisor.start_watchdog(lambda: self.busy_since, self._respond_now)
+        grad = torch.inference_mode()  # no autograd bookkeeping: a third of an eager step's overhead
+        grad.__enter__()
+        try:
+            while outcome is None:
+                info = None
+                cycle_start = jitter_s = 0.0
+                try:
+                    now = time.monotonic()
+                    if now < deadline:
+                        time.sleep(deadline - now)
+                    cycle_start = time.monotonic()
+                    jitter_s = cycle_start - deadline
+                    state = driver.poll()
+                    polled = time.monotonic()
+                    sample_quad = measured_quad(state, quad, command)
+                    out = self.race_fn(params, quad, race, last_action, sample_quad)
+                    quad, race, obs, info = out.quad, out.race, out.observation, out.info
+                    if bool(info.lap_completed[0] & info.lap_timed[0]):
+                        self.laps.append(float(info.lap_time_s[0]))
+                    trigger = supervisor.check(cycle_start, p_world_m=state.p_world_m, v_world_mps=state.v_world_mps,
+                                               state_rx_s=state.state_rx_s, last_rx_s=driver.last_rx_s,
+                                               battery_v=state.battery_voltage_v, consecutive_misses=consecutive)
+                    crash = int(info.crash_reason[0])
+                    if crash and trigger is None:
+                        trigger = supervisor.trip("crash", CrashReason(crash).label, cycle_start)
+                    if cycles % 5 == 0 and self.kill_path.exists():
+                        trigger = supervisor.trip("kill", f"kill command ({self.kill_path.name})", cycle_start)
+                    action = None
+                    if trigger is None and not bool(info.success[0]):
+                        self.busy_since = time.monotonic()
+                        try:
+                            action = self.controller.act(ControllerInput(obs, quad, race.next_gate, race.t_s))
+                        except Exception as exc:  # noqa: BLE001 - any controller failure is the supervisor's
+                            trigger = supervisor.trip("controller_error", f"{type(exc).__name__}: {exc}")
+                        finally:
+                            self.busy_since = None
+                        trigger = supervisor.tripped or trigger  # the watchdog may have tripped meanwhile
+                        if trigger is None:
+                            trigger = supervisor.check_command(action.detach().numpy()[0], time.monotonic())
+                    if trigger is None and action is not None:
+                        last_action = action.clamp(-1, 1)
+                        command = clip_command(params, task.action_to_command(params, last_action))
+                        c = command[0].double().numpy()
+                        driver.send_rates(float(c[0]), c[1:])
+                except KeyboardInterrupt:
+                    trigger = supervisor.trip("kill", "Ctrl-C or job cancellation")
+                    info = None
+                    cycle_start = cycle_start or time.monotonic()
+                done = time.monotonic()
+                missed = int(done - deadline > period)
+                misses += missed
+                consecutive = consecutive + 1 if missed else 0
+                cycles += 1
+                if info is not None:
+                    loop = {"loop_time_ms": (done - cycle_start) * 1e3, "loop_jitter_ms": jitter_s * 1e3,
+                            "link_latency_ms": driver.latency_s * 1e3, "state_age_ms": (polled - state.state_rx_s) * 1e3,
+                            "deadline_missed": missed}
+                    self._log(quad, command, out.reward, info, loop, cycle_start)
+                if trigger is not None:
+                    outcome = f"failsafe: {trigger.reason}"
+                elif bool(info.success[0]):
+                    outcome = "finished"
+                elif cycle_start - started >= max_time_s:
+                    outcome = "time_limit"
+                deadline += period
+                if deadline < time.monotonic() - period:  # overran by more than a period: the next slot
+                    deadline = time.monotonic()
+        finally:
+            grad.__exit__(None, None, None)
+            supervisor.stop_watchdog()
+        self.summary.update(steps=cycles, deadline_misses=misses, laps_s=self.laps, outcome=outcome,
+                            wall_s=time.monotonic() - started, missed_per_1000=1000.0 * misses / max(cycles, 1))
+        trigger = supervisor.tripped
+        if trigger is not None:
+            if trigger.reason != "crash":  # a crash is its own race event already
+                self.logger.event(0, "failsafe", int((trigger.t_monotonic_s - started) * 1e9), reason=trigger.reason,
+                                  response=trigger.response, detail=trigger.detail)
+            self.summary["failsafe"] = trigger.as_dict(started)
+            self.respond(trigger.response, quad, command)
+        else:
+            self.respond(self.flight.get("safety", {}).get("on_end", "hover_land"), quad, command)
+        if outcome in ("time_limit",) or (outcome or "").startswith("failsafe"):
+            self.logger.end([0], outcome=["timeout"] if outcome == "time_limit" else [""])
+
+    # -- after the loop: the autopilot flies the response; we log it --------------------------------------
+
+    def _log(self, quad: QuadState, command: torch.Tensor, reward: torch.Tensor, info: object, loop: dict, now: float) -> None:
+        state = self.driver.state
+        diagnostics = dict(getattr(self.controller, "diagnostics", None) or {})
+        diagnostics.update({k: np.array([v]) for k, v in loop.items()})
+        self.logger.log_step(Sample(quad, state.battery_voltage_v, state.battery_current_a), self.params, command, reward,
+                             info, diagnostics, t_ns=int((now - self.started) * 1e9))
+
+    def respond(self, response: str, quad: QuadState, command: torch.Tensor) -> None:
+        """Command ``response`` (hover_land: hold for hover_s, then land) and log until the vehicle
+        is down and disarmed, or land_timeout_s has passed."""
+        driver, config = self.driver, self.config
+        safety = self.flight.get("safety", {})
+        steps = [("hold", 0.0), ("land", config.hover_s)] if response == "hover_land" else [(response, 0.0)]
+        began = time.monotonic()
+        timeout_s = float(safety.get("land_timeout_s", 20.0))
+        acknowledged: list[str] = []
+        quiet = self.env.rules
+        while True:
+            now = time.monotonic()
+            while steps and now - began >= steps[0][1]:
+                what = steps.pop(0)[0]
+                try:
+                    ok = driver.disarm() if what == "disarm" else driver.set_mode(what)
+                    acknowledged.append(what if ok else f"{what} refused")
+                except CommandFailed as exc:
+                    acknowledged.append(f"{what} unacknowledged")
+                    log.warning("failsafe %s: %s", what, exc)
+                if self.response_sent_s is None:
+                    self.response_sent_s = time.monotonic()
+            state = driver.poll()
+            down = (not state.armed and driver.last_heartbeat_rx_s > began) or (
+                state.p_world_m[2] < 0.05 and float(np.linalg.norm(state.v_world_mps)) < 0.2)
+            if (not steps and down) or now - began > timeout_s:
+                break
+            quad = measured_quad(state, quad, command)
+            if state.complete:
+                self._log_quiet(quad, command, quiet, now)
+            time.sleep(self.period_s)
+        if driver.state.armed and driver.state.p_world_m[2] < 0.05:
+            try:
+                acknowledged.append("disarm" if driver.disarm() else "disarm refused")
+            except CommandFailed:
+                acknowledged.append("disarm unacknowledged")
+        self.summary["response"] = {"kind": response, "commands": acknowledged,
+                                    "sent_t_s": None if self.response_sent_s is None else self.response_sent_s - self.started,
+                                    "sent_monotonic_s": self.response_sent_s, "duration_s": time.monotonic() - began,
+                                    "landed": bool(driver.state.p_world_m[2] < 0.05), "armed_at_end": driver.state.armed}
+
+    def _log_quiet(self, quad: QuadState, command: torch.Tensor, rules: object, now: float) -> None:
+        """A row of the failsafe phase: the state as measured, no race events, no controller cycle."""
+        n = torch.zeros(1, dtype=torch.long)
+        nan = torch.full((1,), math.nan)
+        false = torch.zeros(1, dtype=torch.bool)
+        from sim.race import StepInfo
+
+        info = StepInfo(nan, n - 1, n, n, false, n - 1, nan, nan, nan, false, nan, false, n, false)
+        loop = {"loop_time_ms": math.nan, "loop_jitter_ms": math.nan, "link_latency_ms": self.driver.latency_s * 1e3,
+                "state_age_ms": (now - self.driver.state.state_rx_s) * 1e3, "deadline_missed": 0}
+        self._log(quad, command, torch.zeros(1), info, loop, now)

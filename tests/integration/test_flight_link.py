@@ -1,0 +1,345 @@
+"""The flight stack over real UDP on 127.0.0.1 against the virtual drone process (no Ray).
+
+An independent pymavlink client reads the virtual drone's stream and flies a known manoeuvre by
+raw MAVLink; the mavlink driver runs the offboard sequence against it; whole sessions fly with a
+fault each and must trigger their failsafe within the deadline the supervisor states for it
+(workers/flight/supervisor.py); the kept PPO policy completes a lap in real time with its loop
+figures in the index. Processes are stopped by their PID only (tests/processes.py).
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+import subprocess
+import sys
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+from pydantic import BaseModel, ConfigDict
+
+from controllers.registry import CONTROLLERS, ControllerType, PreparedController
+from sim import task
+from tests.conftest import REPO_ROOT
+from tests.processes import kill
+from workers.flight import frames
+from workers.flight.mavlink_io import CMD_INJECT_FAULT, bound_port, mavlink, open_connection
+
+pytestmark = pytest.mark.slow  # each test starts a virtual drone process (2-5 s) and flies seconds in real time
+
+TINY = str(REPO_ROOT / "tests" / "data" / "tiny_loop.yaml")
+START_ENU = np.array([-4.0, -4.0, 1.5])  # tiny_loop's start, heading east
+
+
+@contextmanager
+def virtual_drone(port: int, events: Path, *args: str):
+    process = subprocess.Popen([sys.executable, "-m", "workers.flight.virtual_drone", "--connection",
+                                f"udpout:127.0.0.1:{port}", "--track", TINY, "--events", str(events), *args],
+                               cwd=REPO_ROOT)
+    try:
+        yield process
+    finally:
+        kill([psutil.Process(process.pid)])
+
+
+def read_events(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+
+
+def test_an_independent_pymavlink_client_reads_the_stream_and_flies_a_known_manoeuvre(tmp_path):
+    client = open_connection("udpin:127.0.0.1:0", source_system=250, source_component=190)
+    with virtual_drone(bound_port(client), tmp_path / "events.jsonl"):
+        first = client.recv_match(type="HEARTBEAT", blocking=True, timeout=30)
+        assert first is not None, "no heartbeat"
+        assert first.autopilot == mavlink.MAV_AUTOPILOT_PX4 and first.type == mavlink.MAV_TYPE_QUADROTOR
+        counts, latest = collections.Counter(), {}
+        start = time.monotonic()
+        while time.monotonic() - start < 3.0:
+            msg = client.recv_match(blocking=True, timeout=0.1)
+            if msg is not None:
+                counts[msg.get_type()] += 1
+                latest[msg.get_type()] = msg
+        rates = {k: v / 3.0 for k, v in counts.items()}
+        # the stated rates: heartbeat 1 Hz, state 100 Hz, battery 10 Hz, sys status 2 Hz (a loaded machine: 60 %)
+        assert 2 <= counts["HEARTBEAT"] <= 4, rates
+        for name in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY"):
+            assert 60 <= rates[name] <= 110, rates
+        assert 6 <= rates["BATTERY_STATUS"] <= 11 and 1 <= counts["SYS_STATUS"] <= 7, rates
+        position = latest["LOCAL_POSITION_NED"]
+        assert np.allclose([position.x, position.y, position.z], frames.enu_to_ned(START_ENU), atol=1e-3)
+        battery = latest["BATTERY_STATUS"]
+        assert [v for v in battery.voltages if v != 65535] == [4000] * 4
+        assert latest["SYS_STATUS"].voltage_battery == 16000
+        _, _, yaw = frames.euler_frd_rpy(frames.wxyz_to_xyzw(latest["ODOMETRY"].q))
+        assert yaw == pytest.approx(math.pi / 2, abs=1e-3)  # nose east
+
+        # by hand, as a MAVLink user would: stream setpoints, OFFBOARD, ARM, then roll right (FRD p > 0)
+        target = (first.get_srcSystem(), first.get_srcComponent())
+        hover = 9.81 / 40.0  # thrust is collective / collective max (race_4s: 4 x 10 N / 1 kg)
+
+        def setpoint(p_frd: float, seconds: float) -> None:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                client.mav.set_attitude_target_send(0, *target, 128, [1, 0, 0, 0], p_frd, 0, 0, hover / math.cos(0.3))
+                time.sleep(0.01)
+
+        def command(cmd: int, *params: float) -> int:
+            client.mav.command_long_send(*target, cmd, 0, *params, *[0] * (7 - len(params)))
+            ack = client.recv_match(type="COMMAND_ACK", blocking=True, timeout=2)
+            return ack.result if ack is not None else -1
+
+        setpoint(0.0, 0.3)
+        assert command(mavlink.MAV_CMD_DO_SET_MODE, 1, 6) == mavlink.MAV_RESULT_ACCEPTED  # PX4 OFFBOARD
+        assert command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
+        setpoint(1.0, 0.3)  # roll right about 0.3 rad
+        setpoint(0.0, 0.4)
+        while client.recv_match(blocking=False) is not None:
+            pass
+        attitude = client.recv_match(type="ATTITUDE_QUATERNION", blocking=True, timeout=2)
+        velocity = client.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=2)
+        roll, _, _ = frames.euler_frd_rpy(frames.wxyz_to_xyzw([attitude.q1, attitude.q2, attitude.q3, attitude.q4]))
+        assert roll > 0.15  # right wing down
+        assert velocity.vx < -0.3  # facing east, banked right: the drone slides south (NED -x)
+    client.close()
+
+
+def test_the_mavlink_driver_runs_the_offboard_sequence_against_the_virtual_drone(tmp_path):
+    from workers.flight.driver import MavlinkDriver
+
+    driver = MavlinkDriver("udpin:127.0.0.1:0", collective_max_mps2=40.0, ack_timeout_s=0.5)
+    events = tmp_path / "events.jsonl"
+    with virtual_drone(bound_port(driver.conn), events):
+        driver.wait_heartbeat(30)
+        state = driver.poll()
+        assert np.allclose(state.p_world_m, START_ENU, atol=1e-3) and np.allclose(state.v_world_mps, 0, atol=1e-6)
+        assert np.allclose(state.q_world_from_body_xyzw, [0, 0, 0, 1], atol=1e-6)  # level, nose east (ENU yaw 0)
+        assert state.battery_voltage_v == pytest.approx(16.0) and not state.armed
+        assert not driver.set_mode("offboard")  # no setpoint stream yet: refused, as PX4 does
+        driver.start_offboard(9.81, stream_s=0.3, timeout_s=5)
+        assert driver.state.armed and driver.state.mode == "offboard"
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:  # climb: collective above g
+            driver.poll()
+            driver.send_rates(12.0, np.zeros(3))
+            time.sleep(0.01)
+        assert driver.state.v_world_mps[2] > 0.5 and driver.state.p_world_m[2] > START_ENU[2]  # up is up
+        assert 0 < driver.latency_s * 1e3 < 50
+        # yaw left (FLU +r): the heading turns towards north
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:
+            driver.poll()
+            driver.send_rates(9.81, np.array([0.0, 0.0, 1.0]))
+            time.sleep(0.01)
+        driver.poll()
+        assert driver.state.omega_body_radps[2] > 0.5 and driver.state.q_world_from_body_xyzw[2] > 0.05
+        # a fault on command: weak battery, 3 V less
+        assert driver.command(CMD_INJECT_FAULT, 3, 0, 3.0) == mavlink.MAV_RESULT_ACCEPTED
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end and driver.state.battery_voltage_v > 13.5:
+            driver.poll()
+            time.sleep(0.01)
+        assert driver.state.battery_voltage_v == pytest.approx(13.0, abs=0.01)
+        assert driver.set_mode("hold") and driver.set_mode("land")
+        assert driver.disarm()  # forced, in the air
+    driver.close()
+    kinds = [e["kind"] for e in read_events(events)]
+    assert kinds[:4] == ["started", "statustext", "mode", "armed"] and "fault_commanded" in kinds and kinds[-1] == "disarmed"
+
+
+# -- whole sessions with faults ------------------------------------------------------------------------
+
+
+class ProbeConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    mode: str = "hover"  # hover | raise | stall | nan | climb
+    after_s: float = 0.5
+    stall_s: float = 1.0
+
+
+PROBE_LOG: dict[str, float] = {}
+
+
+class Probe:
+    """Hovers, then misbehaves ``after_s`` into the flight (PROBE_LOG records when)."""
+
+    def __init__(self, env: object, params: ProbeConfig) -> None:
+        self.params_env, self.config, self.name, self.t0 = env.params, params, "probe", None
+        self.flying = False  # warm-up calls come before the session's reset
+
+    def reset(self, mask: object = None) -> None:
+        self.t0, self.flying = None, True
+
+    def act(self, inputs: object) -> object:
+        import torch
+
+        command = inputs.state.command_history[:, -1].clone()
+        command[:, 0] = 9.81
+        command[:, 1:] = 0.0
+        if self.config.mode == "climb":
+            command[:, 0] = 25.0
+        action = task.command_to_action(self.params_env, command)
+        now = time.monotonic()
+        self.t0 = self.t0 or now
+        if self.flying and now - self.t0 >= self.config.after_s and self.config.mode != "hover":
+            PROBE_LOG.setdefault(self.config.mode, now)
+            if self.config.mode == "raise":
+                raise RuntimeError("probe: a bug in the controller")
+            if self.config.mode == "stall":
+                time.sleep(self.config.stall_s)
+            if self.config.mode == "nan":
+                return torch.full_like(action, math.nan)
+        return action
+
+
+def _prepare(request: object) -> PreparedController:
+    return PreparedController(build=lambda env: Probe(env, request.params))
+
+
+if "probe" not in CONTROLLERS:
+    CONTROLLERS.register(ControllerType("probe", ProbeConfig, "scripted", _prepare))
+
+
+def fly(tmp_path: Path, *, mode: str = "hover", faults: list | None = None, safety: dict | None = None,
+        max_time_s: float = 4.0, rate_hz: float = 50.0, during=None) -> tuple[dict, list[dict], list[dict]]:
+    """One session (workers.flight.session.fly_session, no Ray) on the tiny loop; returns its summary,
+    the virtual drone's events and the session file's race events."""
+    from datasets.reader import read_rollout
+    from workers.flight.session import fly_session, kill_file
+
+    PROBE_LOG.clear()
+    flight = {"task_id": "s-000", "job": "s", "controller": {"name": "probe", "type": "probe", "params": {"mode": mode}},
+              "env": {"track": TINY, "laps": 1, "max_time_s": 60, "physics": {"control_hz": rate_hz}},
+              "rate_hz": rate_hz, "max_speed_mps": 25, "max_time_s": max_time_s, "seed": 0,
+              "drone": {"driver": "virtual", "virtual": {"faults": faults or []}},
+              "safety": {"hover_s": 0.2, "land_timeout_s": 1.0, "on_end": "land", **(safety or {})}}
+    root = tmp_path / "storage"
+    watcher = None
+    if during is not None:
+        watcher = threading.Thread(target=during, args=(kill_file(root, "exp", "s-000"),), daemon=True)
+        watcher.start()
+    summary = fly_session(flight, root, "exp", {})
+    drone_events = read_events(root / "logs" / "exp" / "s-000" / "virtual_drone.jsonl")
+    race = read_rollout(root / "logs" / "exp" / "s-000" / "session.mcap", telemetry=False).events
+    return summary, drone_events, race
+
+
+def fault_start(events: list[dict], kind: str) -> float:
+    return next(e["start_s"] for e in events if e["kind"] == "fault_scheduled" and e["fault"]["kind"] == kind)
+
+
+def assert_logged(summary: dict, race: list[dict], reason: str) -> dict:
+    failsafe = summary["failsafe"]
+    assert failsafe is not None and failsafe["reason"] == reason, summary
+    assert summary["outcome"] == f"failsafe: {reason}"
+    (event,) = [e for e in race if e["kind"] == "failsafe"]
+    assert event["reason"] == reason and event["response"] == failsafe["response"]
+    assert abs(event["t_ns"] / 1e9 - failsafe["t_s"]) < 1e-3
+    assert summary["response"]["sent_monotonic_s"] is not None
+    return failsafe
+
+
+PERIOD_S = 1 / 50
+
+
+def test_a_link_drop_trips_link_loss_within_the_link_timeout(tmp_path):
+    summary, drone, race = fly(tmp_path, faults=[{"kind": "link_drop", "at_s": 0.6, "duration_s": 1.5}])
+    failsafe = assert_logged(summary, race, "link_loss")
+    delay = failsafe["t_monotonic_s"] - fault_start(drone, "link_drop")
+    assert 0.25 - PERIOD_S <= delay <= 0.25 + 2 * PERIOD_S + 0.05, delay  # link_timeout_s + 1 cycle
+    assert failsafe["response"] == "land"
+    # the link was down: the vehicle's own offboard-loss failsafe landed it (0.5 s after the last setpoint)
+    assert any(e["kind"] == "mode" and e["mode"] == "land" for e in drone)
+
+
+def test_a_weak_battery_lands_within_the_debounce(tmp_path):
+    summary, drone, race = fly(tmp_path, faults=[{"kind": "weak_battery", "at_s": 0.6}])
+    failsafe = assert_logged(summary, race, "low_battery")
+    delay = failsafe["t_monotonic_s"] - fault_start(drone, "weak_battery")
+    assert delay <= 0.3 + 0.1 + 2 * PERIOD_S + 0.05, delay  # debounce + the battery stream's period + 1 cycle
+    assert failsafe["response"] == "land" and "land" in summary["response"]["commands"]
+    land = next(e for e in drone if e["kind"] == "mode" and e["mode"] == "land")
+    assert land["t_monotonic_s"] - failsafe["t_monotonic_s"] < 0.2
+
+
+def test_a_raising_controller_trips_in_the_same_cycle(tmp_path):
+    summary, drone, race = fly(tmp_path, mode="raise")
+    failsafe = assert_logged(summary, race, "controller_error")
+    assert "probe: a bug in the controller" in failsafe["detail"]
+    assert failsafe["t_monotonic_s"] - PROBE_LOG["raise"] < 0.005
+    assert failsafe["response"] == "hover_land" and summary["response"]["commands"][:2] == ["hold", "land"]
+
+
+def test_a_stalled_controller_is_stopped_by_the_watchdog_while_it_hangs(tmp_path):
+    summary, drone, race = fly(tmp_path, mode="stall")
+    failsafe = assert_logged(summary, race, "controller_stall")
+    stall_began = PROBE_LOG["stall"]
+    assert 0.1 <= failsafe["t_monotonic_s"] - stall_began <= 0.1 + 0.05  # stall_s + the watchdog's 10 ms poll
+    # the hold went out from the watchdog's thread while the controller still hung (it hangs 1 s)
+    hold = next(e for e in drone if e["kind"] == "mode" and e["mode"] == "hold")
+    assert hold["t_monotonic_s"] - stall_began < 0.1 + 0.1
+
+
+def test_a_geofence_exit_trips_in_the_cycle_that_sees_it(tmp_path):
+    from workers.flight.supervisor import DEFAULT_RESPONSES
+
+    # tiny_loop's ceiling is 6 m; a 3.5 m margin puts the fence at 2.5 m, 1 m above the start
+    summary, drone, race = fly(tmp_path, mode="climb", safety={"geofence_margin_m": 3.5})
+    failsafe = assert_logged(summary, race, "geofence")
+    assert failsafe["response"] == DEFAULT_RESPONSES["geofence"] == "hover_land"
+    from datasets.reader import read_rollout
+
+    data = read_rollout(tmp_path / "storage" / "logs" / "exp" / "s-000" / "session.mcap")
+    t_s, z = data.telemetry["t_ns"] / 1e9, data.telemetry["pz_m"]
+    first_outside = t_s[np.argmax(z > 2.5)]
+    assert failsafe["t_s"] - first_outside <= PERIOD_S + 0.005  # the same row, or the next cycle
+
+
+def test_the_kill_command_stops_the_session_within_five_cycles(tmp_path):
+    touched = {}
+
+    def kill_later(path: Path) -> None:
+        events = tmp_path / "storage" / "logs" / "exp" / "s-000" / "virtual_drone.jsonl"
+        while not any(e["kind"] == "armed" for e in read_events(events)):  # the flight has begun
+            time.sleep(0.05)
+        time.sleep(0.5)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.touch()
+        touched["t"] = time.monotonic()
+
+    summary, drone, race = fly(tmp_path, during=kill_later, max_time_s=30.0)
+    failsafe = assert_logged(summary, race, "kill")
+    assert failsafe["t_monotonic_s"] - touched["t"] <= 6 * PERIOD_S + 0.02
+    assert failsafe["response"] == "disarm" and summary["response"]["commands"][0] == "disarm"
+    assert any(e["kind"] == "disarmed" and "forced" in e["why"] for e in drone)
+
+
+def test_the_kept_policy_completes_a_lap_in_real_time_with_its_loop_figures_in_the_index(tmp_path):
+    import duckdb
+
+    from datasets.indexer import index_run
+    from workers.flight.session import fly_session
+
+    flight = {"task_id": "s-000", "job": "s", "seed": 0, "rate_hz": 100, "max_speed_mps": 30, "max_time_s": 20,
+              "controller": {"name": "kept-policy", "type": "rl",
+                             "policy": {"checkpoint": "examples/policies/split_s_race_4s.pt"}},
+              "env": {"track": "split_s", "laps": 1, "max_time_s": 60, "physics": {"control_hz": 100}},
+              "drone": {"driver": "virtual"}, "safety": {"land_timeout_s": 1.0, "hover_s": 0.2, "on_end": "land"}}
+    root = tmp_path / "storage"
+    summary = fly_session(flight, root, "exp", {"kept-policy": str(REPO_ROOT / "examples/policies/split_s_race_4s.pt")})
+    assert summary["outcome"] == "finished", summary
+    assert len(summary["laps_s"]) == 1 and 8.0 < summary["laps_s"][0] < 13.0, summary  # 9.75 s in simulation
+    index_run(root, "exp", "s-000")
+    row = duckdb.sql(f"SELECT kind, outcome, laps_completed, cycles, loop_time_p50_ms, loop_time_p99_ms, "
+                     f"loop_jitter_p99_ms, deadline_misses, missed_per_1000, link_latency_p50_ms "
+                     f"FROM read_parquet('{root}/index/rollouts/*/*.parquet')").fetchall()
+    kind, outcome, laps, cycles, p50, p99, jitter, misses, per_1000, latency = row[0]
+    assert (kind, outcome, laps) == ("flight", "finished", 1)
+    assert cycles == summary["steps"] and misses == summary["deadline_misses"]
+    assert 0 < p50 <= p99 and jitter is not None and 0 < latency < 50
+    assert per_1000 == pytest.approx(1000 * misses / cycles)
