@@ -481,7 +481,18 @@ def run_flight_job(plan: Plan, spec: Spec, job: FlightJob, settings: RunSettings
             out.append(done[flight.task_id])
             continue
         progress.on_job(job.name, "flying")
-        summary = ray.get(remote.remote(_task_dict(flight, plan), store.uri, plan.experiment_id, policies))
+        ref = remote.remote(_task_dict(flight, plan), store.uri, plan.experiment_id, policies)
+        try:
+            summary = ray.get(ref)
+        except KeyboardInterrupt:
+            # the session's kill switch: cancelling raises KeyboardInterrupt inside the task, whose
+            # supervisor then commands its kill response (workers.flight.session) before it ends
+            ray.cancel(ref)
+            try:
+                ray.get(ref, timeout=30)
+            except Exception:  # noqa: BLE001 - cancelled, as asked
+                pass
+            raise
         mark_done(store, plan.experiment_id, flight.task_id, {"kind": "flight", **summary})
         out.append(summary)
     return out

@@ -206,7 +206,8 @@ if "probe" not in CONTROLLERS:
 
 
 def fly(tmp_path: Path, *, mode: str = "hover", faults: list | None = None, safety: dict | None = None,
-        max_time_s: float = 4.0, rate_hz: float = 50.0, during=None) -> tuple[dict, list[dict], list[dict]]:
+        max_time_s: float = 4.0, rate_hz: float = 50.0, during=None, live: dict | None = None,
+        ) -> tuple[dict, list[dict], list[dict]]:
     """One session (workers.flight.session.fly_session, no Ray) on the tiny loop; returns its summary,
     the virtual drone's events and the session file's race events."""
     from datasets.reader import read_rollout
@@ -217,7 +218,7 @@ def fly(tmp_path: Path, *, mode: str = "hover", faults: list | None = None, safe
               "env": {"track": TINY, "laps": 1, "max_time_s": 60, "physics": {"control_hz": rate_hz}},
               "rate_hz": rate_hz, "max_speed_mps": 25, "max_time_s": max_time_s, "seed": 0,
               "drone": {"driver": "virtual", "virtual": {"faults": faults or []}},
-              "safety": {"hover_s": 0.2, "land_timeout_s": 1.0, "on_end": "land", **(safety or {})}}
+              "safety": {"hover_s": 0.2, "land_timeout_s": 1.0, "on_end": "land", **(safety or {})}, "live": live or {}}
     root = tmp_path / "storage"
     watcher = None
     if during is not None:
@@ -343,3 +344,90 @@ def test_the_kept_policy_completes_a_lap_in_real_time_with_its_loop_figures_in_t
     assert cycles == summary["steps"] and misses == summary["deadline_misses"]
     assert 0 < p50 <= p99 and jitter is not None and 0 < latency < 50
     assert per_1000 == pytest.approx(1000 * misses / cycles)
+
+
+def test_the_live_view_serves_the_files_channels_to_a_foxglove_client(tmp_path):
+    import asyncio
+    import base64
+
+    import aiohttp
+    from mcap.reader import make_reader
+
+    from tests.processes import free_ports
+
+    (port,) = free_ports(1)
+    seen: dict = {"channels": [], "messages": 0}
+
+    async def client() -> None:
+        async with aiohttp.ClientSession() as http:
+            for _ in range(400):  # until the session's server is up
+                try:
+                    ws = await http.ws_connect(f"ws://127.0.0.1:{port}", protocols=["foxglove.sdk.v1"])
+                    break
+                except aiohttp.ClientError:
+                    await asyncio.sleep(0.05)
+            else:
+                return
+            async with ws:
+                async for msg in ws:
+                    if msg.type == aiohttp.WSMsgType.TEXT:
+                        data = json.loads(msg.data)
+                        if data["op"] == "advertise":
+                            seen["channels"] += data["channels"]
+                            telemetry = next((c for c in data["channels"] if c["topic"] == "/drone/telemetry"), None)
+                            if telemetry is not None:
+                                await ws.send_str(json.dumps({"op": "subscribe",
+                                                              "subscriptions": [{"id": 1, "channelId": telemetry["id"]}]}))
+                    elif msg.type == aiohttp.WSMsgType.BINARY and msg.data[0] == 1:
+                        seen["messages"] += 1
+                        if seen["messages"] >= 20:
+                            return
+                    elif msg.type in (aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.ERROR):
+                        return
+
+    watcher = threading.Thread(target=lambda: asyncio.run(client()), daemon=True)
+    watcher.start()
+    summary, _, _ = fly(tmp_path, max_time_s=2.0, live={"enabled": True, "port": port})
+    watcher.join(timeout=10)
+    assert summary["outcome"] == "time_limit"
+    assert seen["messages"] >= 20  # live telemetry while the session flew
+    with open(tmp_path / "storage" / "logs" / "exp" / "s-000" / "session.mcap", "rb") as f:
+        summary_ = make_reader(f).get_summary()
+    in_file = {(c.topic, summary_.schemas[c.schema_id].name, bytes(summary_.schemas[c.schema_id].data))
+               for c in summary_.channels.values() if c.topic != "/track/gates"}  # logged before the server starts
+    live = {(c["topic"], c["schemaName"], base64.b64decode(c["schema"])) for c in seen["channels"]}
+    assert in_file <= live, (sorted(t for t, _, _ in in_file), sorted(t for t, _, _ in live))
+
+
+def test_ctrl_c_of_a_session_disarms_through_its_kill_response(tmp_path):
+    """A real SIGINT to a process flying a session (the Ctrl-C of a user who runs it by hand)."""
+    import signal
+
+    script = (
+        "import json, sys\n"
+        "from pathlib import Path\n"
+        "from tests.integration.test_flight_link import TINY\n"
+        "from workers.flight.session import fly_session\n"
+        "flight = {'task_id': 's-000', 'job': 's', 'controller': {'name': 'b', 'type': 'baseline'}, 'seed': 0,\n"
+        "          'env': {'track': TINY, 'laps': 1, 'max_time_s': 60, 'physics': {'control_hz': 50}},\n"
+        "          'rate_hz': 50, 'max_speed_mps': 25, 'max_time_s': 60, 'drone': {'driver': 'virtual'},\n"
+        "          'safety': {'land_timeout_s': 1.0}}\n"
+        "print('SUMMARY ' + json.dumps(fly_session(flight, Path(sys.argv[1]), 'exp', {})), flush=True)\n")
+    root = tmp_path / "storage"
+    process = subprocess.Popen([sys.executable, "-c", script, str(root)], cwd=REPO_ROOT, stdout=subprocess.PIPE, text=True)
+    events = root / "logs" / "exp" / "s-000" / "virtual_drone.jsonl"
+    try:
+        end = time.monotonic() + 120
+        while not any(e["kind"] == "armed" for e in read_events(events)) and time.monotonic() < end:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        sent = time.monotonic()
+        process.send_signal(signal.SIGINT)
+        out, _ = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            kill([psutil.Process(process.pid)])
+    summary = json.loads(next(line for line in out.splitlines() if line.startswith("SUMMARY "))[len("SUMMARY "):])
+    assert summary["outcome"] == "failsafe: kill" and summary["failsafe"]["response"] == "disarm"
+    assert summary["failsafe"]["t_monotonic_s"] - sent <= 2 * (1 / 50) + 0.02  # the next cycle
+    assert any(e["kind"] == "disarmed" and "forced" in e["why"] for e in read_events(events))
