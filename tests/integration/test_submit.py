@@ -81,6 +81,11 @@ def test_a_small_experiment_end_to_end(tmp_path):
     assert by[("evaluate", "baseline")]["n"] == 6 and by[("evaluate", "baseline")]["ok"] == 6
     assert by[("evaluate", "ppo-best")]["n"] == 6
     assert by[("flight", "baseline")]["n"] == 1
+    # the flight flew the virtual drone over UDP: its loop figures are in the index, per session
+    (loops,) = query(storage, f"SELECT outcome, cycles, loop_time_p50_ms, loop_time_p99_ms, deadline_misses, "
+                              f"missed_per_1000, link_latency_p50_ms FROM flight_loops WHERE experiment_id = '{exp}'")
+    assert loops["outcome"] == "timeout" and loops["cycles"] >= 150, loops  # 2 s at 100 Hz (its time limit)
+    assert 0 < loops["loop_time_p50_ms"] <= loops["loop_time_p99_ms"] and loops["link_latency_p50_ms"] > 0, loops
     # provenance: workers run from a copy without .git, yet every rollout, result and checkpoint names the code
     import torch
 
