@@ -1,8 +1,9 @@
 """The flight loop in real time: ``python -m benchmarks.flight_loop --json``.
 
 Flies whole sessions (workers.flight.session.fly_session, no Ray) against the virtual drone over
-real UDP on 127.0.0.1, at ``--rate-hz`` (100), with the kept PPO policy (examples/policies/) and
-with the tracking MPC (controllers/oc, rti, jit; its reference of split_s planned once and cached
+real UDP on 127.0.0.1, at ``--rate-hz`` (100), with the kept PPO policy (examples/policies/; it
+flies at the rate it was trained at, 50 Hz, whatever the job asks: ``rate_hz`` says what flew),
+the scripted baseline, and with the tracking MPC (controllers/oc, rti, jit; its reference of split_s planned once and cached
 under ``--cache-dir``, 1-2 minutes the first time), and prints one JSON line per controller (with
 the code version, the machine and its load, benchmarks.context):
 
@@ -30,6 +31,7 @@ from benchmarks.context import load_average, with_context
 POLICY = "examples/policies/split_s_race_4s.pt"
 CONTROLLERS = {
     "ppo": {"name": "kept-policy", "type": "rl", "policy": {"checkpoint": POLICY}},
+    "baseline": {"name": "baseline", "type": "baseline"},
     "mpc": {"name": "tt", "type": "mpc",
             "params": {"horizon_nodes": 20, "node_dt_s": 0.05, "jit": True, "planner": {"thrust_fraction": 0.9}}},
 }
@@ -44,7 +46,9 @@ def session(which: str, args: argparse.Namespace, root: Path) -> dict:
               "max_time_s": args.cycles / rate, "compile": args.compile, "controller": CONTROLLERS[which],
               "env": {"track": args.track, "laps": args.laps, "max_time_s": 600, "physics": {"control_hz": rate}},
               "drone": {"driver": "virtual", "virtual": {"compile": "aot"}},
-              "safety": {"land_timeout_s": 1.0, "hover_s": 0.2, "on_end": "land", "max_consecutive_misses": 10_000}}
+              "safety": {"land_timeout_s": 1.0, "hover_s": 0.2, "on_end": "land", "max_consecutive_misses": 10_000,
+                         # measured, not refused: the line's first_call_ms says whether the pre-flight check would pass
+                         "max_first_call_s": 1.0}}
     references = args.cache_dir
     references.mkdir(parents=True, exist_ok=True)
     link = root / "references"
@@ -52,9 +56,11 @@ def session(which: str, args: argparse.Namespace, root: Path) -> dict:
         link.symlink_to(references.resolve(), target_is_directory=True)
     before = load_average()
     summary = fly_session(flight, root, "bench", {"kept-policy": POLICY})
-    line = {"benchmark": "flight_loop", "controller": which, "rate_hz": rate, "outcome": summary.get("outcome"),
+    line = {"benchmark": "flight_loop", "controller": which, "rate_hz": summary.get("rate_hz", rate), "outcome": summary.get("outcome"),
             "laps_s": summary.get("laps_s"), "first_call_ms": summary.get("first_call_ms"), "load_avg_before": before,
-            "compiled_bookkeeping": args.compile, "failsafe": (summary.get("failsafe") or {}).get("reason")}
+            "compiled_bookkeeping": args.compile, "failsafe": (summary.get("failsafe") or {}).get("reason"),
+            "failsafe_detail": (summary.get("failsafe") or {}).get("detail"),
+            "preflight_would_pass": summary.get("first_call_ms", 1e9) <= 500.0 / rate}
     if summary.get("logged"):
         tel = read_rollout(root / "logs" / "bench" / f"{which}-000" / "session.mcap").telemetry
         loop = tel["loop_time_ms"]
@@ -78,7 +84,7 @@ def _q(values: np.ndarray, q: float) -> float:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.flight_loop", description=__doc__.split("\n")[0])
     parser.add_argument("--json", action="store_true", help="JSON lines (the default output too)")
-    parser.add_argument("--controllers", nargs="+", default=["ppo", "mpc"], choices=sorted(CONTROLLERS))
+    parser.add_argument("--controllers", nargs="+", default=["ppo", "mpc", "baseline"], choices=sorted(CONTROLLERS))
     parser.add_argument("--rate-hz", type=float, default=100.0)
     parser.add_argument("--cycles", type=int, default=1500, help="the session's length in cycles (its time limit)")
     parser.add_argument("--track", default="split_s")

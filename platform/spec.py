@@ -321,6 +321,8 @@ class SafetyLimits(_Strict):
     stall_s: Annotated[float, Field(gt=0)] = 0.1
     """The watchdog: one controller call longer than this stops the flight."""
     hover_s: Annotated[float, Field(ge=0)] = 1.0
+    max_first_call_s: Annotated[float, Field(gt=0)] | None = None
+    """Pre-flight: how long the controller's first call after warm-up may take (None: half a period)."""
     land_timeout_s: Annotated[float, Field(gt=0)] = 20.0
     """After a response: log until landed and disarmed, at most this long."""
     on_end: Response = "hover_land"

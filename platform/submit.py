@@ -368,8 +368,13 @@ def _finish(console: Console, store: Storage, spec: Spec, experiment_id: str, re
         elif isinstance(job, FlightJob):
             for s in summaries.values():
                 if s.get("kind") == "flight" and s.get("job") == job.name:
+                    failsafe = s.get("failsafe") or {}
+                    why = (f", failsafe {failsafe['reason']} at {failsafe['t_s']:.2f} s ({failsafe.get('detail', '')}) -> "
+                           f"{failsafe['response']}" if failsafe else "")
+                    checks = f", pre-flight: {'; '.join(s['preflight'])}" if s.get("preflight") else ""
                     console.print(f"flight {s['task_id']}: {s['outcome']}, laps {s['laps_s']}, "
-                                  f"{s['deadline_misses']} deadline misses", highlight=False)
+                                  f"{s.get('deadline_misses', 0)} deadline misses in {s.get('steps', 0)} cycles{why}{checks}",
+                                  highlight=False)
     table = _summary_table(spec, {k: v for k, v in summaries.items() if v.get("kind") == "evaluate"})
     if table is not None:
         console.print(table)

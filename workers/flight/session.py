@@ -81,7 +81,7 @@ def measured_quad(state: VehicleState, previous: QuadState, command: torch.Tenso
 
     history = torch.cat((command[:, None, :].to(dtype), previous.command_history[:, :-1]), 1)
     return QuadState(t(state.p_world_m), t(state.v_world_mps), t(state.q_world_from_body_xyzw), t(state.omega_body_radps),
-                     previous.motor_thrust_n, history)
+                     previous.motor_thrust_n.clone(), history)
 
 
 def measured_race_step(rules: object, params: object, quad: QuadState, race: object, action: torch.Tensor,
@@ -168,22 +168,19 @@ def fly_session(flight: dict[str, Any], root: Path, experiment_id: str, policies
         controller = build(env)
         summary["controller"] = controller.name
         kind = controller_type(flight["controller"])
-        period_s = env.control_dt_s
+        period_s = env.control_dt_s  # the job's rate_hz, or the rate a trained policy flies at
+        summary["rate_hz"] = 1.0 / period_s
         obs = env.reset(seed=flight["seed"])
         params, quad0, race = env.params, env.state, env.race
         driver.collective_max_mps2 = float(params.collective_max_mps2[0])
         supervisor = Supervisor(config, env.track.arena_min_m.double().numpy(), env.track.arena_max_m.double().numpy())
-        # warm-up on the simulated start (a compiled policy compiles here, not in the first cycle) while
-        # the link comes up; then once more on the measured state, timed for the pre-flight check
-        inputs = ControllerInput(obs, quad0, race.next_gate, race.t_s)
+        # warm-up on the simulated start while the link comes up, through the loop's own calls (so a
+        # compiled policy or bookkeeping compiles here, for the inputs the loop gives it, not in the
+        # first cycle); then once more on the measured state, timed for the pre-flight check
         race_fn = functools.partial(measured_race_step, env.rules)
         if flight.get("compile"):
             race_fn = torch.compile(race_fn, dynamic=False)
-        with torch.inference_mode():  # as the loop runs
-            for _ in range(3):
-                race_fn(params, quad0, race, torch.zeros(1, 4), quad0)
-            for _ in range(int(flight.get("warmup_calls", 5))):
-                controller.act(inputs)
+        warm_up(race_fn, controller, params, quad0, race, int(flight.get("warmup_calls", 5)))
         try:
             driver.wait_heartbeat(drone.get("connect_timeout_s", 30.0))
             link_alive = True
@@ -227,6 +224,27 @@ def fly_session(flight: dict[str, Any], root: Path, experiment_id: str, policies
         if virtual is not None:
             virtual.stop()
         summary["link_texts"] = driver.texts[-10:]
+
+
+def inference_copy(fields: tuple) -> tuple:
+    """A NamedTuple of tensors as inference tensors (made under inference_mode, as the loop's are):
+    a compiled step guards on the difference, and would recompile in the loop's first cycles."""
+    with torch.inference_mode():
+        return type(fields)(*(t.clone() for t in fields))
+
+
+def warm_up(race_fn: object, controller: object, params: object, quad0: QuadState, race: object, calls: int) -> None:
+    """The loop's sequence on a still vehicle: measured states as the loop builds them, the race
+    step, the controller on its observation, its clipped action into the next step."""
+    hold = VehicleState(*(t[0].double().numpy() for t in quad0[:4]))
+    command = quad0.command_history[:, 0]
+    with torch.inference_mode():
+        quad0, race, action = inference_copy(quad0), inference_copy(race), torch.zeros(1, 4)
+        quad, command = measured_quad(hold, quad0, command), command.clone()
+        for _ in range(max(calls, 3)):
+            out = race_fn(params, quad, race, action, measured_quad(hold, quad, command))
+            action = controller.act(ControllerInput(out.observation, out.quad, out.race.next_gate, out.race.t_s)).clamp(-1, 1)
+            quad, race = out.quad, out.race
 
 
 def _observe(env: RacingEnv, quad: QuadState, race: object) -> torch.Tensor:
@@ -280,13 +298,13 @@ class Loop:
         self.started = started
         deadline = started
         max_time_s = float(self.flight["max_time_s"])
-        last_action = torch.zeros(1, 4)
-        command = quad.command_history[:, 0]
         misses = consecutive = cycles = 0
         outcome = None
         supervisor.start_watchdog(lambda: self.busy_since, self._respond_now)
         grad = torch.inference_mode()  # no autograd bookkeeping: a third of an eager step's overhead
         grad.__enter__()
+        quad, race = inference_copy(quad), inference_copy(race)
+        last_action, command = torch.zeros(1, 4), quad.command_history[:, 0].clone()
         try:
             while outcome is None:
                 info = None
@@ -387,27 +405,23 @@ class Loop:
         began = time.monotonic()
         timeout_s = float(safety.get("land_timeout_s", 20.0))
         acknowledged: list[str] = []
-        quiet = self.env.rules
         while True:
+            try:
+                if self._respond_step(steps, began, acknowledged):
+                    break
+            except KeyboardInterrupt:  # a second Ctrl-C while the response flies: cut the motors
+                steps[:] = [("disarm", 0.0)]
+                self._respond_step(steps, began, acknowledged)
+                break
             now = time.monotonic()
-            while steps and now - began >= steps[0][1]:
-                what = steps.pop(0)[0]
-                try:
-                    ok = driver.disarm() if what == "disarm" else driver.set_mode(what)
-                    acknowledged.append(what if ok else f"{what} refused")
-                except CommandFailed as exc:
-                    acknowledged.append(f"{what} unacknowledged")
-                    log.warning("failsafe %s: %s", what, exc)
-                if self.response_sent_s is None:
-                    self.response_sent_s = time.monotonic()
-            state = driver.poll()
+            state = driver.state
             down = (not state.armed and driver.last_heartbeat_rx_s > began) or (
                 state.p_world_m[2] < 0.05 and float(np.linalg.norm(state.v_world_mps)) < 0.2)
             if (not steps and down) or now - began > timeout_s:
                 break
             quad = measured_quad(state, quad, command)
             if state.complete:
-                self._log_quiet(quad, command, quiet, now)
+                self._log_quiet(quad, command, now)
             time.sleep(self.period_s)
         if driver.state.armed and driver.state.p_world_m[2] < 0.05:
             try:
@@ -419,7 +433,24 @@ class Loop:
                                     "sent_monotonic_s": self.response_sent_s, "duration_s": time.monotonic() - began,
                                     "landed": bool(driver.state.p_world_m[2] < 0.05), "armed_at_end": driver.state.armed}
 
-    def _log_quiet(self, quad: QuadState, command: torch.Tensor, rules: object, now: float) -> None:
+    def _respond_step(self, steps: list[tuple[str, float]], began: float, acknowledged: list[str]) -> bool:
+        """Command the response's steps that are due, then read the link; False: go on."""
+        driver = self.driver
+        now = time.monotonic()
+        while steps and now - began >= steps[0][1]:
+            what = steps.pop(0)[0]
+            try:
+                ok = driver.disarm() if what == "disarm" else driver.set_mode(what)
+                acknowledged.append(what if ok else f"{what} refused")
+            except CommandFailed as exc:
+                acknowledged.append(f"{what} unacknowledged")
+                log.warning("failsafe %s: %s", what, exc)
+            if self.response_sent_s is None:
+                self.response_sent_s = time.monotonic()
+        driver.poll()
+        return False
+
+    def _log_quiet(self, quad: QuadState, command: torch.Tensor, now: float) -> None:
         """A row of the failsafe phase: the state as measured, no race events, no controller cycle."""
         n = torch.zeros(1, dtype=torch.long)
         nan = torch.full((1,), math.nan)

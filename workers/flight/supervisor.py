@@ -58,6 +58,8 @@ class SafetyConfig:
     stall_s: float = 0.1
     hover_s: float = 1.0
     """hover_land: hold this long, then land."""
+    max_first_call_s: float | None = None
+    """Pre-flight: the controller's first call after warm-up may take this long (None: half a period)."""
     responses: dict[str, str] = field(default_factory=dict)
 
     def response(self, trigger: str) -> str:
@@ -103,9 +105,10 @@ class Supervisor:
         if not self.inside(p_world_m):
             problems.append(f"position {np.round(p_world_m, 2).tolist()} is outside the geofence "
                             f"{self.fence_min_m.round(2).tolist()} .. {self.fence_max_m.round(2).tolist()}")
-        if not first_call_s <= period_s / 2:
+        limit_s = period_s / 2 if self.config.max_first_call_s is None else self.config.max_first_call_s
+        if not first_call_s <= limit_s:
             problems.append(f"controller: its first call after warm-up took {first_call_s * 1e3:.1f} ms, "
-                            f"more than half the period ({period_s * 1e3 / 2:.1f} ms)")
+                            f"more than {limit_s * 1e3:.1f} ms (half the period unless safety.max_first_call_s)")
         return problems
 
     def inside(self, p_world_m: np.ndarray) -> bool:
