@@ -60,7 +60,7 @@ def session(which: str, args: argparse.Namespace, root: Path) -> dict:
             "laps_s": summary.get("laps_s"), "first_call_ms": summary.get("first_call_ms"), "load_avg_before": before,
             "compiled_bookkeeping": args.compile, "failsafe": (summary.get("failsafe") or {}).get("reason"),
             "failsafe_detail": (summary.get("failsafe") or {}).get("detail"),
-            "preflight_would_pass": summary.get("first_call_ms", 1e9) <= 500.0 / rate}
+            "preflight_would_pass": summary.get("first_call_ms", 1e9) <= 500.0 / summary.get("rate_hz", rate)}
     if summary.get("logged"):
         tel = read_rollout(root / "logs" / "bench" / f"{which}-000" / "session.mcap").telemetry
         loop = tel["loop_time_ms"]
@@ -73,7 +73,7 @@ def session(which: str, args: argparse.Namespace, root: Path) -> dict:
                     loop_ms_max=round(float(loop.max()), 3), jitter_ms_p50=_q(jitter, 50), jitter_ms_p99=_q(jitter, 99),
                     missed=int(missed.sum()), missed_per_1000=round(1000 * float(missed.sum()) / max(int(flying.sum()), 1), 2),
                     link_latency_ms_p50=_q(latency, 50) if latency.size else None,
-                    half_period_ms=500.0 / rate)
+                    half_period_ms=500.0 / line["rate_hz"])
     return line
 
 

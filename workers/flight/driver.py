@@ -190,6 +190,11 @@ class MavlinkDriver:
         while time.monotonic() < end:
             self.poll()
             if self.last_heartbeat_rx_s > -math.inf and self.state.complete:
+                # and a battery reading (1 s more at most: without one the pre-flight check says so)
+                battery_end = time.monotonic() + 1.0
+                while math.isnan(self.state.battery_voltage_v) and time.monotonic() < battery_end:
+                    time.sleep(0.01)
+                    self.poll()
                 return
             time.sleep(0.01)
         raise LinkLostError(f"no heartbeat and state from the vehicle within {timeout_s:g} s on {self.conn.address}")
