@@ -431,3 +431,24 @@ def test_ctrl_c_of_a_session_disarms_through_its_kill_response(tmp_path):
     assert summary["outcome"] == "failsafe: kill" and summary["failsafe"]["response"] == "disarm"
     assert summary["failsafe"]["t_monotonic_s"] - sent <= 2 * (1 / 50) + 0.02  # the next cycle
     assert any(e["kind"] == "disarmed" and "forced" in e["why"] for e in read_events(events))
+
+
+def test_a_session_flies_a_virtual_drone_started_by_hand_through_a_lossy_link(tmp_path):
+    """``drone: {driver: virtual, connection: ...}``: the job connects to a virtual drone someone
+    started (here with 20 % packet loss both ways from the flight's start); the supervisor rides it out."""
+    from tests.processes import free_ports
+    from workers.flight.session import fly_session
+
+    (port,) = free_ports(1)
+    events = tmp_path / "by-hand.jsonl"
+    faults = json.dumps([{"kind": "packet_loss", "at_s": 0.0, "magnitude": 0.2}])
+    with virtual_drone(port, events, "--faults", faults):
+        flight = {"task_id": "s-000", "job": "s", "controller": {"name": "b", "type": "baseline"}, "seed": 0,
+                  "env": {"track": TINY, "laps": 1, "max_time_s": 60, "physics": {"control_hz": 50}},
+                  "rate_hz": 50, "max_speed_mps": 25, "max_time_s": 3.0,
+                  "drone": {"driver": "virtual", "connection": f"udpin:127.0.0.1:{port}"},
+                  "safety": {"land_timeout_s": 1.0, "on_end": "land"}}
+        summary = fly_session(flight, tmp_path / "storage", "exp", {})
+    assert "virtual_drone_pid" not in summary  # the job started none
+    assert summary["outcome"] == "time_limit" and summary["failsafe"] is None, summary
+    assert any(e["kind"] == "fault_scheduled" and e["fault"]["kind"] == "packet_loss" for e in read_events(events))

@@ -15,6 +15,11 @@ flight stack (workers.flight.driver), so a pymavlink or MAVProxy session sees it
          SET_MESSAGE_INTERVAL, USER_1 (inject a fault: param1 its index in FAULT_KINDS,
          param2 duration_s, param3 magnitude)
 
+Physics: AOT-compiled when cached (``--compile auto``): 0.03 ms a step. Eager, the nominal model
+takes 1-5 ms a step and the realistic one about 17 ms on the 2-core machine, too slow for real time
+at 100 Hz (the events file then says ``behind_real_time``): build the AOT package once with
+``--compile aot`` (minutes for the realistic model), then every later start finds it cached.
+
 Before it is armed the drone is held at the track's race start (a hover, as the simulator starts
 races). OFFBOARD needs a setpoint stream already flowing; when setpoints stop for longer than
 ``--offboard-loss-s`` it lands by itself (PX4's COM_OF_LOSS_T). HOLD and LAND fly an internal
@@ -115,6 +120,7 @@ class VirtualDrone:
         self.boot_s = time.monotonic()
         self.parent_pid = args.parent_pid
         self._ned: tuple | None = None
+        self.behind_logged_s = -math.inf
 
     def _physics(self, config: RacingConfig, compile_mode: str) -> tuple[object, str]:
         """The physics step: AOT-compiled (0.03 ms a step; the first build ~80 s, then cached on disk),
@@ -347,8 +353,11 @@ class VirtualDrone:
             if now >= next_step:
                 self.step(now)
                 next_step += self.dt_s
-                if next_step < now - 0.1:  # far behind (a stalled machine): skip, do not race to catch up
-                    next_step = now + self.dt_s
+                if next_step < now - 0.1:  # far behind (a stalled machine, eager realistic physics): skip,
+                    next_step = now + self.dt_s  # do not race to catch up; simulated time runs slow, and says so
+                    if now - self.behind_logged_s > 1.0:
+                        self.behind_logged_s = now
+                        self.log("behind_real_time", physics=self.compiled, step_s=self.dt_s)
             for name, at in next_send.items():
                 if now >= at:
                     self.send(name, now)
