@@ -320,7 +320,10 @@ class VirtualDrone:
             volts, amps = self.battery(now)
             centi_amps = -1 if math.isnan(amps) else int(round(amps * 100))
             if name == "SYS_STATUS":
-                mav.sys_status_send(0, 0, 0, 0, int(volts * 1000), centi_amps, -1, 0, 0, 0, 0, 0, 0)
+                sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                           | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY)
+                # health: every bit healthy (MAVProxy reads a clear geofence bit as a fence breach)
+                mav.sys_status_send(sensors, sensors, 0xFFFFFFFF, 0, int(volts * 1000), centi_amps, -1, 0, 0, 0, 0, 0, 0)
             else:
                 cell_mv = int(volts / self.cells * 1000)
                 cells = [cell_mv] * self.cells + [65535] * (10 - self.cells)
