@@ -107,6 +107,9 @@ def test_flights_hold_the_arena_and_evaluations_spread(cluster, tmp_path):
     assert len(flights) == 2 and len(evaluations) == 16
     assert {f["node_id"] for f in flights} == arena
     assert flights[0]["ended_unix_s"] <= flights[1]["started_unix_s"]  # never two at once
+    # each flew its own virtual drone process over UDP (the default driver), which ended with its session
+    assert [f["driver"] for f in flights] == ["virtual", "virtual"] and all(f.get("virtual_drone_pid") for f in flights)
+    assert {f["outcome"] for f in flights} == {"time_limit"}, flights
     assert {e["node_id"] for e in evaluations} == nodes  # both nodes did evaluation work
 
 
