@@ -184,11 +184,24 @@ class MavlinkDriver:
             with self._lock:
                 self.conn.mav.timesync_send(0, time.monotonic_ns())
 
+    STREAMS_HZ = {"ODOMETRY": 100.0, "ATTITUDE_QUATERNION": 100.0, "LOCAL_POSITION_NED": 100.0, "BATTERY_STATUS": 10.0}
+    """What the driver asks the vehicle to stream once it is seen (MAV_CMD_SET_MESSAGE_INTERVAL, not
+    waited for: PX4's onboard link streams most of them already, ArduPilot needs asking)."""
+
+    def request_streams(self) -> None:
+        for name, hz in self.STREAMS_HZ.items():
+            self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, getattr(mavlink, f"MAVLINK_MSG_ID_{name}"), 1e6 / hz,
+                         wait=False)
+
     def wait_heartbeat(self, timeout_s: float) -> None:
         """Until the vehicle's heartbeat and a complete state arrive; LinkLostError after ``timeout_s``."""
         end = time.monotonic() + timeout_s
+        requested = False
         while time.monotonic() < end:
             self.poll()
+            if self.last_heartbeat_rx_s > -math.inf and not requested:
+                self.request_streams()
+                requested = True
             if self.last_heartbeat_rx_s > -math.inf and self.state.complete:
                 # and a battery reading (1 s more at most: without one the pre-flight check says so)
                 battery_end = time.monotonic() + 1.0
