@@ -21,6 +21,7 @@ import functools
 import json
 import logging
 import math
+import signal
 import subprocess
 import sys
 import time
@@ -275,8 +276,26 @@ class Loop:
         self.kill_path, self.summary = kill_path, summary
         self.params = env.params
         self.busy_since: float | None = None
+        self.interrupted_s: float | None = None
+        """When Ctrl-C (SIGINT, or Ray's cancellation) last came."""
         self.response_sent_s: float | None = None
         self.laps: list[float] = []
+
+    # -- Ctrl-C and job cancellation: a flag the loop reads, never an exception in the middle of a cycle --
+
+    def _catch_sigint(self) -> object:
+        def on_sigint(signum: int, frame: object) -> None:
+            self.interrupted_s = time.monotonic()
+
+        try:
+            return signal.signal(signal.SIGINT, on_sigint)
+        except ValueError:  # not the main thread: KeyboardInterrupt is caught where it lands instead
+            return None
+
+    @staticmethod
+    def _restore_sigint(previous: object) -> None:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
 
     # -- the watchdog's response, from its thread ------------------------------------------------------
 
@@ -301,6 +320,7 @@ class Loop:
         misses = consecutive = cycles = 0
         outcome = None
         supervisor.start_watchdog(lambda: self.busy_since, self._respond_now)
+        previous_handler = self._catch_sigint()
         grad = torch.inference_mode()  # no autograd bookkeeping: a third of an eager step's overhead
         grad.__enter__()
         quad, race = inference_copy(quad), inference_copy(race)
@@ -328,6 +348,8 @@ class Loop:
                     crash = int(info.crash_reason[0])
                     if crash and trigger is None:
                         trigger = supervisor.trip("crash", CrashReason(crash).label, cycle_start)
+                    if self.interrupted_s is not None:
+                        trigger = supervisor.trip("kill", "Ctrl-C or job cancellation", self.interrupted_s)
                     if cycles % 5 == 0 and self.kill_path.exists():
                         trigger = supervisor.trip("kill", f"kill command ({self.kill_path.name})", cycle_start)
                     action = None
@@ -347,7 +369,7 @@ class Loop:
                         command = clip_command(params, task.action_to_command(params, last_action))
                         c = command[0].double().numpy()
                         driver.send_rates(float(c[0]), c[1:])
-                except KeyboardInterrupt:
+                except KeyboardInterrupt:  # where no handler could be installed (not the main thread)
                     trigger = supervisor.trip("kill", "Ctrl-C or job cancellation")
                     info = None
                     cycle_start = cycle_start or time.monotonic()
@@ -372,6 +394,7 @@ class Loop:
                     deadline = time.monotonic()
         finally:
             grad.__exit__(None, None, None)
+            self._restore_sigint(previous_handler)
             supervisor.stop_watchdog()
         self.summary.update(steps=cycles, deadline_misses=misses, laps_s=self.laps, outcome=outcome,
                             wall_s=time.monotonic() - started, missed_per_1000=1000.0 * misses / max(cycles, 1))
@@ -405,7 +428,12 @@ class Loop:
         began = time.monotonic()
         timeout_s = float(safety.get("land_timeout_s", 20.0))
         acknowledged: list[str] = []
+        previous_handler = self._catch_sigint()
+        interrupted_before = self.interrupted_s
         while True:
+            if self.interrupted_s != interrupted_before and (not steps or steps[0][0] != "disarm"):
+                steps[:] = [("disarm", 0.0)]  # Ctrl-C while the response flies: cut the motors
+                interrupted_before = self.interrupted_s
             try:
                 if self._respond_step(steps, began, acknowledged):
                     break
@@ -423,6 +451,7 @@ class Loop:
             if state.complete:
                 self._log_quiet(quad, command, now)
             time.sleep(self.period_s)
+        self._restore_sigint(previous_handler)
         if driver.state.armed and driver.state.p_world_m[2] < 0.05:
             try:
                 acknowledged.append("disarm" if driver.disarm() else "disarm refused")
