@@ -95,8 +95,9 @@ class Supervisor:
 
     def preflight(self, *, link_alive: bool, battery_v: float, p_world_m: np.ndarray, first_call_s: float,
                   period_s: float) -> list[str]:
-        """Every failed pre-flight check (empty: fly). ``first_call_s``: the controller's first call
-        after warm-up, which must fit in half a period (a compiled policy compiles in warm-up)."""
+        """Every failed pre-flight check (empty: fly). ``first_call_s``: the controller's calls after
+        warm-up (the session passes the median of its first five on the measured state), which must
+        fit in half a period (a compiled policy compiles in warm-up, not in the first cycle)."""
         problems = []
         if not link_alive:
             problems.append("link: no heartbeat and state from the vehicle")
@@ -107,7 +108,7 @@ class Supervisor:
                             f"{self.fence_min_m.round(2).tolist()} .. {self.fence_max_m.round(2).tolist()}")
         limit_s = period_s / 2 if self.config.max_first_call_s is None else self.config.max_first_call_s
         if not first_call_s <= limit_s:
-            problems.append(f"controller: its first call after warm-up took {first_call_s * 1e3:.1f} ms, "
+            problems.append(f"controller: its calls after warm-up take {first_call_s * 1e3:.1f} ms, "
                             f"more than {limit_s * 1e3:.1f} ms (half the period unless safety.max_first_call_s)")
         return problems
 
