@@ -435,7 +435,8 @@ def test_ctrl_c_of_a_session_disarms_through_its_kill_response(tmp_path):
 
 def test_a_session_flies_a_virtual_drone_started_by_hand_through_a_lossy_link(tmp_path):
     """``drone: {driver: virtual, connection: ...}``: the job connects to a virtual drone someone
-    started (here with 20 % packet loss both ways from the flight's start); the supervisor rides it out."""
+    started (here with 20 % packet loss both ways from the flight's start); a hovering controller, so
+    only the link is under test: the supervisor rides it out."""
     from tests.processes import free_ports
     from workers.flight.session import fly_session
 
@@ -443,7 +444,7 @@ def test_a_session_flies_a_virtual_drone_started_by_hand_through_a_lossy_link(tm
     events = tmp_path / "by-hand.jsonl"
     faults = json.dumps([{"kind": "packet_loss", "at_s": 0.0, "magnitude": 0.2}])
     with virtual_drone(port, events, "--faults", faults):
-        flight = {"task_id": "s-000", "job": "s", "controller": {"name": "b", "type": "baseline"}, "seed": 0,
+        flight = {"task_id": "s-000", "job": "s", "controller": {"name": "probe", "type": "probe"}, "seed": 0,
                   "env": {"track": TINY, "laps": 1, "max_time_s": 60, "physics": {"control_hz": 50}},
                   "rate_hz": 50, "max_speed_mps": 25, "max_time_s": 3.0,
                   "drone": {"driver": "virtual", "connection": f"udpin:127.0.0.1:{port}"},
