@@ -107,6 +107,14 @@ def test_flights_hold_the_arena_and_evaluations_spread(cluster, tmp_path):
     assert len(flights) == 2 and len(evaluations) == 16
     assert {f["node_id"] for f in flights} == arena
     assert flights[0]["ended_unix_s"] <= flights[1]["started_unix_s"]  # never two at once
+    # each flew its own virtual drone process over UDP (the default driver), which ended with its session
+    assert [f["driver"] for f in flights] == ["virtual", "virtual"] and all(f.get("virtual_drone_pid") for f in flights)
+    # each ended as a session may: its time limit, a supervisor stop, or its pre-flight check refusing
+    # to fly. On this shared 2-core machine the 16 evaluations beside them starve a 100 Hz loop: runs
+    # saw 91 missed deadlines in 171 cycles, a deadline_misses stop, and a controller call of 14.8 ms
+    # refused before take-off (more than half the period)
+    assert all(f["outcome"] in ("time_limit", "preflight_failed") or f["outcome"].startswith("failsafe: ")
+               for f in flights), [(f["outcome"], f["steps"], f["deadline_misses"], f.get("preflight")) for f in flights]
     assert {e["node_id"] for e in evaluations} == nodes  # both nodes did evaluation work
 
 
