@@ -160,6 +160,10 @@ BUILTINS = (
                    prepare="controllers.oc.registration:prepare_mpcc", plan_ahead="controllers.oc.registration:plan_reference",
                    signals=("solve_time_ms", "solver_iterations", "contouring_error_m", "lag_error_m"),
                    description="model predictive contouring control along the planned path (progress vs. contouring error)"),
+    ControllerType("human", config="controllers.human.config:HumanParams", pilot_kind="human",
+                   prepare="controllers.human.controller:prepare",
+                   description="a pilot's sticks (pygame joystick or a recorded stick file) in rate mode: Betaflight rates and "
+                               "throttle curve from the pilot's profile; logged with the profile's pilot name"),
 )
 _loaded = False
 

@@ -95,13 +95,18 @@ def track_file(config: RacingConfig) -> Path:
     return Path(config.track) if config.track.endswith((".yaml", ".yml")) else TRACKS.directory / f"{config.track}.yaml"
 
 
+def pilot_name(controller: Controller) -> str:
+    """Who flies: a controller's ``pilot`` (a human's name from their profile), else its name."""
+    return getattr(controller, "pilot", None) or controller.name
+
+
 def rollout_logger(root: Path, experiment_id: str, run_id: str, rollout_ids: list[str], env: RacingEnv,
                    controller: Controller, *, kind: str, controller_type: str, seeds: list[int],
                    attachments_json: str, code: CodeVersion | None = None) -> RolloutLogger:
     track = env.track.spec
     code = code or code_version()
     infos = [
-        RolloutInfo(experiment_id, run_id, rid, kind=kind, controller=controller.name, pilot=controller.name,
+        RolloutInfo(experiment_id, run_id, rid, kind=kind, controller=controller.name, pilot=pilot_name(controller),
                     pilot_kind=CONTROLLERS.get(controller_type).pilot_kind, model=env.config.model, track=track.name,
                     drone=env.drone.name, seed=seed, git_sha=code.git_sha,
                     extra={"delay_s": str(env.config.physics.delay_s), **code.metadata()})

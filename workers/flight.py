@@ -7,6 +7,11 @@ a MAVLink drone; the virtual drone is the simulator with one env. The session is
 any rollout (kind ``flight``) and ends on finishing the laps, a crash, the safety speed limit or
 the session time limit. Deadline misses are counted. Run as a Ray task holding ``{"arena": 1}``
 and never retried.
+
+A human pilot's lost stick (``controllers.human.sticks.StickLostError`` raised by ``act``: the device
+removed, frozen or reading garbage, the recording ended, the view closed) ends the session with
+outcome ``safety: stick lost`` and the reason in ``stop_reason``: a stand-in for the safety
+supervisor's failsafe (issue 18), which will hover and land instead of stopping the simulation.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from typing import Any
 import torch
 
 from controllers.base import ControllerInput
+from controllers.human.sticks import StickLostError
 from controllers.registry import CONTROLLERS
 from datasets.indexer import index_run, publish_run
 from datasets.provenance import code_version
@@ -45,14 +51,18 @@ def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, po
     obs = env.reset(seed=flight["seed"])
     controller.reset()
     logger.log_reset(env.state, env.params)
-    outcome, laps, misses, worst_late_s = "time_limit", [], 0, 0.0
+    outcome, laps, misses, worst_late_s, stop_reason = "time_limit", [], 0, 0.0, ""
     started = time.monotonic()
     started_unix_s = time.time()
     deadline = started
     steps = 0
     try:
         while True:
-            action = controller.act(ControllerInput(obs, env.state, env.next_gate, env.t_s))
+            try:
+                action = controller.act(ControllerInput(obs, env.state, env.next_gate, env.t_s))
+            except StickLostError as lost:  # the failsafe trigger (the supervisor's, once issue 18 lands)
+                outcome, stop_reason = "safety: stick lost", str(lost)
+                break
             result = env.step(action)
             logger.log_step(env.state, env.params, result.command, result.reward, result.info,
                             getattr(controller, "diagnostics", None))
@@ -82,10 +92,14 @@ def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, po
         # crashes and the finish are race events already; a stopped session ends with a timeout event
         logger.end([0], outcome=["" if outcome.startswith(("finished", "crash")) else "timeout"])
         logger.close()
+        close = getattr(controller, "close", None)  # a human pilot's window, device and recording
+        if close is not None:
+            close()
     rows = index_run(root, experiment_id, flight["task_id"]).telemetry_rows
     publish_run(store, experiment_id, flight["task_id"])
     return {
         "task_id": flight["task_id"], "job": flight["job"], "controller": controller.name, "outcome": outcome,
+        "stop_reason": stop_reason,
         "laps_s": laps, "steps": steps, "wall_s": time.monotonic() - started, "deadline_misses": misses,
         "worst_late_ms": worst_late_s * 1e3, "rows_indexed": rows, "node_id": node_id(),
         "started_unix_s": started_unix_s, "ended_unix_s": time.time(),
