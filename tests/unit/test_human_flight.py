@@ -1,0 +1,94 @@
+"""A human session is a flight job like a policy's (issue 19): a recorded stick file flown by the
+``human`` controller through workers.flight lands in ``pilot_comparison`` as ``pilot_kind: human``
+with the pilot's name, beside a policy and the baseline; a lost stick ends the session with its reason."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+
+from controllers.human.sticks import load_sticks, save_sticks
+from datasets.catalog import connect, run_query
+from datasets.indexer import index
+from platform.plan import make_plan
+from platform.spec import load_spec
+from tests.conftest import REPO_ROOT
+from workers.flight import run_flight
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+SPEC = REPO_ROOT / "examples" / "human_flight.yaml"
+STICKS = REPO_ROOT / "tests" / "data" / "tiny_loop_sticks.csv"
+
+
+def _flight(sticks: str, *extra: str) -> dict:
+    overrides = [f"jobs.session.controller.params.sticks={{source: scripted, path: {sticks}}}",
+                 "jobs.session.controller.params.view=null", *extra]
+    spec, data = load_spec(SPEC, overrides=overrides)
+    (flight,) = make_plan(spec, "human-session-test", data=data, source=str(SPEC)).flights
+    return asdict(flight)
+
+
+def _sql(root, sql: str) -> list[dict]:
+    return run_query(connect(root), sql).to_pylist()
+
+
+@pytest.mark.slow  # the session is paced to the wall clock (7.2 s of lap) and the kept policy flies split_s (~5-15 s)
+def test_a_scripted_stick_session_lands_in_pilot_comparison_beside_a_policy_and_the_baseline(tmp_path):
+    from tests.logged import fly_logged
+    from tests.unit.test_ingest import _fly_policy
+
+    root = tmp_path / "store"
+    summary = run_flight(_flight(str(STICKS)), str(root), "human-session", {})
+    assert summary["outcome"] == "finished" and summary["stop_reason"] == ""
+    assert len(summary["laps_s"]) == 1 and 6.5 < summary["laps_s"][0] < 8.0  # the baseline's lap, flown from sticks
+    fly_logged(root, "baseline-eval", "tiny", n=1, laps=1)
+    _fly_policy(root)
+    index(root)
+
+    table = {(r["track"], r["pilot"]): r for r in _sql(root, "SELECT * FROM pilot_comparison")}
+    assert set(table) == {("tiny", "demo-pilot"), ("tiny", "baseline"), ("split_s", "ppo")}
+    human = table[("tiny", "demo-pilot")]
+    assert human["pilot_kind"] == "human" and human["laps"] == 1
+    assert human["best_lap_s"] == pytest.approx(summary["laps_s"][0], abs=0.011)  # laps timed from the race start
+    assert table[("tiny", "baseline")]["pilot_kind"] == "scripted" and table[("split_s", "ppo")]["pilot_kind"] == "policy"
+    (rollout,) = _sql(root, "SELECT * FROM rollouts WHERE pilot = 'demo-pilot'")
+    assert rollout["controller"] == "human" and rollout["experiment_id"] == "human-session"
+    (lap,) = _sql(root, "SELECT * FROM laps WHERE pilot = 'demo-pilot'")
+    assert lap["lap_index"] == 0 and lap["complete"]
+
+
+def test_a_lost_stick_ends_the_session_with_its_reason(tmp_path):
+    table = load_sticks(STICKS)
+    short = save_sticks(tmp_path / "first-second.csv", table[table[:, 0] <= 1.0])  # the recording stops mid-air
+    record = tmp_path / "flown.npz"
+    summary = run_flight(_flight(str(short), f"jobs.session.controller.params.record={record}"),
+                         str(tmp_path / "store"), "lost", {})
+    assert summary["outcome"] == "safety: stick lost"
+    assert "end of recording" in summary["stop_reason"] and summary["laps_s"] == []
+    assert 1.0 < summary["wall_s"] < 3.0 and summary["rows_indexed"] == summary["steps"] + 1
+    flown = load_sticks(record)  # the session recorded what it flew: the file's samples, then the last one held
+    kept = table[table[:, 0] <= 1.0]
+    np.testing.assert_array_equal(flown[: len(kept)], kept)
+    assert len(flown) > len(kept) and (flown[len(kept):, 1:] == kept[-1, 1:]).all() and flown[-1, 0] <= 1.0 + 0.05
+    index(tmp_path / "store")
+    (rollout,) = _sql(tmp_path / "store", "SELECT * FROM rollouts")
+    assert rollout["pilot_kind"] == "human" and rollout["pilot"] == "demo-pilot"
+
+
+def test_a_frozen_joystick_ends_a_session_through_pygame(tmp_path):
+    from tests.unit.test_human_pilot import _virtual_joystick
+
+    profile = tmp_path / "rc.yaml"
+    profile.write_text((REPO_ROOT / "examples" / "pilots" / "gamepad.yaml").read_text()
+                       .replace("stale_after_s: null", "stale_after_s: 0.3"))
+    spec, data = load_spec(SPEC, overrides=["jobs.session.controller.params.view=null",
+                                            f"jobs.session.controller.params.profile={profile}"])
+    (flight,) = make_plan(spec, "frozen", data=data, source=str(SPEC)).flights
+    with _virtual_joystick() as device:
+        device.set_axis(1, -0.2)  # a little over half throttle, then nothing moves
+        summary = run_flight(asdict(flight), str(tmp_path / "store"), "frozen", {})
+    assert summary["outcome"] == "safety: stick lost"
+    assert "no stick motion" in summary["stop_reason"] and 0.3 < summary["wall_s"] < 1.5
