@@ -56,6 +56,7 @@ def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, po
     started_unix_s = time.time()
     deadline = started
     steps = 0
+    present = getattr(controller, "present", None)
     try:
         while True:
             try:
@@ -67,6 +68,12 @@ def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, po
             logger.log_step(env.state, env.params, result.command, result.reward, result.info,
                             getattr(controller, "diagnostics", None))
             obs, info = result.observation, result.info
+            if present is not None:  # a human pilot's view, drawn after the command is sent
+                try:
+                    present(ControllerInput(obs, env.state, env.next_gate, env.t_s))
+                except StickLostError as lost:
+                    outcome, stop_reason = "safety: stick lost", str(lost)
+                    break
             steps += 1
             if bool(info.lap_completed[0] & info.lap_timed[0]):
                 laps.append(float(info.lap_time_s[0]))

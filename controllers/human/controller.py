@@ -4,8 +4,12 @@ Each ``act`` reads the stick source at the race time, maps the sticks through th
 curves (Betaflight rates, per axis) and throttle curve, and returns the action the flight loop
 sends like a policy's: collective thrust ``throttle_out * collective_max_mps2`` (the drone's full
 thrust over its mass, sim/drone.py) and body rates ``omega_cmd_body_radps`` in FLU (roll right +x,
-pitch forward / nose down +y, yaw right -z), within the drone's body-rate limits. Then, when a view
-is open and a frame is due, it draws the state the command was computed from.
+pitch forward / nose down +y, yaw right -z), within the drone's body-rate limits.
+
+The view is drawn by ``present(inputs)``, which the flight loop calls after it has sent the command
+and stepped the drone, with the new state: the frame never delays a command, and it shows the state
+the next command will be computed from (``benchmarks/pilot_view.py``: about a millisecond to draw).
+A flight loop that does not call ``present`` simply shows no frames.
 
 A lost stick (controllers.human.sticks.StickLostError) propagates out of ``act``: the flight loop's
 failsafe trigger. ``close()`` saves a recording and closes the window; ``pilot`` is the pilot's
@@ -60,12 +64,13 @@ class HumanPilot:
         command = command_of_sticks(sticks, self.profile, float(params.collective_max_mps2[0]))
         n = inputs.t_s.shape[0]
         command_t = torch.as_tensor(command, dtype=params.rate_limit_radps.dtype).expand(n, 4)
-        action = command_to_action(params, command_t)
-        if self.view is not None and self.view.due():
-            self._draw(inputs)
-        return action
+        return command_to_action(params, command_t)
 
-    def _draw(self, inputs: ControllerInput) -> None:
+    def present(self, inputs: ControllerInput) -> None:
+        """Draw the pilot's view of this state when a frame is due (max_fps); StickLostError when the
+        pilot has closed the window (a pilot who cannot see is a lost pilot: the failsafe)."""
+        if self.view is None or not self.view.due():
+            return
         state = inputs.state
         world_from_body = rotation_matrix(state.q_world_from_body_xyzw[:1])[0]
         self.view.show(state.p_world_m[0].numpy(), world_from_body.numpy(), state.v_world_mps[0].numpy(),

@@ -286,3 +286,45 @@ def test_sticks_become_the_race_command_in_the_body_frame():
     expected[1:] = expected[1:].clamp(-limit, limit)
     torch.testing.assert_close(command, expected.expand(2, 4).to(command.dtype), atol=1e-4, rtol=1e-5)
     assert pilot.pilot == "demo-pilot"
+
+
+# -- the view -----------------------------------------------------------------------------------------
+
+
+def test_the_view_projects_the_next_gate_where_the_pinhole_model_puts_it_and_closing_it_is_a_lost_pilot():
+    from controllers.base import ControllerInput
+    from controllers.human.config import ViewParams
+    from controllers.human.controller import HumanPilot
+    from controllers.human.view import NEXT_GATE, PilotView
+    from sim.config import RacingConfig
+    from sim.env import RacingEnv
+
+    env = RacingEnv(RacingConfig(track=str(REPO_ROOT / "tests" / "data" / "tiny_loop.yaml")), num_envs=1, seed=0)
+    obs = env.reset(seed=0)
+    track = env.track
+    params = ViewParams(camera="fpv", width_px=320, height_px=240, fov_deg=90.0, camera_uptilt_deg=0.0)
+    view = PilotView(track.corners_world_m.numpy(), track.arena_min_m.numpy(), track.arena_max_m.numpy(), params)
+    # first person 3 m before gate a (centre (0, -4, 2), passed along +x) and 0.5 m to its right, looking along +x
+    eye = np.array([-3.0, -4.5, 2.0])
+    assert view.show(eye, np.eye(3), next_gate=0) < 0.2
+    pixels = view.pygame.surfarray.array3d(view.screen)  # [width, height, 3]
+    corner = track.corners_world_m[0, 0].numpy()  # top-left: 1.25 m left of the eye, 0.75 m above, 3 m ahead
+    np.testing.assert_allclose(corner, [0.0, -3.25, 2.75], atol=1e-6)
+    # focal 160 px (90 deg over 320 px): u = 160 - 160 * 1.25 / 3 = 93.3, v = 120 - 160 * 0.75 / 3 = 80
+    def gate_near(u: int, v: int) -> bool:
+        return bool((pixels[u - 2:u + 3, v - 2:v + 3].reshape(-1, 3) == NEXT_GATE).all(axis=1).any())
+    assert gate_near(93, 80) and gate_near(173, 80) and gate_near(93, 160)  # top-right: 0.25 m right; bottom-left: 0.75 m below
+    assert not gate_near(227, 80) and not gate_near(133, 120)  # nothing mirrored; the opening is empty
+    view.close()
+
+    pilot = HumanPilot(env, load_profile(PROFILE), ScriptedSticks(STICKS),
+                       view=PilotView(track.corners_world_m.numpy(), track.arena_min_m.numpy(),
+                                      track.arena_max_m.numpy(), ViewParams(width_px=320, height_px=240)))
+    inputs = ControllerInput(obs, env.state, env.next_gate, env.t_s)
+    pilot.present(inputs)
+    assert pilot.view.frames == 1
+    pilot.view.pygame.event.post(pilot.view.pygame.event.Event(pilot.view.pygame.QUIT))
+    pilot.view.last_frame_s = -1.0
+    with pytest.raises(StickLostError, match="closed the view"):
+        pilot.present(inputs)
+    pilot.close()
