@@ -14,6 +14,11 @@ the tiny loop, replayed through the simulator and the human controller's stick f
   the time until the SDK has handed the data on. The viewer (another process) decodes and draws
   later, so this too is a lower bound.
 
+- ``pygame-session``: the flight loop's own order at 100 Hz paced to the wall clock — the human
+  controller's ``act`` on the recorded sticks, the simulator's step, then ``HumanPilot.present``
+  (the view, as workers.flight calls it); latency = from the step returning the new state to the
+  frame presented; frames per second = frames drawn over the session's wall time.
+
 One JSON line per method and camera (frames, P50 / P99 / max milliseconds, frames per second it
 could sustain), with the code version, machine and load (benchmarks.context).
 """
@@ -90,6 +95,56 @@ def bench_pygame(samples, track, camera: str, width: int, height: int) -> dict:
                    video_driver=os.environ.get("SDL_VIDEODRIVER", ""))
 
 
+def bench_session(track_path: Path, camera: str, width: int, height: int, steps: int, *, view_on: bool = True) -> dict:
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    import torch
+
+    from controllers.base import ControllerInput
+    from controllers.human.config import ViewParams
+    from controllers.human.controller import HumanPilot
+    from controllers.human.profile import load_profile
+    from controllers.human.sticks import ScriptedSticks
+    from controllers.human.view import PilotView
+    from sim.config import RacingConfig
+    from sim.env import RacingEnv
+
+    torch.set_num_threads(1)
+    env = RacingEnv(RacingConfig(track=str(track_path), laps=1, max_time_s=60.0, physics={"control_hz": 100.0}), num_envs=1, seed=0)
+    track = env.track
+    view = PilotView(track.corners_world_m.numpy(), track.arena_min_m.numpy(), track.arena_max_m.numpy(),
+                     ViewParams(camera=camera, width_px=width, height_px=height)) if view_on else None
+    pilot = HumanPilot(env, load_profile(REPO_ROOT / "examples" / "pilots" / "gamepad.yaml"),
+                       ScriptedSticks(STICKS, on_end="hold"), view=view)
+    obs = env.reset(seed=0)
+    period_s, latencies, misses = 0.01, [], 0
+    started = deadline = time.perf_counter()
+    for _ in range(steps):
+        result = env.step(pilot.act(ControllerInput(obs, env.state, env.next_gate, env.t_s)))
+        obs = result.observation
+        state_at = time.perf_counter()
+        frames = view.frames if view_on else 0
+        pilot.present(ControllerInput(obs, env.state, env.next_gate, env.t_s))
+        if view_on and view.frames > frames:
+            latencies.append(time.perf_counter() - state_at)
+        if bool(result.terminated[0] | result.truncated[0]):
+            obs = env.reset(seed=0)
+        deadline += period_s
+        late = time.perf_counter() - deadline
+        if late > 0:
+            misses += 1
+        else:
+            time.sleep(-late)
+    wall_s = time.perf_counter() - started
+    pilot.close()
+    if not view_on:
+        return {"benchmark": "pilot_view", "method": "no-view-session", "control_hz": 100.0, "steps": steps,
+                "deadline_misses": misses, "wall_s": round(wall_s, 3)}
+    line = summary("pygame-session", latencies, camera=camera, width_px=width, height_px=height, control_hz=100.0,
+                   steps=steps, deadline_misses=misses, wall_s=round(wall_s, 3))
+    line["fps"] = round(len(latencies) / wall_s, 1)
+    return line
+
+
 def bench_foxglove(samples, port: int) -> dict:
     import aiohttp
     import foxglove
@@ -160,13 +215,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=600)
     parser.add_argument("--width", type=int, default=960)
     parser.add_argument("--height", type=int, default=540)
-    parser.add_argument("--methods", default="pygame,foxglove,rerun")
+    parser.add_argument("--methods", default="pygame,pygame-session,foxglove,rerun")
     args = parser.parse_args(argv)
     samples, track = states(args.frames)
     methods = args.methods.split(",")
     if "pygame" in methods:
         for camera in ("chase", "fpv"):
             emit(bench_pygame(samples, track, camera, args.width, args.height))
+    if "pygame-session" in methods:
+        emit(bench_session(TRACK, "chase", args.width, args.height, args.frames, view_on=False))  # the loop alone
+        emit(bench_session(TRACK, "chase", args.width, args.height, args.frames))
     if "foxglove" in methods:
         from tests.processes import free_ports
 
