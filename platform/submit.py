@@ -368,7 +368,8 @@ def _finish(console: Console, store: Storage, spec: Spec, experiment_id: str, re
         elif isinstance(job, FlightJob):
             for s in summaries.values():
                 if s.get("kind") == "flight" and s.get("job") == job.name:
-                    console.print(f"flight {s['task_id']}: {s['outcome']}, laps {s['laps_s']}, "
+                    reason = f" ({s['stop_reason']})" if s.get("stop_reason") else ""
+                    console.print(f"flight {s['task_id']}: {s['outcome']}{reason}, laps {s['laps_s']}, "
                                   f"{s['deadline_misses']} deadline misses", highlight=False)
     table = _summary_table(spec, {k: v for k, v in summaries.items() if v.get("kind") == "evaluate"})
     if table is not None:
