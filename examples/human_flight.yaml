@@ -11,7 +11,7 @@
 #
 # The recorded file flies one lap of the tiny loop (tests/data/tiny_loop.yaml). A lost stick
 # (unplugged, frozen, NaN, end of a recording, the window closed) ends the session with outcome
-# "safety: stick lost". Add `record: runs/sticks/me.csv` to params to keep the sticks you flew.
+# "safety: stick lost". Add `record: true` to params to keep the sticks you flew (beside the MCAP file).
 experiment: human-session
 track: tests/data/tiny_loop.yaml
 jobs:

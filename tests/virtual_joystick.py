@@ -38,6 +38,7 @@ def sdl_library() -> ctypes.CDLL | None:
                 lib.SDL_JoystickDetachVirtual.argtypes = [ctypes.c_int]
                 lib.SDL_JoystickIsVirtual.argtypes = [ctypes.c_int]
                 lib.SDL_NumJoysticks.restype = ctypes.c_int
+                lib.SDL_JoystickUpdate.argtypes = []
                 return lib
     return None
 
@@ -55,6 +56,9 @@ class VirtualJoystick:
             raise RuntimeError("SDL_JoystickAttachVirtual failed")
         self.handle = self.sdl.SDL_JoystickOpen(self.device_index)  # axes are set through an open handle
         self.attached = True
+        for axis in range(axes):  # SDL starts a virtual game controller's trigger axes (4, 5) at -32768
+            self.sdl.SDL_JoystickSetVirtualAxis(self.handle, axis, 0)
+        self.sdl.SDL_JoystickUpdate()
         self.pygame.event.pump()
 
     def set_axis(self, axis: int, value: float) -> None:

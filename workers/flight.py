@@ -12,6 +12,9 @@ A human pilot's lost stick (``controllers.human.sticks.StickLostError`` raised b
 removed, frozen or reading garbage, the recording ended, the view closed) ends the session with
 outcome ``safety: stick lost`` and the reason in ``stop_reason``: a stand-in for the safety
 supervisor's failsafe (issue 18), which will hover and land instead of stopping the simulation.
+A controller may also have ``present(inputs)`` (called after each command is sent, with the new
+state: a human pilot's view), ``save_recording(path)`` (a human pilot's sticks, written beside the
+session's MCAP file as ``session.sticks.csv``) and ``close()``.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from controllers.registry import CONTROLLERS
 from datasets.indexer import index_run, publish_run
 from datasets.provenance import code_version
 from datasets.storage import Storage
+from datasets.writer import rollout_path
 from sim.config import RacingConfig
 from sim.env import RacingEnv
 from sim.task import CrashReason
@@ -99,14 +103,17 @@ def run_flight(flight: dict[str, Any], storage_root: str, experiment_id: str, po
         # crashes and the finish are race events already; a stopped session ends with a timeout event
         logger.end([0], outcome=["" if outcome.startswith(("finished", "crash")) else "timeout"])
         logger.close()
-        close = getattr(controller, "close", None)  # a human pilot's window, device and recording
+        save_recording = getattr(controller, "save_recording", None)  # a human pilot's sticks, beside the MCAP
+        sticks_file = None if save_recording is None else save_recording(
+            rollout_path(root, experiment_id, flight["task_id"], "session").with_suffix(".sticks.csv"))
+        close = getattr(controller, "close", None)  # a human pilot's window and device
         if close is not None:
             close()
     rows = index_run(root, experiment_id, flight["task_id"]).telemetry_rows
     publish_run(store, experiment_id, flight["task_id"])
     return {
         "task_id": flight["task_id"], "job": flight["job"], "controller": controller.name, "outcome": outcome,
-        "stop_reason": stop_reason,
+        "stop_reason": stop_reason, "sticks_file": "" if sticks_file is None else str(sticks_file),
         "laps_s": laps, "steps": steps, "wall_s": time.monotonic() - started, "deadline_misses": misses,
         "worst_late_ms": worst_late_s * 1e3, "rows_indexed": rows, "node_id": node_id(),
         "started_unix_s": started_unix_s, "ended_unix_s": time.time(),

@@ -6,7 +6,7 @@
       params:
         profile: examples/pilots/gamepad.yaml          # the pilot's YAML profile (controllers.human.profile)
         sticks: {source: joystick}                     # or {source: scripted, path: tests/data/tiny_lap_sticks.csv}
-        record: runs/sticks/mck.csv                    # optional: keep the sticks flown, as a stick file
+        record: true                                   # optional: keep the sticks flown, as a stick file
         view: {camera: chase}                          # or fpv; null: no window
 
 Paths are relative to the directory the job runs in (the repository root, as for policy checkpoints).
@@ -60,8 +60,11 @@ class HumanParams(_Strict):
     pilot: str | None = None
     """Overrides the profile's pilot name in logs (None: the profile's)."""
     sticks: StickSourceParams = StickSourceParams()
-    record: str | None = None
-    """Write the sticks the session flew to this stick file (CSV, or NPZ by its suffix) when it ends."""
+    record: bool | str = False
+    """Keep the sticks the session flew as a stick file when it ends: true, beside the session's MCAP
+    file (``logs/<experiment>/<run>/<rollout>.sticks.csv``, uploaded with the logs); a path, there
+    instead (CSV, or NPZ by its suffix; relative to the job's working directory, which on Ray is a
+    copy of the repository: give an absolute path)."""
     view: ViewParams | None = ViewParams()
 
     @field_validator("profile")

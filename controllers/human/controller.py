@@ -12,8 +12,10 @@ the next command will be computed from (``benchmarks/pilot_view.py``: about a mi
 A flight loop that does not call ``present`` simply shows no frames.
 
 A lost stick (controllers.human.sticks.StickLostError) propagates out of ``act``: the flight loop's
-failsafe trigger. ``close()`` saves a recording and closes the window; ``pilot`` is the pilot's
-name for the logs (``pilot_kind: human`` comes from the type's registration).
+failsafe trigger. ``save_recording(default_path)`` writes the sticks flown (when the params ask for
+it; the flight loop passes a path beside the session's MCAP file), ``close()`` releases the source
+and the window; ``pilot`` is the pilot's name for the logs (``pilot_kind: human`` comes from the
+type's registration).
 """
 
 from __future__ import annotations
@@ -47,8 +49,10 @@ def command_of_sticks(sticks: Sticks, profile: PilotProfile, collective_max_mps2
 
 class HumanPilot:
     def __init__(self, env, profile: PilotProfile, source: StickSource, *, name: str = "human",
-                 pilot: str | None = None, view=None) -> None:
-        self.env, self.profile, self.source, self.view = env, profile, source, view
+                 pilot: str | None = None, view=None, record: bool | str = False) -> None:
+        self.env, self.profile, self.view = env, profile, view
+        self.source: StickSource = RecordingSticks(source) if record else source
+        self.record = record
         self.name = name
         self.pilot = pilot or profile.pilot
         self.last_sticks: Sticks | None = None
@@ -78,6 +82,12 @@ class HumanPilot:
         if self.view.quit_requested:
             raise StickLostError("the pilot closed the view", t_s=float(inputs.t_s[0]))
 
+    def save_recording(self, default_path: str | Path) -> Path | None:
+        """Write the sticks read so far (None when not recording or nothing was read)."""
+        if not self.record or not isinstance(self.source, RecordingSticks) or not self.source.samples:
+            return None
+        return self.source.save(default_path if self.record is True else Path(self.record))
+
     def close(self) -> None:
         try:
             self.source.close()
@@ -87,16 +97,12 @@ class HumanPilot:
 
 
 def open_source(params: HumanParams, profile: PilotProfile) -> StickSource:
-    """The stick source the params name (a joystick is opened now), wrapped in a recorder if asked."""
+    """The stick source the params name (a joystick is opened now)."""
     if params.sticks.source == "scripted":
-        source: StickSource = ScriptedSticks(params.sticks.path, on_end=params.sticks.on_end)
-    else:
-        from controllers.human.joystick import JoystickSticks
+        return ScriptedSticks(params.sticks.path, on_end=params.sticks.on_end)
+    from controllers.human.joystick import JoystickSticks
 
-        source = JoystickSticks(profile)
-    if params.record:
-        source = RecordingSticks(source, Path(params.record))
-    return source
+    return JoystickSticks(profile)
 
 
 def prepare(request: ControllerRequest) -> PreparedController:
@@ -113,6 +119,6 @@ def prepare(request: ControllerRequest) -> PreparedController:
             track = env.track
             view = PilotView(track.corners_world_m.cpu().numpy(), track.arena_min_m.cpu().numpy(),
                              track.arena_max_m.cpu().numpy(), params.view, title=f"{request.name}: {profile.pilot}")
-        return HumanPilot(env, profile, source, name=request.name, pilot=params.pilot, view=view)
+        return HumanPilot(env, profile, source, name=request.name, pilot=params.pilot, view=view, record=params.record)
 
     return PreparedController(build=build)

@@ -157,11 +157,11 @@ class ScriptedSticks:
 
 
 class RecordingSticks:
-    """Wraps a live source and keeps every sample it reads; ``save(path)`` writes the stick file
-    (also called by ``close`` when ``path`` was given)."""
+    """Wraps a source and keeps every sample it reads (one per race time); ``save(path)`` writes them
+    as a stick file."""
 
-    def __init__(self, source: StickSource, path: str | Path | None = None) -> None:
-        self.source, self.path = source, None if path is None else Path(path)
+    def __init__(self, source: StickSource) -> None:
+        self.source = source
         self.samples: list[Sticks] = []
 
     def read(self, t_s: float) -> Sticks:
@@ -174,8 +174,4 @@ class RecordingSticks:
         return save_sticks(path, self.samples)
 
     def close(self) -> None:
-        try:
-            if self.path is not None and self.samples:
-                self.save(self.path)
-        finally:
-            self.source.close()
+        self.source.close()

@@ -85,10 +85,17 @@ def test_a_frozen_joystick_ends_a_session_through_pygame(tmp_path):
     profile.write_text((REPO_ROOT / "examples" / "pilots" / "gamepad.yaml").read_text()
                        .replace("stale_after_s: null", "stale_after_s: 0.3"))
     spec, data = load_spec(SPEC, overrides=["jobs.session.controller.params.view=null",
-                                            f"jobs.session.controller.params.profile={profile}"])
+                                            f"jobs.session.controller.params.profile={profile}",
+                                            "jobs.session.controller.params.record=true"])
     (flight,) = make_plan(spec, "frozen", data=data, source=str(SPEC)).flights
     with _virtual_joystick() as device:
-        device.set_axis(1, -0.2)  # a little over half throttle, then nothing moves
+        device.set_axis(1, -0.2)  # a little over half throttle (axis 1 inverted), then nothing moves
         summary = run_flight(asdict(flight), str(tmp_path / "store"), "frozen", {})
     assert summary["outcome"] == "safety: stick lost"
     assert "no stick motion" in summary["stop_reason"] and 0.3 < summary["wall_s"] < 1.5
+    # the sticks flown, beside the session's MCAP file: what the virtual device held, every step
+    sticks_file = tmp_path / "store" / "logs" / "frozen" / flight.task_id / "session.sticks.csv"
+    assert summary["sticks_file"] == str(sticks_file)
+    flown = load_sticks(sticks_file)
+    assert len(flown) == summary["steps"] and np.all(flown[:, 1:4] == 0.0)  # the read that found it frozen raised
+    np.testing.assert_allclose(flown[:, 4], 0.5 + 0.5 * round(0.2 * 32767) / 32768, atol=1e-12)

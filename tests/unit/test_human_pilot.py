@@ -158,10 +158,12 @@ def test_the_scripted_source_replays_a_recording_exactly(tmp_path):
 
 
 def test_recording_a_source_writes_what_it_read(tmp_path):
-    recorded = RecordingSticks(ScriptedSticks(STICKS), tmp_path / "again.csv")
+    recorded = RecordingSticks(ScriptedSticks(STICKS))
     times = load_sticks(STICKS)[:, 0]
     for t in times:
         recorded.read(t)
+        recorded.read(t)  # one sample per race time
+    recorded.save(tmp_path / "again.csv")
     recorded.close()
     np.testing.assert_array_equal(load_sticks(tmp_path / "again.csv"), load_sticks(STICKS))
 
