@@ -31,25 +31,39 @@ def _flight(sticks: str, *extra: str) -> dict:
     return asdict(flight)
 
 
+def _capture(errors: list[BaseException], function, *args) -> None:
+    try:
+        function(*args)
+    except BaseException as exc:  # noqa: BLE001 - reported by the test's thread
+        errors.append(exc)
+
+
 def _sql(root, sql: str) -> list[dict]:
     return run_query(connect(root), sql).to_pylist()
 
 
-@pytest.mark.slow  # the session is paced to the wall clock (7.2 s of lap) and the kept policy flies split_s (~5-15 s)
-def test_a_scripted_stick_session_lands_in_pilot_comparison_beside_a_policy_and_the_baseline(tmp_path):
-    from tests.logged import fly_logged
+@pytest.mark.slow  # the session is paced to the wall clock (7.2 s of lap) while the kept policy flies split_s beside it
+def test_a_scripted_stick_session_lands_in_pilot_comparison_beside_a_policy_and_the_baseline(tmp_path, logged_storage):
+    import shutil
+    import threading
+
     from tests.unit.test_ingest import _fly_policy
 
     root = tmp_path / "store"
+    shutil.copytree(logged_storage[0] / "logs", root / "logs")  # the baseline's laps of the tiny loop (shared fixture)
+    # the policy's lap of split_s is flown while the paced session sleeps between its deadlines
+    policy_error: list[BaseException] = []
+    policy = threading.Thread(target=_capture, args=(policy_error, _fly_policy, root), daemon=True)
+    policy.start()
     summary = run_flight(_flight(str(STICKS)), str(root), "human-session", {})
+    policy.join(120)
+    assert not policy.is_alive() and not policy_error, policy_error
     assert summary["outcome"] == "finished" and summary["stop_reason"] == ""
     assert len(summary["laps_s"]) == 1 and 6.5 < summary["laps_s"][0] < 8.0  # the baseline's lap, flown from sticks
-    fly_logged(root, "baseline-eval", "tiny", n=1, laps=1)
-    _fly_policy(root)
     index(root)
 
     table = {(r["track"], r["pilot"]): r for r in _sql(root, "SELECT * FROM pilot_comparison")}
-    assert set(table) == {("tiny", "demo-pilot"), ("tiny", "baseline"), ("split_s", "ppo")}
+    assert set(table) == {("tiny", "demo-pilot"), ("tiny", "baseline"), ("split_s", "ppo")}  # "drop" never finishes a lap
     human = table[("tiny", "demo-pilot")]
     assert human["pilot_kind"] == "human" and human["laps"] == 1
     assert human["best_lap_s"] == pytest.approx(summary["laps_s"][0], abs=0.011)  # laps timed from the race start

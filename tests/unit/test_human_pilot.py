@@ -212,7 +212,8 @@ def test_no_joystick_is_a_lost_stick():
 
     pygame = init_pygame_joysticks()
     pygame.event.pump()
-    assert pygame.joystick.get_count() == 0  # CI machines have none; the virtual ones are unplugged after use
+    if pygame.joystick.get_count():  # CI machines have none (the tests' virtual ones are unplugged after use)
+        pytest.skip("a joystick is connected to this machine")
     with pytest.raises(StickLostError, match="no joystick connected"):
         JoystickSticks(load_profile(PROFILE))
 
