@@ -162,6 +162,7 @@ BUILTINS = (
                    description="model predictive contouring control along the planned path (progress vs. contouring error)"),
     ControllerType("human", config="controllers.human.config:HumanParams", pilot_kind="human",
                    prepare="controllers.human.controller:prepare",
+                   signals=("stick_roll", "stick_pitch", "stick_yaw", "stick_throttle"),
                    description="a pilot's sticks (pygame joystick or a recorded stick file) in rate mode: Betaflight rates and "
                                "throttle curve from the pilot's profile; logged with the profile's pilot name"),
 )

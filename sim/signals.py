@@ -173,6 +173,11 @@ TELEMETRY = SignalSet([
     Signal("tracking_error_m", ("tracking_error_m",), "m", "world", description="distance to the tracked reference point"),
     Signal("contouring_error_m", ("contouring_error_m",), "m", "world", description="MPCC: distance normal to the path"),
     Signal("lag_error_m", ("lag_error_m",), "m", "world", description="MPCC: distance along the path behind the progress"),
+    # a human pilot's sticks (controllers/human), normalised after the profile's calibration and deadband
+    Signal("stick_roll", ("stick_roll",), "", description="roll stick in [-1, 1] (+1: roll right)"),
+    Signal("stick_pitch", ("stick_pitch",), "", description="pitch stick in [-1, 1] (+1: forward, nose down)"),
+    Signal("stick_yaw", ("stick_yaw",), "", description="yaw stick in [-1, 1] (+1: yaw right, clockwise from above)"),
+    Signal("stick_throttle", ("stick_throttle",), "", description="throttle stick in [0, 1], before the throttle curve"),
 ])  # fmt: skip
 """The standard telemetry signals (the ``telemetry`` table's columns, in this order)."""
 

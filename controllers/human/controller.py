@@ -56,6 +56,8 @@ class HumanPilot:
         self.name = name
         self.pilot = pilot or profile.pilot
         self.last_sticks: Sticks | None = None
+        self.diagnostics: dict[str, np.ndarray] = {}
+        """The sticks of the last ``act`` as the type's signals (stick_roll, ...), logged into telemetry."""
 
     def reset(self, mask: Tensor | None = None) -> None:
         return None
@@ -67,6 +69,8 @@ class HumanPilot:
         params = self.env.params
         command = command_of_sticks(sticks, self.profile, float(params.collective_max_mps2[0]))
         n = inputs.t_s.shape[0]
+        self.diagnostics = {"stick_roll": np.full(n, sticks.roll), "stick_pitch": np.full(n, sticks.pitch),
+                            "stick_yaw": np.full(n, sticks.yaw), "stick_throttle": np.full(n, sticks.throttle)}
         command_t = torch.as_tensor(command, dtype=params.rate_limit_radps.dtype).expand(n, 4)
         return command_to_action(params, command_t)
 

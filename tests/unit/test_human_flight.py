@@ -72,6 +72,15 @@ def test_a_scripted_stick_session_lands_in_pilot_comparison_beside_a_policy_and_
     assert rollout["controller"] == "human" and rollout["experiment_id"] == "human-session"
     (lap,) = _sql(root, "SELECT * FROM laps WHERE pilot = 'demo-pilot'")
     assert lap["lap_index"] == 0 and lap["complete"]
+    # the sticks flown are in the index at full rate, as the recording holds them (float32 columns)
+    rows = _sql(root, "SELECT step, stick_roll, stick_pitch, stick_yaw, stick_throttle FROM telemetry "
+                      "WHERE pilot = 'demo-pilot' AND step > 0 ORDER BY step")
+    recorded = load_sticks(STICKS).astype(np.float32)
+    flown = np.array([[r["stick_roll"], r["stick_pitch"], r["stick_yaw"], r["stick_throttle"]] for r in rows], np.float32)
+    assert len(rows) == summary["steps"] == len(recorded)
+    np.testing.assert_array_equal(flown, recorded[:, 1:])
+    baseline_sticks = _sql(root, "SELECT count(stick_roll) AS n FROM telemetry WHERE pilot = 'baseline'")[0]["n"]
+    assert baseline_sticks == 0  # NULL for pilots without sticks
 
 
 def test_a_lost_stick_ends_the_session_with_its_reason(tmp_path):
