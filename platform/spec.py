@@ -227,6 +227,15 @@ class EvaluateJob(_Strict):
             raise ValueError(f"controller names must be unique, got {names}")
         return self
 
+    @field_validator("controllers")
+    @classmethod
+    def _no_humans(cls, value: list[ControllerSpec]) -> list[ControllerSpec]:
+        humans = [c.name for c in value if CONTROLLERS.get(c.kind).pilot_kind == "human"]
+        if humans:
+            raise ValueError(f"controller {humans[0]!r} is a human pilot: humans fly flight jobs (one drone, in real "
+                             "time), not Monte-Carlo evaluations")
+        return value
+
     @property
     def delays_s(self) -> list[float]:
         return list(self.delay_s) if isinstance(self.delay_s, list) else [self.delay_s]

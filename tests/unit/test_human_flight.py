@@ -82,6 +82,17 @@ def test_a_scripted_stick_session_lands_in_pilot_comparison_beside_a_policy_and_
     baseline_sticks = _sql(root, "SELECT count(stick_roll) AS n FROM telemetry WHERE pilot = 'baseline'")[0]["n"]
     assert baseline_sticks == 0  # NULL for pilots without sticks
 
+    # platform.replay overlays the human's lap with the policy's
+    from platform import replay
+    from tests.unit.test_replay import read_rrd
+
+    (policy_lap,) = _sql(root, "SELECT lap_id FROM lap_times WHERE pilot = 'ppo'")
+    out = tmp_path / "overlay.rrd"
+    assert replay.main(["--storage", str(root), "--lap", lap["lap_id"], "--lap", policy_lap["lap_id"], "--save", str(out)]) == 0
+    chunks = read_rrd(out)
+    for pilot, controller, lap_id in (("demo-pilot", "human", lap["lap_id"]), ("ppo", "ppo", policy_lap["lap_id"])):
+        assert f"/world/laps/{pilot}/{controller}/{replay.entity_name(lap_id)}/drone" in chunks
+
 
 def test_a_lost_stick_ends_the_session_with_its_reason(tmp_path):
     table = load_sticks(STICKS)

@@ -124,6 +124,24 @@ def test_a_spec_with_a_bad_profile_names_both_files(tmp_path):
     assert f"{bad}:8: rates.roll.expo" in message
 
 
+def test_humans_fly_flight_jobs_only(tmp_path):
+    from platform.spec import load_spec
+
+    spec = tmp_path / "eval.yaml"
+    spec.write_text(f"""\
+experiment: x
+jobs:
+  - kind: evaluate
+    name: mc
+    controllers:
+      - {{name: base, type: baseline}}
+      - {{name: me, type: human, params: {{profile: {PROFILE}}}}}
+""")
+    with pytest.raises(BadInputError, match="'me' is a human pilot: humans fly flight jobs") as caught:
+        load_spec(spec)
+    assert f"{spec}:6: jobs.0.controllers: controller 'me'" in str(caught.value)
+
+
 def test_calibration_maps_raw_axes_piecewise_with_deadband_and_inversion():
     axis = AxisMap(axis=0, min=-0.8, center=0.1, max=0.9, deadband=0.1)
     raw = np.array([-0.8, -0.35, 0.1, 0.14, 0.5, 0.9, 1.0])
