@@ -48,6 +48,8 @@ def command_of_sticks(sticks: Sticks, profile: PilotProfile, collective_max_mps2
 
 
 class HumanPilot:
+    """A pilot's sticks as a Controller: ``act`` reads the source, ``present`` draws the view."""
+
     def __init__(self, env, profile: PilotProfile, source: StickSource, *, name: str = "human",
                  pilot: str | None = None, view=None, record: bool | str = False) -> None:
         self.env, self.profile, self.view = env, profile, view
