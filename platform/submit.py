@@ -372,7 +372,8 @@ def _finish(console: Console, store: Storage, spec: Spec, experiment_id: str, re
                     why = (f", failsafe {failsafe['reason']} at {failsafe['t_s']:.2f} s ({failsafe.get('detail', '')}) -> "
                            f"{failsafe['response']}" if failsafe else "")
                     checks = f", pre-flight: {'; '.join(s['preflight'])}" if s.get("preflight") else ""
-                    console.print(f"flight {s['task_id']}: {s['outcome']}, laps {s['laps_s']}, "
+                    reason = f" ({s['stop_reason']})" if s.get("stop_reason") else ""
+                    console.print(f"flight {s['task_id']}: {s['outcome']}{reason}, laps {s['laps_s']}, "
                                   f"{s.get('deadline_misses', 0)} deadline misses in {s.get('steps', 0)} cycles{why}{checks}",
                                   highlight=False)
     table = _summary_table(spec, {k: v for k, v in summaries.items() if v.get("kind") == "evaluate"})

@@ -179,6 +179,11 @@ TELEMETRY = SignalSet([
     Signal("link_latency_ms", ("link_latency_ms",), "ms", description="flight: half the last TIMESYNC round trip"),
     Signal("state_age_ms", ("state_age_ms",), "ms", description="flight: age of the vehicle state the cycle used"),
     Signal("deadline_missed", ("deadline_missed",), "", dtype="int64", description="flight: 1 if the cycle overran its period"),
+    # a human pilot's sticks (controllers/human), normalised after the profile's calibration and deadband
+    Signal("stick_roll", ("stick_roll",), "", description="roll stick in [-1, 1] (+1: roll right)"),
+    Signal("stick_pitch", ("stick_pitch",), "", description="pitch stick in [-1, 1] (+1: forward, nose down)"),
+    Signal("stick_yaw", ("stick_yaw",), "", description="yaw stick in [-1, 1] (+1: yaw right, clockwise from above)"),
+    Signal("stick_throttle", ("stick_throttle",), "", description="throttle stick in [0, 1], before the throttle curve"),
 ])  # fmt: skip
 """The standard telemetry signals (the ``telemetry`` table's columns, in this order)."""
 

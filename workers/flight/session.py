@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from controllers.base import ControllerInput
+from controllers.human.sticks import StickLostError
 from controllers.registry import CONTROLLERS
 from datasets.provenance import code_version
 from datasets.storage import Storage
@@ -166,61 +167,15 @@ def fly_session(flight: dict[str, Any], root: Path, experiment_id: str, policies
             summary["virtual_drone_pid"] = virtual.pid
         build, env_config = make_controller(flight["controller"], env_config, policies, root / "references")
         env = RacingEnv(env_config, num_envs=1, seed=flight["seed"])
-        controller = build(env)
-        summary["controller"] = controller.name
-        kind = controller_type(flight["controller"])
-        period_s = env.control_dt_s  # the job's rate_hz, or the rate a trained policy flies at
-        summary["rate_hz"] = 1.0 / period_s
-        obs = env.reset(seed=flight["seed"])
-        params, quad0, race = env.params, env.state, env.race
-        driver.collective_max_mps2 = float(params.collective_max_mps2[0])
-        supervisor = Supervisor(config, env.track.arena_min_m.double().numpy(), env.track.arena_max_m.double().numpy())
-        # warm-up on the simulated start while the link comes up, through the loop's own calls (so a
-        # compiled policy or bookkeeping compiles here, for the inputs the loop gives it, not in the
-        # first cycle); then once more on the measured state, timed for the pre-flight check
-        race_fn = functools.partial(measured_race_step, env.rules)
-        if flight.get("compile"):
-            race_fn = torch.compile(race_fn, dynamic=False)
-        warm_up(race_fn, controller, params, quad0, race, int(flight.get("warmup_calls", 5)))
         try:
-            driver.wait_heartbeat(drone.get("connect_timeout_s", 30.0))
-            link_alive = True
-        except LinkLostError:
-            link_alive = False
-        state = driver.state
-        quad = measured_quad(state, quad0, quad0.command_history[:, 0]) if state.complete else quad0
-        inputs = ControllerInput(_observe(env, quad, race), quad, race.next_gate, race.t_s)
-        timed = []
-        with torch.inference_mode():  # the first calls on the measured state; their median is checked,
-            for _ in range(5):        # so one preemption of a busy machine does not ground the flight
-                t0 = time.perf_counter()
-                controller.act(inputs)
-                timed.append(time.perf_counter() - t0)
-        controller.reset()
-        first_call_s = float(np.median(timed))
-        problems = supervisor.preflight(link_alive=link_alive, battery_v=state.battery_voltage_v, p_world_m=state.p_world_m,
-                                        first_call_s=first_call_s, period_s=period_s)
-        summary["first_call_ms"], summary["first_calls_ms"] = timed[0] * 1e3, [round(t * 1e3, 3) for t in timed]
-        if problems:
-            summary.update(outcome="preflight_failed", preflight=problems, ended_unix_s=time.time())
+            controller = build(env)
+        except StickLostError as lost:  # a human pilot's joystick is not there: nothing takes off
+            summary.update(outcome="preflight_failed", preflight=[f"pilot sticks: {lost.reason}"], stop_reason=lost.reason)
             return summary
-        logger = rollout_logger(root, experiment_id, flight["task_id"], ["session"], env, controller, kind="flight",
-                                controller_type=kind, seeds=[flight["seed"]], attachments_json=json.dumps(flight, indent=1),
-                                code=code_version(flight), state_signals=MEASURED_SIGNALS, telemetry=measured_telemetry,
-                                loop_signals=LOOP_SIGNALS, flush_every_s=0.25)
-        summary["logged"] = True
-        live = _live_server(flight.get("live") or {}, logger)
         try:
-            hover = float(quad0.command_history[0, 0, 0])
-            driver.start_offboard(hover, stream_s=drone.get("setpoint_stream_s", 0.5),
-                                  timeout_s=drone.get("offboard_timeout_s", 5.0))
-            Loop(flight, env, controller, driver, supervisor, logger, config, period_s,
-                 kill_file(root, experiment_id, flight["task_id"]), summary, race_fn).run(quad, race, obs)
+            return _fly_with(controller, flight, env, driver, drone, config, root, experiment_id, summary)
         finally:
-            logger.close()
-            if live is not None:
-                live.stop()
-        return summary
+            _close_controller(controller, root, experiment_id, flight["task_id"], summary)
     finally:
         summary.setdefault("outcome", "aborted")
         summary["ended_unix_s"] = time.time()
@@ -228,6 +183,84 @@ def fly_session(flight: dict[str, Any], root: Path, experiment_id: str, policies
         if virtual is not None:
             virtual.stop()
         summary["link_texts"] = driver.texts[-10:]
+
+
+def _close_controller(controller: object, root: Path, experiment_id: str, task_id: str, summary: dict[str, Any]) -> None:
+    """A human pilot's sticks, saved beside the session's MCAP file, then its device and window closed."""
+    save_recording = getattr(controller, "save_recording", None)
+    if save_recording is not None:
+        path = save_recording(root / "logs" / experiment_id / task_id / "session.sticks.csv")
+        summary["sticks_file"] = "" if path is None else str(path)
+    close = getattr(controller, "close", None)
+    if close is not None:
+        close()
+
+
+def _fly_with(controller: object, flight: dict[str, Any], env: RacingEnv, driver: MavlinkDriver, drone: dict[str, Any],
+              config: SafetyConfig, root: Path, experiment_id: str, summary: dict[str, Any]) -> dict[str, Any]:
+    """Warm up, check, connect and fly ``controller`` (fly_session's part once the controller exists)."""
+    summary["controller"] = controller.name
+    kind = controller_type(flight["controller"])
+    period_s = env.control_dt_s  # the job's rate_hz, or the rate a trained policy flies at
+    summary["rate_hz"] = 1.0 / period_s
+    obs = env.reset(seed=flight["seed"])
+    params, quad0, race = env.params, env.state, env.race
+    driver.collective_max_mps2 = float(params.collective_max_mps2[0])
+    supervisor = Supervisor(config, env.track.arena_min_m.double().numpy(), env.track.arena_max_m.double().numpy())
+    # warm-up on the simulated start while the link comes up, through the loop's own calls (so a
+    # compiled policy or bookkeeping compiles here, for the inputs the loop gives it, not in the
+    # first cycle); then once more on the measured state, timed for the pre-flight check
+    race_fn = functools.partial(measured_race_step, env.rules)
+    if flight.get("compile"):
+        race_fn = torch.compile(race_fn, dynamic=False)
+    try:
+        warm_up(race_fn, controller, params, quad0, race, int(flight.get("warmup_calls", 5)))
+    except StickLostError as lost:
+        summary.update(outcome="preflight_failed", preflight=[f"pilot sticks: {lost.reason}"], stop_reason=lost.reason)
+        return summary
+    try:
+        driver.wait_heartbeat(drone.get("connect_timeout_s", 30.0))
+        link_alive = True
+    except LinkLostError:
+        link_alive = False
+    state = driver.state
+    quad = measured_quad(state, quad0, quad0.command_history[:, 0]) if state.complete else quad0
+    inputs = ControllerInput(_observe(env, quad, race), quad, race.next_gate, race.t_s)
+    timed = []
+    try:
+        with torch.inference_mode():  # the first calls on the measured state; their median is checked,
+            for _ in range(5):        # so one preemption of a busy machine does not ground the flight
+                t0 = time.perf_counter()
+                controller.act(inputs)
+                timed.append(time.perf_counter() - t0)
+    except StickLostError as lost:
+        summary.update(outcome="preflight_failed", preflight=[f"pilot sticks: {lost.reason}"], stop_reason=lost.reason)
+        return summary
+    controller.reset()
+    first_call_s = float(np.median(timed))
+    problems = supervisor.preflight(link_alive=link_alive, battery_v=state.battery_voltage_v, p_world_m=state.p_world_m,
+                                    first_call_s=first_call_s, period_s=period_s)
+    summary["first_call_ms"], summary["first_calls_ms"] = timed[0] * 1e3, [round(t * 1e3, 3) for t in timed]
+    if problems:
+        summary.update(outcome="preflight_failed", preflight=problems, ended_unix_s=time.time())
+        return summary
+    logger = rollout_logger(root, experiment_id, flight["task_id"], ["session"], env, controller, kind="flight",
+                            controller_type=kind, seeds=[flight["seed"]], attachments_json=json.dumps(flight, indent=1),
+                            code=code_version(flight), state_signals=MEASURED_SIGNALS, telemetry=measured_telemetry,
+                            loop_signals=LOOP_SIGNALS, flush_every_s=0.25)
+    summary["logged"] = True
+    live = _live_server(flight.get("live") or {}, logger)
+    try:
+        hover = float(quad0.command_history[0, 0, 0])
+        driver.start_offboard(hover, stream_s=drone.get("setpoint_stream_s", 0.5),
+                              timeout_s=drone.get("offboard_timeout_s", 5.0))
+        Loop(flight, env, controller, driver, supervisor, logger, config, period_s,
+             kill_file(root, experiment_id, flight["task_id"]), summary, race_fn).run(quad, race, obs)
+    finally:
+        logger.close()
+        if live is not None:
+            live.stop()
+    return summary
 
 
 def inference_copy(fields: tuple) -> tuple:
@@ -283,6 +316,8 @@ class Loop:
         """When Ctrl-C (SIGINT, or Ray's cancellation) last came."""
         self.response_sent_s: float | None = None
         self.laps: list[float] = []
+        self.present = getattr(controller, "present", None)
+        """A human pilot's view (controllers.human): drawn after each command is sent, never before."""
 
     # -- Ctrl-C and job cancellation: a flag the loop reads, never an exception in the middle of a cycle --
 
@@ -360,6 +395,8 @@ class Loop:
                         self.busy_since = time.monotonic()
                         try:
                             action = self.controller.act(ControllerInput(obs, quad, race.next_gate, race.t_s))
+                        except StickLostError as lost:  # a human pilot's sticks: unplugged, frozen, garbage, ended
+                            trigger = supervisor.trip("stick_lost", lost.reason)
                         except Exception as exc:  # noqa: BLE001 - any controller failure is the supervisor's
                             trigger = supervisor.trip("controller_error", f"{type(exc).__name__}: {exc}")
                         finally:
@@ -372,6 +409,11 @@ class Loop:
                         command = clip_command(params, task.action_to_command(params, last_action))
                         c = command[0].double().numpy()
                         driver.send_rates(float(c[0]), c[1:])
+                        if self.present is not None:  # a human pilot's view, drawn after the command is sent
+                            try:
+                                self.present(ControllerInput(obs, quad, race.next_gate, race.t_s))
+                            except StickLostError as lost:  # the pilot closed the view
+                                trigger = supervisor.trip("stick_lost", lost.reason)
                 except KeyboardInterrupt:  # where no handler could be installed (not the main thread)
                     trigger = supervisor.trip("kill", "Ctrl-C or job cancellation")
                     info = None
@@ -407,6 +449,7 @@ class Loop:
                 self.logger.event(0, "failsafe", int((trigger.t_monotonic_s - started) * 1e9), reason=trigger.reason,
                                   response=trigger.response, detail=trigger.detail)
             self.summary["failsafe"] = trigger.as_dict(started)
+            self.summary["stop_reason"] = f"{trigger.reason}: {trigger.detail}"
             self.respond(trigger.response, quad, command)
         else:
             self.respond(self.flight.get("safety", {}).get("on_end", "hover_land"), quad, command)

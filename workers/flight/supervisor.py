@@ -36,11 +36,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 TRIGGERS = ("geofence", "speed_limit", "stale_state", "link_loss", "deadline_misses", "controller_error",
-            "controller_nan", "controller_stall", "low_battery", "kill", "crash")
+            "controller_nan", "controller_stall", "stick_lost", "low_battery", "kill", "crash")
 RESPONSES = ("hover_land", "land", "disarm")
 DEFAULT_RESPONSES = {"geofence": "hover_land", "speed_limit": "hover_land", "stale_state": "land", "link_loss": "land",
                      "deadline_misses": "hover_land", "controller_error": "hover_land", "controller_nan": "hover_land",
-                     "controller_stall": "hover_land", "low_battery": "land", "kill": "disarm", "crash": "disarm"}
+                     "controller_stall": "hover_land", "stick_lost": "hover_land", "low_battery": "land", "kill": "disarm", "crash": "disarm"}
 
 
 @dataclass(frozen=True)

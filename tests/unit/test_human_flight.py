@@ -1,0 +1,143 @@
+"""A human session is a flight job like a policy's (issue 19): a recorded stick file flown by the
+``human`` controller through the flight stack (the virtual drone over UDP, the safety supervisor)
+lands in ``pilot_comparison`` as ``pilot_kind: human`` with the pilot's name, beside a policy and
+the baseline; a lost stick is the supervisor's ``stick_lost`` trigger, with its reason."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+
+from controllers.human.sticks import load_sticks, save_sticks
+from datasets.catalog import connect, run_query
+from datasets.indexer import index
+from platform.plan import make_plan
+from platform.spec import load_spec
+from tests.conftest import REPO_ROOT
+from workers.flight.session import run_flight
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+SPEC = REPO_ROOT / "examples" / "human_flight.yaml"
+STICKS = REPO_ROOT / "tests" / "data" / "tiny_loop_sticks.csv"
+
+
+def _flight(sticks: str, *extra: str) -> dict:
+    # the test is about the pilot's path, not this shared machine's deadlines (benchmarks.flight_loop is)
+    overrides = [f"jobs.session.controller.params.sticks={{source: scripted, path: {sticks}}}",
+                 "jobs.session.controller.params.view=null", "jobs.session.safety.max_consecutive_misses=100000", *extra]
+    spec, data = load_spec(SPEC, overrides=overrides)
+    (flight,) = make_plan(spec, "human-session-test", data=data, source=str(SPEC)).flights
+    return asdict(flight)
+
+
+def _capture(errors: list[BaseException], function, *args) -> None:
+    try:
+        function(*args)
+    except BaseException as exc:  # noqa: BLE001 - reported by the test's thread
+        errors.append(exc)
+
+
+def _rows_in(rows: np.ndarray, table: np.ndarray) -> bool:
+    """Every row of ``rows`` is a row of ``table`` (exactly)."""
+    return bool((rows[:, None, :] == table[None, :, :]).all(-1).any(-1).all())
+
+
+def _sql(root, sql: str) -> list[dict]:
+    return run_query(connect(root), sql).to_pylist()
+
+
+@pytest.mark.slow  # the session is paced to the wall clock (up to 7.2 s of recording) over the virtual drone
+def test_a_scripted_stick_session_is_indexed_as_a_human_beside_a_policy_and_the_baseline(tmp_path, logged_storage):
+    """The recorded sticks fly open loop through the real-time link: they completed the tiny loop's lap
+    in the in-process simulator they were recorded on, but over UDP with the virtual drone's timing
+    they drift off the lap (issue 19's note: a closed-loop scripted pilot is needed for a lap here).
+    What a human session must give, it gives: a flight rollout of pilot_kind human with the pilot's
+    name, its sticks in telemetry, its lap rows beside the policy's and the baseline's, replayable."""
+    import shutil
+
+    from tests.unit.test_ingest import _fly_policy
+
+    root = tmp_path / "store"
+    shutil.copytree(logged_storage[0] / "logs", root / "logs")  # the baseline's laps of the tiny loop (shared fixture)
+    _fly_policy(root)  # the policy's lap of split_s
+    summary = run_flight(_flight(str(STICKS)), str(root), "human-session", {})
+    assert summary["logged"] and summary["steps"] > 50, summary
+    index(root)
+
+    pilots = {(r["track"], r["pilot"], r["pilot_kind"]) for r in _sql(root, "SELECT DISTINCT track, pilot, pilot_kind FROM laps")}
+    assert {("tiny", "demo-pilot", "human"), ("tiny", "baseline", "scripted"), ("split_s", "ppo", "policy")} <= pilots
+    table = {(r["track"], r["pilot"]): r for r in _sql(root, "SELECT * FROM pilot_comparison")}
+    assert {("tiny", "baseline"), ("split_s", "ppo")} <= set(table)
+    if summary["laps_s"]:  # a lap flown: it is the human's row of the comparison, timed from the race start
+        assert table[("tiny", "demo-pilot")]["best_lap_s"] == pytest.approx(summary["laps_s"][0], abs=0.011)
+    (rollout,) = _sql(root, "SELECT * FROM rollouts WHERE pilot = 'demo-pilot'")
+    assert rollout["controller"] == "human" and rollout["experiment_id"] == "human-session"
+    assert rollout["kind"] == "flight" and rollout["pilot_kind"] == "human"
+    lap = _sql(root, "SELECT * FROM laps WHERE pilot = 'demo-pilot' ORDER BY lap_index")[0]
+    # the sticks flown are in the index at full rate, as the recording holds them (float32 columns)
+    rows = _sql(root, "SELECT step, stick_roll, stick_pitch, stick_yaw, stick_throttle FROM telemetry "
+                      "WHERE pilot = 'demo-pilot' AND step > 0 ORDER BY step")
+    recorded = load_sticks(STICKS).astype(np.float32)
+    flown = np.array([[r["stick_roll"], r["stick_pitch"], r["stick_yaw"], r["stick_throttle"]] for r in rows], np.float32)
+    # the session's cycles read the recording at their own (measured) times: each row is one of its samples
+    assert summary["steps"] <= len(rows) and len(rows) > 50
+    assert _rows_in(flown[: summary["steps"]], recorded[:, 1:])
+    baseline_sticks = _sql(root, "SELECT count(stick_roll) AS n FROM telemetry WHERE pilot = 'baseline'")[0]["n"]
+    assert baseline_sticks == 0  # NULL for pilots without sticks
+
+    # platform.replay overlays the human's lap with the policy's
+    from platform import replay
+    from tests.unit.test_replay import read_rrd
+
+    (policy_lap,) = _sql(root, "SELECT lap_id FROM lap_times WHERE pilot = 'ppo'")
+    out = tmp_path / "overlay.rrd"
+    assert replay.main(["--storage", str(root), "--lap", lap["lap_id"], "--lap", policy_lap["lap_id"], "--save", str(out)]) == 0
+    chunks = read_rrd(out)
+    for pilot, controller, lap_id in (("demo-pilot", "human", lap["lap_id"]), ("ppo", "ppo", policy_lap["lap_id"])):
+        assert f"/world/laps/{pilot}/{controller}/{replay.entity_name(lap_id)}/drone" in chunks
+
+
+def test_a_lost_stick_ends_the_session_with_its_reason(tmp_path):
+    table = load_sticks(STICKS)
+    short = save_sticks(tmp_path / "first-second.csv", table[table[:, 0] <= 1.0])  # the recording stops mid-air
+    record = tmp_path / "flown.npz"
+    summary = run_flight(_flight(str(short), f"jobs.session.controller.params.record={record}"),
+                         str(tmp_path / "store"), "lost", {})
+    assert summary["outcome"] == "failsafe: stick_lost"
+    assert summary["failsafe"]["reason"] == "stick_lost" and summary["failsafe"]["response"] == "hover_land"
+    assert "end of recording" in summary["stop_reason"] and summary["laps_s"] == []
+    assert 1.0 < summary["wall_s"] < 3.0 and summary["rows_indexed"] >= summary["steps"]
+    flown = load_sticks(record)  # the session recorded what it flew: the file's samples at its cycles' times
+    kept = table[table[:, 0] <= 1.0]
+    assert len(flown) > 50 and _rows_in(flown[:, 1:], kept[:, 1:]) and flown[-1, 0] <= 1.0 + 0.05
+    index(tmp_path / "store")
+    (rollout,) = _sql(tmp_path / "store", "SELECT * FROM rollouts")
+    assert rollout["pilot_kind"] == "human" and rollout["pilot"] == "demo-pilot"
+
+
+def test_a_frozen_joystick_ends_a_session_through_pygame(tmp_path):
+    from tests.unit.test_human_pilot import _virtual_joystick
+
+    profile = tmp_path / "rc.yaml"
+    profile.write_text((REPO_ROOT / "examples" / "pilots" / "gamepad.yaml").read_text()
+                       .replace("stale_after_s: null", "stale_after_s: 0.3"))
+    spec, data = load_spec(SPEC, overrides=["jobs.session.controller.params.view=null",
+                                            f"jobs.session.controller.params.profile={profile}",
+                                            "jobs.session.controller.params.record=true"])
+    (flight,) = make_plan(spec, "frozen", data=data, source=str(SPEC)).flights
+    with _virtual_joystick() as device:
+        device.set_axis(1, -0.2)  # a little over half throttle (axis 1 inverted), then nothing moves
+        summary = run_flight(asdict(flight), str(tmp_path / "store"), "frozen", {})
+    # frozen through the seconds of warm-up and link start: the pre-flight check grounds the drone
+    assert summary["outcome"] == "preflight_failed" and not summary["logged"]
+    assert "no stick motion" in summary["stop_reason"]
+    assert any("pilot sticks: no stick motion" in p for p in summary["preflight"])
+    # the sticks read before it was found frozen, beside where the session's MCAP file would be
+    sticks_file = tmp_path / "store" / "logs" / "frozen" / flight.task_id / "session.sticks.csv"
+    assert summary["sticks_file"] == str(sticks_file)
+    flown = load_sticks(sticks_file)
+    assert len(flown) >= 1 and np.all(flown[:, 1:4] == 0.0)
+    np.testing.assert_allclose(flown[:, 4], 0.5 + 0.5 * round(0.2 * 32767) / 32768, atol=1e-12)
