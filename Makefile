@@ -27,7 +27,7 @@ lint: $(STAMP)
 TEST_WORKERS ?= 2
 
 test: $(STAMP) lint
-	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile --durations=25
 
 test-unit: $(STAMP)
 	$(PY) -m pytest tests/unit

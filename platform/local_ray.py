@@ -22,14 +22,22 @@ where it keeps its files, and that it is always an instance of its own.
 - **Its own instance.** ``ray.init(address="local")``: without it Ray reads ``ray_current_cluster``
   in its temp dir and attaches to the cluster a ``ray start`` on this machine recorded there, or
   fails with a traceback when that cluster has died and left the file behind.
+- **Its own ports.** Every port Ray picks itself is free, but ``ray.init`` gives the dashboard
+  agent's HTTP server (its Jobs API) Ray's fixed default 52365 and offers no argument to change it
+  (``ray start`` has ``--dashboard-agent-listen-port``): a second embedded Ray on the machine —
+  another user's, a second terminal, a second test worker — found it taken and ran without that
+  server. :func:`own_agent_port` gives each embedded instance a free loopback port instead.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import socket
 import stat
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from sim.errors import BadInputError, InfrastructureError
@@ -106,3 +114,31 @@ def private_dir() -> Path:
     if stat.S_IMODE(info.st_mode) != 0o700:
         path.chmod(0o700)  # umask, or an older run's mode
     return path
+
+
+def free_loopback_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind((LOOPBACK, 0))
+        return int(probe.getsockname()[1])
+
+
+@contextlib.contextmanager
+def own_agent_port() -> Iterator[int]:
+    """While ``ray.init`` runs in this block, the node it starts gives its dashboard agent's HTTP
+    server a free loopback port rather than Ray's fixed 52365 (see the module's notes): the default
+    of ``RayParams.dashboard_agent_listen_port``, the one parameter ``ray.init`` does not pass on
+    (Ray 2.60), is replaced for the block and restored after it."""
+    from ray._private import parameter
+
+    init = parameter.RayParams.__init__
+    port = free_loopback_port()
+
+    def with_port(self, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        kwargs.setdefault("dashboard_agent_listen_port", port)
+        init(self, *args, **kwargs)
+
+    parameter.RayParams.__init__ = with_port
+    try:
+        yield port
+    finally:
+        parameter.RayParams.__init__ = init

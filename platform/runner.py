@@ -160,10 +160,11 @@ def start_ray(settings: RunSettings) -> dict[str, Any]:
         local_ray.check_token_auth()
         temp_dir = local_ray.ray_temp_dir()
         try:
-            ray.init(address="local", num_cpus=settings.num_cpus or os.cpu_count(), resources={"arena": 1},
-                     include_dashboard=settings.dashboard, dashboard_host=local_ray.LOOPBACK,
-                     _node_ip_address=local_ray.LOOPBACK, _temp_dir=str(temp_dir), runtime_env=runtime_env,
-                     log_to_driver=False, logging_level=logging.WARNING, configure_logging=True)
+            with local_ray.own_agent_port():
+                ray.init(address="local", num_cpus=settings.num_cpus or os.cpu_count(), resources={"arena": 1},
+                         include_dashboard=settings.dashboard, dashboard_host=local_ray.LOOPBACK,
+                         _node_ip_address=local_ray.LOOPBACK, _temp_dir=str(temp_dir), runtime_env=runtime_env,
+                         log_to_driver=False, logging_level=logging.WARNING, configure_logging=True)
         except Exception as exc:  # Ray raises bare Exceptions ("The current node timed out during startup")
             if ray.is_initialized():
                 ray.shutdown()

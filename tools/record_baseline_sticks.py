@@ -23,24 +23,14 @@ import torch
 
 from controllers.base import ControllerInput
 from controllers.baseline import BaselineConfig, BaselinePilot
+from controllers.human.autopilot import sticks_of_command
 from controllers.human.controller import HumanPilot
-from controllers.human.profile import PilotProfile, load_profile
-from controllers.human.rates import inverse_betaflight_rate, inverse_throttle_curve
-from controllers.human.sticks import ScriptedSticks, Sticks, save_sticks
+from controllers.human.profile import load_profile
+from controllers.human.sticks import ScriptedSticks, save_sticks
 from platform.plan import make_plan
 from platform.spec import load_spec
 from sim.config import RacingConfig
 from sim.env import RacingEnv
-
-
-def sticks_of_command(t_s: float, command: np.ndarray, profile: PilotProfile, collective_max_mps2: float) -> Sticks:
-    """The stick positions that command [collective_mps2, omega_body_radps (FLU)] under ``profile``."""
-    rates, limit = profile.rates, profile.rates.rate_limit_dps
-    roll = inverse_betaflight_rate(math.degrees(command[1]), **rates.roll.model_dump(), rate_limit_dps=limit)
-    pitch = inverse_betaflight_rate(math.degrees(command[2]), **rates.pitch.model_dump(), rate_limit_dps=limit)
-    yaw = inverse_betaflight_rate(-math.degrees(command[3]), **rates.yaw.model_dump(), rate_limit_dps=limit)
-    throttle = inverse_throttle_curve(command[0] / collective_max_mps2, profile.throttle.mid, profile.throttle.expo)
-    return Sticks(float(t_s), float(roll), float(pitch), float(yaw), float(throttle))
 
 
 def fly(env: RacingEnv, controller, seed: int, steps: int) -> tuple[list[float], list[np.ndarray]]:

@@ -28,17 +28,21 @@ class _Strict(BaseModel):
 
 
 class StickSourceParams(_Strict):
-    source: Literal["joystick", "scripted"] = "joystick"
+    source: Literal["joystick", "scripted", "autopilot"] = "joystick"
+    """joystick: a person's gamepad or transmitter; scripted: a stick file replayed (open loop);
+    autopilot: a robot at the sticks, the baseline pilot closed loop (controllers.human.autopilot)."""
     path: str | None = None
     """scripted: the stick file (CSV or NPZ of t_s, roll, pitch, yaw, throttle) replayed on race time."""
     on_end: Literal["lost", "hold"] = "lost"
     """scripted: what the end of the recording is: a lost stick (the failsafe) or the last sample held."""
+    lookahead_m: Annotated[float, Field(gt=0)] = 2.5
+    """autopilot: the baseline pilot's carrot distance along the track."""
 
     @model_validator(mode="after")
     def _path(self) -> StickSourceParams:
         if self.source == "scripted" and not self.path:
             raise ValueError("a scripted stick source needs path: (a stick file)")
-        if self.source == "joystick" and self.path:
+        if self.source != "scripted" and self.path:
             raise ValueError("path: is for a scripted stick source")
         return self
 

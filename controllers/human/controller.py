@@ -54,6 +54,8 @@ class HumanPilot:
                  pilot: str | None = None, view=None, record: bool | str = False) -> None:
         self.env, self.profile, self.view = env, profile, view
         self.source: StickSource = RecordingSticks(source) if record else source
+        self._observe = getattr(source, "observe", None)
+        """A source that sees the state (the autopilot) is shown it before each read."""
         self.record = record
         self.name = name
         self.pilot = pilot or profile.pilot
@@ -66,6 +68,8 @@ class HumanPilot:
 
     def act(self, inputs: ControllerInput) -> Tensor:
         t_s = float(inputs.t_s[0])
+        if self._observe is not None:
+            self._observe(inputs)
         sticks = self.source.read(t_s)
         self.last_sticks = sticks
         params = self.env.params
@@ -106,6 +110,8 @@ def open_source(params: HumanParams, profile: PilotProfile) -> StickSource:
     """The stick source the params name (a joystick is opened now)."""
     if params.sticks.source == "scripted":
         return ScriptedSticks(params.sticks.path, on_end=params.sticks.on_end)
+    if params.sticks.source == "autopilot":
+        return None  # made by build(env): it needs the env's track and drone
     from controllers.human.joystick import JoystickSticks
 
     return JoystickSticks(profile)
@@ -125,6 +131,10 @@ def prepare(request: ControllerRequest) -> PreparedController:
             track = env.track
             view = PilotView(track.corners_world_m.cpu().numpy(), track.arena_min_m.cpu().numpy(),
                              track.arena_max_m.cpu().numpy(), params.view, title=f"{request.name}: {profile.pilot}")
+        if params.sticks.source == "autopilot":
+            from controllers.human.autopilot import AutopilotSticks
+
+            source = AutopilotSticks(env, profile, lookahead_m=params.sticks.lookahead_m)
         return HumanPilot(env, profile, source, name=request.name, pilot=params.pilot, view=view, record=params.record)
 
     return PreparedController(build=build)

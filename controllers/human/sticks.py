@@ -9,8 +9,7 @@ returns what the pilot holds now; a scripted source returns the recorded sample 
 A source that can no longer say where the sticks are raises :class:`StickLostError` from ``read``
 (device unplugged, no motion for its stale time, values not finite or out of range, a recording
 that ran out). That is the failsafe trigger: the flight loop must stop flying the pilot's commands
-and hand the drone to the safety supervisor (workers.flight ends the session with
-``safety: stick lost``).
+and hand the drone to the safety supervisor (its ``stick_lost`` trigger: hover, then land).
 
 The stick file format (what recording writes and replay reads) is CSV with the header
 ``t_s,roll,pitch,yaw,throttle`` (floats written with repr, so a replay is bit-exact), or NPZ with

@@ -62,15 +62,29 @@ def is_loopback(ip: str) -> bool:
 @pytest.fixture(scope="module")
 def embedded(tmp_path_factory):
     """One embedded run in a hostile environment: the user's shell says ``RAY_AUTH_MODE=disabled``."""
-    base = _short_tmp()
+    base, beside_base = _short_tmp(), _short_tmp()
+    beside = None
     try:
+        # a second embedded run beside it at the same time (another user, another terminal): each has
+        # its own ports, the dashboard agent's HTTP server too (Ray's fixed default 52365 is not used)
+        beside = subprocess.Popen([sys.executable, "-m", "tests.integration.embedded_probe",
+                                   str(tmp_path_factory.mktemp("beside"))], cwd=REPO_ROOT, text=True,
+                                  env={**os.environ, "RAY_TMPDIR": str(beside_base)}, stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT)
         done, report = run_probe(tmp_path_factory.mktemp("storage"), {"RAY_AUTH_MODE": "disabled", "RAY_TMPDIR": str(base)})
+        beside_out = beside.communicate(timeout=400)[0]
+        line = next((ln for ln in beside_out.splitlines() if ln.startswith("PROBE ")), None)
+        assert line is not None, beside_out[-3000:]
+        report = None if report is None else {**report, "beside": json.loads(line.removeprefix("PROBE "))}
         assert report is not None, done.stdout[-3000:] + done.stderr[-3000:]
         gone = not any(psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
                        for pid in report["pids"])
         yield {**report, "base": str(base), "rc": done.returncode, "all_gone": gone}
     finally:
+        if beside is not None and beside.poll() is None:  # only the probe this fixture started, and what it started
+            kill([*descendants(beside.pid), psutil.Process(beside.pid)])
         shutil.rmtree(base, ignore_errors=True)
+        shutil.rmtree(beside_base, ignore_errors=True)
 
 
 def test_every_process_of_the_embedded_ray_listens_on_loopback_only(embedded):
@@ -88,6 +102,8 @@ def test_token_auth_cannot_be_switched_off_from_the_environment(embedded):
     client = embedded["unauthenticated_client"]
     assert not client["ran_task"], client["tail"]
     assert embedded["agent_jobs_api_status"] == 401  # the Jobs API of the dashboard agent wants the token
+    # ... also that of the embedded run started beside it, on a port of its own
+    assert embedded["beside"]["agent_jobs_api_status"] == 401
     assert embedded["auth_mode_env"] == "token"
 
 

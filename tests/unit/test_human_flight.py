@@ -24,9 +24,11 @@ SPEC = REPO_ROOT / "examples" / "human_flight.yaml"
 STICKS = REPO_ROOT / "tests" / "data" / "tiny_loop_sticks.csv"
 
 
-def _flight(sticks: str, *extra: str) -> dict:
+def _flight(sticks: str | None, *extra: str) -> dict:
+    """The example's session with a stick file replayed, or (None) the autopilot at the sticks."""
+    source = "{source: autopilot}" if sticks is None else f"{{source: scripted, path: {sticks}}}"
     # the test is about the pilot's path, not this shared machine's deadlines (benchmarks.flight_loop is)
-    overrides = [f"jobs.session.controller.params.sticks={{source: scripted, path: {sticks}}}",
+    overrides = [f"jobs.session.controller.params.sticks={source}",
                  "jobs.session.controller.params.view=null", "jobs.session.safety.max_consecutive_misses=100000", *extra]
     spec, data = load_spec(SPEC, overrides=overrides)
     (flight,) = make_plan(spec, "human-session-test", data=data, source=str(SPEC)).flights
@@ -49,13 +51,11 @@ def _sql(root, sql: str) -> list[dict]:
     return run_query(connect(root), sql).to_pylist()
 
 
-@pytest.mark.slow  # the session is paced to the wall clock (up to 7.2 s of recording) over the virtual drone
-def test_a_scripted_stick_session_is_indexed_as_a_human_beside_a_policy_and_the_baseline(tmp_path, logged_storage):
-    """The recorded sticks fly open loop through the real-time link: they completed the tiny loop's lap
-    in the in-process simulator they were recorded on, but over UDP with the virtual drone's timing
-    they drift off the lap (issue 19's note: a closed-loop scripted pilot is needed for a lap here).
-    What a human session must give, it gives: a flight rollout of pilot_kind human with the pilot's
-    name, its sticks in telemetry, its lap rows beside the policy's and the baseline's, replayable."""
+@pytest.mark.slow  # the session is paced to the wall clock (a 7-s lap) over the virtual drone
+def test_a_stick_session_lands_in_pilot_comparison_beside_a_policy_and_the_baseline(tmp_path, logged_storage):
+    """Sticks operated by the autopilot (closed loop, a robot at the sticks) fly a lap over the link;
+    the session is a flight rollout of pilot_kind human with the pilot's name, in pilot_comparison
+    beside the policy and the baseline, its sticks in telemetry as recorded, replayable."""
     import shutil
 
     from tests.unit.test_ingest import _fly_policy
@@ -63,28 +63,31 @@ def test_a_scripted_stick_session_is_indexed_as_a_human_beside_a_policy_and_the_
     root = tmp_path / "store"
     shutil.copytree(logged_storage[0] / "logs", root / "logs")  # the baseline's laps of the tiny loop (shared fixture)
     _fly_policy(root)  # the policy's lap of split_s
-    summary = run_flight(_flight(str(STICKS)), str(root), "human-session", {})
-    assert summary["logged"] and summary["steps"] > 50, summary
+    record = tmp_path / "flown.csv"
+    summary = run_flight(_flight(None, f"jobs.session.controller.params.record={record}"), str(root), "human-session", {})
+    assert summary["outcome"] == "finished" and summary["failsafe"] is None, summary
+    assert len(summary["laps_s"]) == 1 and 6.0 < summary["laps_s"][0] < 9.0  # about the baseline's lap
     index(root)
 
-    pilots = {(r["track"], r["pilot"], r["pilot_kind"]) for r in _sql(root, "SELECT DISTINCT track, pilot, pilot_kind FROM laps")}
-    assert {("tiny", "demo-pilot", "human"), ("tiny", "baseline", "scripted"), ("split_s", "ppo", "policy")} <= pilots
     table = {(r["track"], r["pilot"]): r for r in _sql(root, "SELECT * FROM pilot_comparison")}
-    assert {("tiny", "baseline"), ("split_s", "ppo")} <= set(table)
-    if summary["laps_s"]:  # a lap flown: it is the human's row of the comparison, timed from the race start
-        assert table[("tiny", "demo-pilot")]["best_lap_s"] == pytest.approx(summary["laps_s"][0], abs=0.011)
+    assert set(table) == {("tiny", "demo-pilot"), ("tiny", "baseline"), ("split_s", "ppo")}  # "drop" never finishes a lap
+    human = table[("tiny", "demo-pilot")]
+    assert human["pilot_kind"] == "human" and human["laps"] == 1
+    assert human["best_lap_s"] == pytest.approx(summary["laps_s"][0], abs=0.011)  # laps timed from the race start
+    assert table[("tiny", "baseline")]["pilot_kind"] == "scripted" and table[("split_s", "ppo")]["pilot_kind"] == "policy"
     (rollout,) = _sql(root, "SELECT * FROM rollouts WHERE pilot = 'demo-pilot'")
     assert rollout["controller"] == "human" and rollout["experiment_id"] == "human-session"
     assert rollout["kind"] == "flight" and rollout["pilot_kind"] == "human"
-    lap = _sql(root, "SELECT * FROM laps WHERE pilot = 'demo-pilot' ORDER BY lap_index")[0]
-    # the sticks flown are in the index at full rate, as the recording holds them (float32 columns)
+    (lap,) = _sql(root, "SELECT * FROM laps WHERE pilot = 'demo-pilot' AND complete")
+    # the sticks flown are in the index at full rate, as the session recorded them (float32 columns)
     rows = _sql(root, "SELECT step, stick_roll, stick_pitch, stick_yaw, stick_throttle FROM telemetry "
                       "WHERE pilot = 'demo-pilot' AND step > 0 ORDER BY step")
-    recorded = load_sticks(STICKS).astype(np.float32)
+    recorded = load_sticks(record).astype(np.float32)
     flown = np.array([[r["stick_roll"], r["stick_pitch"], r["stick_yaw"], r["stick_throttle"]] for r in rows], np.float32)
-    # the session's cycles read the recording at their own (measured) times: each row is one of its samples
-    assert summary["steps"] <= len(rows) and len(rows) > 50
-    assert _rows_in(flown[: summary["steps"]], recorded[:, 1:])
+    # one reading a cycle (the cycle that finds the lap finished sends no command and reads none);
+    # the recording's first samples are the pre-flight checks' readings at the start
+    assert abs(len(recorded) - summary["steps"]) <= 2 and len(rows) >= summary["steps"]
+    assert np.isfinite(flown).all() and np.ptp(flown[:, [0, 1, 3]], axis=0).min() > 0.05  # roll, pitch, throttle moved
     baseline_sticks = _sql(root, "SELECT count(stick_roll) AS n FROM telemetry WHERE pilot = 'baseline'")[0]["n"]
     assert baseline_sticks == 0  # NULL for pilots without sticks
 

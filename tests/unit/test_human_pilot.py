@@ -349,3 +349,34 @@ def test_the_view_projects_the_next_gate_where_the_pinhole_model_puts_it_and_clo
     with pytest.raises(StickLostError, match="closed the view"):
         pilot.present(inputs)
     pilot.close()
+
+
+def test_the_autopilot_at_the_sticks_commands_what_the_baseline_commands():
+    """The robot at the sticks: the baseline's command -> stick positions (inverse curves) -> back
+    through the profile gives the baseline's command (within the profile's reach)."""
+    from controllers.base import ControllerInput
+    from controllers.baseline import BaselineConfig, BaselinePilot
+    from controllers.human.autopilot import AutopilotSticks
+    from controllers.human.controller import command_of_sticks
+    from sim.config import RacingConfig
+    from sim.env import RacingEnv
+    from sim.task import action_to_command
+
+    profile = load_profile(REPO_ROOT / "examples" / "pilots" / "gamepad.yaml")
+    env = RacingEnv(RacingConfig(track=str(REPO_ROOT / "tests" / "data" / "tiny_loop.yaml")), num_envs=1, seed=0)
+    sticks = AutopilotSticks(env, profile)
+    baseline = BaselinePilot(env.track, env.drone, BaselineConfig(lookahead_m=2.5))  # the autopilot's default
+    obs = env.reset(seed=0)
+    collective_max = float(env.params.collective_max_mps2[0])
+    assert sticks.read(0.0).roll == 0.0 and 0.0 < sticks.read(0.0).throttle < 1.0  # before any state: hands off
+    moved = []
+    for _ in range(60):
+        inputs = ControllerInput(obs, env.state, env.next_gate, env.t_s)
+        sticks.observe(inputs)
+        read = sticks.read(float(env.t_s[0]))
+        action = baseline.act(inputs).clamp(-1, 1)  # a twin of the autopilot's pilot, called once a step as it is
+        expected = action_to_command(env.params, action)[0].double().numpy()
+        np.testing.assert_allclose(command_of_sticks(read, profile, collective_max), expected, rtol=1e-6, atol=1e-6)
+        moved.append((read.roll, read.pitch, read.throttle))
+        obs = env.step(action).observation
+    assert np.ptp(np.array(moved), axis=0).max() > 0.01
