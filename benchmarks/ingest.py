@@ -1,7 +1,7 @@
 """Ingest speed: ``python -m benchmarks.ingest --json``.
 
 Rows per second of ``platform.ingest``'s library path (read and check the file, write the MCAP
-file, index its run) for the largest real PX4 ULog of ``../shared/data/px4-ulog`` and for a
+file, index its run) for the largest real PX4 ULog of ``examples/logs/px4-ulog`` and for a
 schema-faithful "Race Against the Machine" CSV at 500 Hz (made by the tests' generator). Each
 format is imported ``--repeat`` times into a fresh storage root; a line per import, with the time
 split into reading the log, and writing plus indexing it. One JSON line each, with the code
@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="JSON lines (the default output)")
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--csv-seconds", type=float, default=60.0, help="length of the generated RAtM flight (500 Hz)")
-    parser.add_argument("--ulog", type=Path, default=REPO_ROOT.parent / "shared" / "data" / "px4-ulog" / "sample.ulg")
+    parser.add_argument("--ulog", type=Path, default=REPO_ROOT / "examples" / "logs" / "px4-ulog" / "sample.ulg")
     args = parser.parse_args(argv)
 
     from datasets.importers.base import ImportOptions

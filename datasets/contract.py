@@ -1,4 +1,4 @@
-"""The names of the MCAP contract (DESIGN.md), in a module that imports nothing heavy.
+"""The names of the MCAP contract (docs/ARCHITECTURE.md), in a module that imports nothing heavy.
 
 Readers (replay, the indexer's reader) take them from here; the writers re-export them.
 """

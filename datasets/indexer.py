@@ -1,4 +1,4 @@
-"""MCAP logs -> the Parquet index (DESIGN.md storage layout), rebuildable at any time.
+"""MCAP logs -> the Parquet index (docs/ARCHITECTURE.md storage layout), rebuildable at any time.
 
     <root>/index/<table>/experiment_id=<id>/run-<run_id>.parquet
 

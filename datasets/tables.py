@@ -1,4 +1,4 @@
-"""The Parquet tables of the index: their schemas (the SQL contract of DESIGN.md).
+"""The Parquet tables of the index: their schemas (the SQL contract of docs/ARCHITECTURE.md).
 
 The ``telemetry`` schema derives from the signal declarations (:mod:`sim.signals`). Telemetry
 values are stored as float32 (micrometres at 100 m, well below any sensor's noise) to

@@ -9,7 +9,7 @@ exactly those (its ``racing.Telemetry`` schema and its blocks) plus the ones the
 itself (``t_ns``, ``step``, ``lap_index``, ``speed_mps``), and a metadata record ``signals`` with
 their declarations.
 
-Channels of every rollout file (DESIGN.md, MCAP contract):
+Channels of every rollout file (docs/ARCHITECTURE.md, MCAP contract):
 
     /tf                      foxglove.FrameTransform (world -> base_link), every step (if the source has a pose)
     /drone/pose              foxglove.PoseInFrame, every step (if the source has a pose)
@@ -416,7 +416,7 @@ class RolloutWriter:
 
 
 def rollout_path(root: Path, experiment_id: str, run_id: str, rollout_id: str) -> Path:
-    """``<root>/logs/<experiment_id>/<run_id>/<rollout_id>.mcap`` (DESIGN.md storage layout)."""
+    """``<root>/logs/<experiment_id>/<run_id>/<rollout_id>.mcap`` (docs/ARCHITECTURE.md storage layout)."""
     for name, value in (("experiment_id", experiment_id), ("run_id", run_id), ("rollout_id", rollout_id)):
         if not value or os.sep in value or value.startswith("."):
             raise ValueError(f"{name} {value!r} cannot be a path component")

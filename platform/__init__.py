@@ -4,7 +4,7 @@ The user's command is ``python -m platform.submit``, so this package shadows the
 the same name that torch, ray, numpy and pytest import. To stay harmless it loads the stdlib
 ``platform.py`` from the stdlib directory *under the module name ``platform``* (so its classes keep
 ``__module__ == "platform"`` and pickle into processes that have the real stdlib module) and
-re-exports every attribute of it. See ../shared/DESIGN.md, "The platform name trap".
+re-exports every attribute of it. See docs/ARCHITECTURE.md (the platform name trap).
 
 Nothing that runs on a Ray worker may live in or import from ``platform.*``: workers boot with the
 stdlib module and cannot see this package.

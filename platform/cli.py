@@ -4,7 +4,7 @@
         console = cli.console()
         return cli.run(lambda: _main(argv, console), console)
 
-:func:`run` is the one place a CLI maps errors to exit codes (DESIGN.md, conventions): 0 success,
+:func:`run` is the one place a CLI maps errors to exit codes (docs/ARCHITECTURE.md, conventions): 0 success,
 2 bad input (:class:`~sim.errors.BadInputError`: a spec, an argument, a damaged file), 1 a failure
 while running (any other :class:`~sim.errors.RacingError`), 130 Ctrl-C. Consoles come from
 :func:`console`: markup and highlighting are off, so a value that looks like rich markup (a lap id,

@@ -2,7 +2,7 @@
 
 Only the driver lives here; everything that runs remotely is a plain function of ``workers/``
 wrapped with ``ray.remote`` at call time, and code is shipped with a ``working_dir`` that
-excludes ``/platform/`` (see DESIGN.md, the name trap), so workers import the stdlib ``platform``.
+excludes ``/platform/`` (see docs/ARCHITECTURE.md, the name trap), so workers import the stdlib ``platform``.
 """
 
 from __future__ import annotations

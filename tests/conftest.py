@@ -1,4 +1,4 @@
-"""Shared fixtures. Tests run with ``python -m pytest`` from the repository root (see DESIGN.md:
+"""Shared fixtures. Tests run with ``python -m pytest`` from the repository root (see docs/ARCHITECTURE.md:
 plain ``pytest`` would import the stdlib ``platform`` first)."""
 
 from __future__ import annotations

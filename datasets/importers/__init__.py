@@ -1,4 +1,4 @@
-"""Importers of real flight logs (DESIGN.md: importers are sources like any other).
+"""Importers of real flight logs (docs/ARCHITECTURE.md: importers are sources like any other).
 
 One module per format reads a file into an :class:`~datasets.importers.base.ImportedLog` (named
 signals in SI units, world ENU and body FLU, measured time since the log's first row), refusing a

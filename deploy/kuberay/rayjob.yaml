@@ -4,7 +4,7 @@
 # - this one, the job's, is the entrypoint's: its working dir must hold platform/ (the entrypoint is
 #   `python -m platform.submit`), so it does NOT exclude /platform/;
 # - the workers get the one the driver passes to ray.init (platform/runner.py: working_dir without
-#   /platform/, see DESIGN.md, the name trap), which replaces the job's for them because the driver
+#   /platform/, see docs/ARCHITECTURE.md, the name trap), which replaces the job's for them because the driver
 #   sets RAY_OVERRIDE_JOB_RUNTIME_ENV=1.
 apiVersion: ray.io/v1
 kind: RayJob

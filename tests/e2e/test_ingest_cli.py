@@ -5,18 +5,15 @@ from __future__ import annotations
 import subprocess
 import sys
 
-import pytest
-
 from tests.conftest import REPO_ROOT
 
-SHARED_ULOG = REPO_ROOT.parent / "shared" / "data" / "px4-ulog"
+ULOGS = REPO_ROOT / "examples" / "logs" / "px4-ulog"  # PX4's sample logs (BSD-3)
 
 
-@pytest.mark.skipif(not SHARED_ULOG.is_dir(), reason=f"the real PX4 logs are not at {SHARED_ULOG} (CI puts shared/ beside the clone)")
 def test_a_batch_of_real_logs_and_a_bad_one(tmp_path):
     bad = tmp_path / "broken.ulg"
     bad.write_bytes(b"ULog\x01\x12\x35" + b"\x00" * 64)  # a ULog magic and nothing behind it
-    logs = sorted(SHARED_ULOG.glob("*.ulg"))
+    logs = sorted(ULOGS.glob("*.ulg"))
     root = tmp_path / "store"
 
     def ingest(*files):

@@ -1,7 +1,6 @@
 """platform.ingest (issue 19): real flight logs into the same MCAP + index form as simulated rollouts.
 
-PX4 ULogs are the three real files in ``<repo>/../shared/data/px4-ulog`` (CI: a copy of shared/ beside
-the clone); RAtM and mocap CSVs are schema-faithful files made by ``tests/unit/ingest_files.py``.
+PX4 ULogs are PX4's three real sample logs kept in ``examples/logs/px4-ulog`` (BSD-3); RAtM and mocap CSVs are schema-faithful files made by ``tests/unit/ingest_files.py``.
 Expected values are computed here from the raw files (pyulog, the generating formulas), then
 compared with what the official mcap reader, pyarrow, polars and DuckDB read back.
 """
@@ -25,9 +24,7 @@ from tests.unit.ingest_files import MOCAP_MAPPING, ROLL_RAD, Circle, mocap_csv, 
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 TINY = REPO_ROOT / "tests" / "data" / "tiny_loop.yaml"
-SHARED_ULOG = REPO_ROOT.parent / "shared" / "data" / "px4-ulog"
-needs_ulog = pytest.mark.skipif(not (SHARED_ULOG / "sample_px4_events.ulg").is_file(),
-                                reason=f"the real PX4 logs are not at {SHARED_ULOG} (CI puts shared/ beside the clone)")
+ULOGS = REPO_ROOT / "examples" / "logs" / "px4-ulog"  # PX4's sample logs (BSD-3, their LICENSE.md beside them)
 
 
 def _sql(root: Path, sql: str) -> list[dict]:
@@ -54,11 +51,10 @@ def _telemetry(root: Path, rollout_id: str) -> pl.DataFrame:
 # -- PX4 ULog -------------------------------------------------------------------------------------------
 
 
-@needs_ulog
 def test_a_real_px4_log_imports_in_enu_flu_with_battery_and_throttle(tmp_path):
     from pyulog import ULog
 
-    source = SHARED_ULOG / "sample_px4_events.ulg"
+    source = ULOGS / "sample_px4_events.ulg"
     assert _run(source, "--format", "ulog", "--pilot", "px4-tester", "--storage", tmp_path) == 0
     ulog = ULog(str(source))
     topic = {d.name: d.data for d in ulog.data_list if d.multi_id == 0}
@@ -137,11 +133,10 @@ def test_a_real_px4_log_imports_in_enu_flu_with_battery_and_throttle(tmp_path):
     assert table.schema.field("voltage_v").metadata[b"unit"] == b"V" and table.num_rows == 622
 
 
-@needs_ulog
 def test_px4_pwm_outputs_are_normalised_with_the_logs_parameters(tmp_path):
     from pyulog import ULog
 
-    source = SHARED_ULOG / "sample_log_small.ulg"  # actuator_outputs only, PWM_MIN 950, PWM_MAX 2000
+    source = ULOGS / "sample_log_small.ulg"  # actuator_outputs only, PWM_MIN 950, PWM_MAX 2000
     assert _run(source, "--format", "ulog", "--pilot", "px4", "--storage", tmp_path) == 0
     ulog = ULog(str(source))
     out = next(d.data for d in ulog.data_list if d.name == "actuator_outputs" and d.multi_id == 0)

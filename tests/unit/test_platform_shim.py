@@ -1,4 +1,4 @@
-"""The ``platform`` package is a superset of the stdlib module (DESIGN.md, the name trap)."""
+"""The ``platform`` package is a superset of the stdlib module (docs/ARCHITECTURE.md, the name trap)."""
 
 from __future__ import annotations
 
