@@ -1,8 +1,8 @@
 """Processes and ports of the tests: only what a test started is ever signalled.
 
-Tests share their machine with other users' Ray clusters, so nothing here matches processes by
-name machine-wide (``pkill -f``, ``ray stop``): a test records the processes it started (the
-descendants of its own subprocess) and signals those PIDs only.
+Tests share their machine with other users' Ray clusters, so nothing here selects processes by a
+name or a command-line pattern: a test records the processes it started (its own subprocess and
+that subprocess's descendants) and signals those PIDs only.
 """
 
 from __future__ import annotations

@@ -106,12 +106,14 @@ class HumanPilot:
                 self.view.close()
 
 
-def open_source(params: HumanParams, profile: PilotProfile) -> StickSource:
-    """The stick source the params name (a joystick is opened now)."""
+def open_source(params: HumanParams, profile: PilotProfile, env: object) -> StickSource:
+    """The stick source the params name (a joystick is opened now; the autopilot flies ``env``'s track)."""
     if params.sticks.source == "scripted":
         return ScriptedSticks(params.sticks.path, on_end=params.sticks.on_end)
     if params.sticks.source == "autopilot":
-        return None  # made by build(env): it needs the env's track and drone
+        from controllers.human.autopilot import AutopilotSticks
+
+        return AutopilotSticks(env, profile, lookahead_m=params.sticks.lookahead_m)
     from controllers.human.joystick import JoystickSticks
 
     return JoystickSticks(profile)
@@ -123,7 +125,7 @@ def prepare(request: ControllerRequest) -> PreparedController:
 
     def build(env) -> HumanPilot:
         profile = load_profile(params.profile)
-        source = open_source(params, profile)
+        source = open_source(params, profile, env)
         view = None
         if params.view is not None:
             from controllers.human.view import PilotView
@@ -131,10 +133,6 @@ def prepare(request: ControllerRequest) -> PreparedController:
             track = env.track
             view = PilotView(track.corners_world_m.cpu().numpy(), track.arena_min_m.cpu().numpy(),
                              track.arena_max_m.cpu().numpy(), params.view, title=f"{request.name}: {profile.pilot}")
-        if params.sticks.source == "autopilot":
-            from controllers.human.autopilot import AutopilotSticks
-
-            source = AutopilotSticks(env, profile, lookahead_m=params.sticks.lookahead_m)
         return HumanPilot(env, profile, source, name=request.name, pilot=params.pilot, view=view, record=params.record)
 
     return PreparedController(build=build)

@@ -148,7 +148,7 @@ def test_the_embedded_ray_starts_its_own_instance_beside_a_ray_started_on_this_m
     env = {**os.environ, "RAY_TMPDIR": str(base), "RAY_AUTH_MODE": "token"}
     log = (base / "ray-start.log").open("w")
     # --block: the CLI stays up as the parent of every process of that Ray, so the test knows their
-    # PIDs (its descendants) and signals only those; never `ray stop` or a machine-wide match
+    # PIDs (its descendants) and signals only those, never processes picked by name
     head = subprocess.Popen([ray_cli, "start", "--head", "--block", f"--port={port}", "--num-cpus=0",
                              "--include-dashboard=false", f"--dashboard-agent-listen-port={_free_port()}",
                              "--disable-usage-stats", f"--temp-dir={base / 'ray'}"], env=env, stdout=log,

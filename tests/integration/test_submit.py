@@ -176,7 +176,7 @@ def test_a_killed_driver_resumes_without_losing_or_repeating_trials(tmp_path):
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    kill(wait_gone(started, timeout_s=10))  # any of them that left the group (never `ray stop`: other users' Ray)
+    kill(wait_gone(started, timeout_s=10))  # any of them that left the group, by PID (other users' Rays share the machine)
     exp = experiment_id(storage)
     before = {p.parent.name: p.stat().st_mtime for p in checkpoints.glob(f"{exp}/*/result.json")}
     iterations = {}
