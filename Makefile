@@ -21,13 +21,14 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(PY) -m ruff check .
 
-# Two pytest-xdist workers, one test file each at a time (module fixtures such as a Ray cluster are
-# started once): a serial run leaves one of the two cores idle most of the time (Ray start-ups, waits).
+# Two pytest-xdist workers: a serial run leaves one of the two cores idle most of the time (Ray
+# start-ups, waits). A test file runs on one worker (its module fixtures, such as a Ray cluster, start
+# once), except files marked `independent`, whose long tests are spread (tests/conftest.py).
 # TEST_WORKERS=0 runs in one process.
 TEST_WORKERS ?= 2
 
 test: $(STAMP) lint
-	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile --durations=25
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadgroup --durations=25
 
 test-unit: $(STAMP)
 	$(PY) -m pytest tests/unit

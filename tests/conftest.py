@@ -12,6 +12,15 @@ import torch
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist's ``--dist loadgroup`` (make test) a test file runs on one worker, so its
+    module fixtures (a Ray cluster, an indexed store) are built once; files marked ``independent``
+    are spread test by test over the workers (their tests are long and share nothing)."""
+    for item in items:
+        if item.get_closest_marker("independent") is None and item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
+
+
 @pytest.fixture(autouse=True)
 def _deterministic_torch():
     torch.manual_seed(0)

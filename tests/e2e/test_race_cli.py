@@ -10,6 +10,8 @@ import pytest
 
 from tests.conftest import REPO_ROOT
 
+pytestmark = pytest.mark.independent
+
 
 def _run(*args):
     return subprocess.run([sys.executable, "-m", "platform.race", *args], capture_output=True, text=True, cwd=REPO_ROOT,

@@ -9,6 +9,8 @@ from sim.config import RacingConfig
 from sim.env import RacingEnv
 from workers.race import fly_races
 
+pytestmark = pytest.mark.independent
+
 
 @pytest.mark.slow
 @pytest.mark.parametrize("track", ["split_s", "marv_like"])

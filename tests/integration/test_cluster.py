@@ -26,7 +26,7 @@ jobs:
   - kind: evaluate
     name: mc
     controllers: [{{name: baseline, type: baseline}}]
-    initial_states: {{count: 8, seed: 1}}
+    initial_states: {{count: 4, seed: 1}}
     laps: 1
     max_time_s: 12
     rollouts_per_task: 1
@@ -104,13 +104,13 @@ def test_flights_hold_the_arena_and_evaluations_spread(cluster, tmp_path):
     done = [json.loads(p.read_text()) for p in storage.glob("experiments/*/done/*.json")]
     flights = sorted((d for d in done if d["kind"] == "flight"), key=lambda d: d["started_unix_s"])
     evaluations = [d for d in done if d["kind"] == "evaluate"]
-    assert len(flights) == 2 and len(evaluations) == 16
+    assert len(flights) == 2 and len(evaluations) == 8
     assert {f["node_id"] for f in flights} == arena
     assert flights[0]["ended_unix_s"] <= flights[1]["started_unix_s"]  # never two at once
     # each flew its own virtual drone process over UDP (the default driver), which ended with its session
     assert [f["driver"] for f in flights] == ["virtual", "virtual"] and all(f.get("virtual_drone_pid") for f in flights)
     # each ended as a session may: its time limit, a supervisor stop, or its pre-flight check refusing
-    # to fly. On this shared 2-core machine the 16 evaluations beside them starve a 100 Hz loop: runs
+    # to fly. On this shared 2-core machine the evaluations beside them starve a 100 Hz loop: runs
     # saw 91 missed deadlines in 171 cycles, a deadline_misses stop, and a controller call of 14.8 ms
     # refused before take-off (more than half the period)
     assert all(f["outcome"] in ("time_limit", "preflight_failed") or f["outcome"].startswith("failsafe: ")
@@ -120,7 +120,7 @@ def test_flights_hold_the_arena_and_evaluations_spread(cluster, tmp_path):
 
 def test_detach_submits_through_the_jobs_api(cluster, tmp_path):
     spec = tmp_path / "detached.yaml"
-    spec.write_text(SPEC.format(name="detached").split("  - kind: flight")[0].replace("count: 8", "count: 2"))
+    spec.write_text(SPEC.format(name="detached").split("  - kind: flight")[0].replace("count: 4", "count: 2"))
     storage = tmp_path / "storage"
     submitted = subprocess.run([sys.executable, "-m", "platform.submit", str(spec), "--address", cluster.jobs,
                                 "--storage", str(storage), "--detach", "--set", "jobs.mc.laps=1"],

@@ -8,6 +8,8 @@ import torch
 from sim.config import RacingConfig
 from sim.env import RacingEnv
 
+pytestmark = pytest.mark.independent
+
 
 def _trajectory(env, steps=50):
     env.reset(seed=0)

@@ -31,7 +31,7 @@ from tests.processes import kill
 from workers.flight import frames
 from workers.flight.mavlink_io import CMD_INJECT_FAULT, bound_port, mavlink, open_connection
 
-pytestmark = pytest.mark.slow  # each test starts a virtual drone process (2-5 s) and flies seconds in real time
+pytestmark = [pytest.mark.slow, pytest.mark.independent]  # each test starts a virtual drone process (2-5 s) and flies seconds in real time
 
 TINY = str(REPO_ROOT / "tests" / "data" / "tiny_loop.yaml")
 START_ENU = np.array([-4.0, -4.0, 1.5])  # tiny_loop's start, heading east

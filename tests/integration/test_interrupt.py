@@ -17,7 +17,7 @@ import pytest
 from tests.conftest import REPO_ROOT
 from tests.integration.test_embedded_ray import is_loopback
 
-pytestmark = [pytest.mark.ray, pytest.mark.slow]
+pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.independent]
 
 # the quickstart, shrunk: a long training of small batches that checkpoints every iteration, then the
 # evaluation that depends on it (the one that used to fail with "left no checkpoint")

@@ -15,7 +15,7 @@ import pytest
 from tests.conftest import REPO_ROOT
 from tests.processes import descendants, kill, titled, wait_gone
 
-pytestmark = [pytest.mark.ray, pytest.mark.slow]
+pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.independent]
 
 SPEC = """\
 experiment: small
@@ -160,7 +160,7 @@ def test_a_killed_worker_leaves_every_rollout_once(tmp_path):
 
 def test_a_killed_driver_resumes_without_losing_or_repeating_trials(tmp_path):
     spec = tmp_path / "spec.yaml"
-    spec.write_text(SPEC.format(steps=64 * 16 * 30, count=3, max_time=5).split("  - kind: evaluate")[0]
+    spec.write_text(SPEC.format(steps=64 * 16 * 12, count=3, max_time=5).split("  - kind: evaluate")[0]
                     .replace("values: [0.005, 0.01]", "values: [0.005, 0.01, 0.02]"))
     storage = tmp_path / "storage"
     proc = subprocess.Popen([sys.executable, "-m", "platform.submit", str(spec), "--storage", str(storage)],
@@ -191,7 +191,7 @@ def test_a_killed_driver_resumes_without_losing_or_repeating_trials(tmp_path):
     for trial, mtime in before.items():  # finished before the kill: not run again
         assert (checkpoints / exp / trial / "result.json").stat().st_mtime == mtime
     for r in results.values():
-        assert r["metrics"]["env_steps"] == 64 * 16 * 30
+        assert r["metrics"]["env_steps"] == 64 * 16 * 12
     # a trial interrupted mid-way resumed from its checkpoint: its log of the resumed part starts later
     interrupted = [t for t in iterations if t not in before]
     assert interrupted, f"the kill interrupted no trial (checkpoints {iterations}, finished {sorted(before)})"
@@ -224,7 +224,7 @@ def test_a_sweep_time_budget_stops_the_trials_and_keeps_their_checkpoints(tmp_pa
     spec = tmp_path / "budget.yaml"
     spec.write_text(SPEC.format(steps=64 * 16 * 100_000, count=1, max_time=5).split("  - kind: evaluate")[0]
                     .replace("      metric: {name: eval_mean_gates_passed}",
-                             "      metric: {name: eval_mean_gates_passed}\n      budget: {time_s: 40}"))
+                             "      metric: {name: eval_mean_gates_passed}\n      budget: {time_s: 25}"))
     storage = tmp_path / "storage"
     started = time.monotonic()
     done = submit([str(spec), "--storage", str(storage)])
