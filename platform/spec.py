@@ -308,8 +308,9 @@ class DroneDriver(_Strict):
 
 
 Response = Literal["hover_land", "land", "disarm"]
-Trigger = Literal["geofence", "speed_limit", "stale_state", "link_loss", "deadline_misses", "controller_error",
-                  "controller_nan", "controller_stall", "low_battery", "kill", "crash"]
+Trigger = Literal["geofence", "speed_limit", "stale_state", "link_loss", "deadline_misses", "loss_of_control",
+                  "controller_error", "controller_nan", "controller_stall", "stick_lost", "low_battery", "kill", "crash"]
+"""workers.flight.supervisor.TRIGGERS (a unit test keeps them equal)."""
 
 
 class SafetyLimits(_Strict):
@@ -325,8 +326,12 @@ class SafetyLimits(_Strict):
     """In flight: land when below this for battery_debounce_s."""
     battery_debounce_s: Annotated[float, Field(ge=0)] = 0.3
     stale_state_s: Annotated[float, Field(gt=0)] = 0.1
+    """The state in hand may be this old (by the vehicle's timestamps) while other messages arrive."""
     link_timeout_s: Annotated[float, Field(gt=0)] = 0.25
     max_consecutive_misses: Annotated[int, Field(ge=1)] = 25
+    max_rate_error_radps: Annotated[float, Field(gt=0)] = 7.0
+    rate_error_s: Annotated[float, Field(gt=0)] = 0.2
+    """loss_of_control: a body rate off its command by max_rate_error_radps for this long (a motor failure)."""
     stall_s: Annotated[float, Field(gt=0)] = 0.1
     """The watchdog: one controller call longer than this stops the flight."""
     hover_s: Annotated[float, Field(ge=0)] = 1.0

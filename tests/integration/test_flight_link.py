@@ -268,6 +268,41 @@ def test_a_weak_battery_lands_within_the_debounce(tmp_path):
     assert land["t_monotonic_s"] - failsafe["t_monotonic_s"] < 0.2
 
 
+def test_a_delay_spike_trips_stale_state_when_the_first_late_state_arrives(tmp_path):
+    # every message from the vehicle 0.2 s late: 0.2 s of silence (below the link timeout), then
+    # states that arrive on time but were measured 0.2 s before (above stale_state_s, 0.1 s)
+    summary, drone, race = fly(tmp_path, faults=[{"kind": "delay_spike", "at_s": 0.6, "magnitude": 0.2}])
+    failsafe = assert_logged(summary, race, "stale_state")
+    delay = failsafe["t_monotonic_s"] - fault_start(drone, "delay_spike")
+    assert 0.2 - PERIOD_S <= delay <= 0.2 + 2 * PERIOD_S + 0.05, delay  # the spike's delay + 1 cycle
+    age_ms = float(failsafe["detail"].split(" ms old")[0].rsplit(" ", 1)[1])  # "the state arrived N ms old"
+    assert 150 <= age_ms <= 300, failsafe["detail"]  # the state's age as its timestamp tells it
+    assert failsafe["response"] == "land" and "land" in summary["response"]["commands"]
+    assert any(e["kind"] == "mode" and e["mode"] == "land" for e in drone)  # our commands were not delayed
+
+
+def test_a_motor_failure_trips_loss_of_control_before_the_vehicle_falls_to_the_floor(tmp_path):
+    from datasets.reader import read_rollout
+
+    summary, drone, race = fly(tmp_path, faults=[{"kind": "motor_failure", "at_s": 0.6, "magnitude": 0}])
+    failsafe = assert_logged(summary, race, "loss_of_control")
+    failed = fault_start(drone, "motor_failure")
+    assert failsafe["t_monotonic_s"] - failed <= 0.45, failsafe  # ~0.1 s for the error to build + rate_error_s + 1 cycle
+    assert failsafe["response"] == "disarm" and summary["response"]["commands"][0] == "disarm"
+    assert any(e["kind"] == "disarmed" and "forced" in e["why"] for e in drone)
+    # the deadline from the cycle whose state first showed the error: rate_error_s + 1 cycle
+    data = read_rollout(tmp_path / "storage" / "logs" / "exp" / "s-000" / "session.mcap")
+    t = data.telemetry
+    flying = np.isfinite(t["loop_time_ms"])  # the loop's rows, not the failsafe phase's
+    t_s = t["t_ns"][flying] / 1e9
+    measured = np.stack([t[f"w{a}_radps"][flying] for a in "xyz"], 1)
+    commanded = np.stack([t[f"w{a}_cmd_radps"][flying] for a in "xyz"], 1)
+    error = np.abs(measured[1:] - commanded[:-1]).max(1)  # each row's rates against the command sent before
+    first = t_s[1:][np.argmax(error > 7.0)]
+    assert error.max() > 7.0 and 0.2 <= failsafe["t_s"] - first <= 0.2 + PERIOD_S + 0.005, (failsafe["t_s"], first)
+    assert t["pz_m"][flying].min() > 0.5  # still in the air when the motors were cut (1.5 m at the start)
+
+
 def test_a_raising_controller_trips_in_the_same_cycle(tmp_path):
     summary, drone, race = fly(tmp_path, mode="raise")
     failsafe = assert_logged(summary, race, "controller_error")

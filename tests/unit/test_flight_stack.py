@@ -109,8 +109,9 @@ def supervisor(**overrides) -> Supervisor:
 
 
 def nominal(now: float, **over) -> dict:
-    args = {"p_world_m": np.array([0.0, 0.0, 2.0]), "v_world_mps": np.zeros(3), "state_rx_s": now, "last_rx_s": now,
-            "battery_v": 16.0, "consecutive_misses": 0}
+    args = {"p_world_m": np.array([0.0, 0.0, 2.0]), "v_world_mps": np.zeros(3), "state_rx_s": now, "state_time_s": now,
+            "last_rx_s": now,
+            "battery_v": 16.0, "consecutive_misses": 0, "omega_body_radps": np.zeros(3), "rates_cmd_radps": np.zeros(3)}
     return {**args, **over}
 
 
@@ -124,14 +125,15 @@ def test_supervisor_triggers_and_their_responses():
     cases = [
         (dict(p_world_m=np.array([0.0, 0.0, 5.6])), "geofence"),  # the ceiling less the margin
         (dict(v_world_mps=np.array([31.0, 0.0, 0.0])), "speed_limit"),
-        (dict(last_rx_s=9.7, state_rx_s=9.7), "link_loss"),
-        (dict(state_rx_s=9.85), "stale_state"),  # other messages still arrive
+        (dict(last_rx_s=9.7, state_rx_s=9.7, state_time_s=9.7), "link_loss"),
+        (dict(state_rx_s=9.85, state_time_s=9.85), "stale_state"),  # other messages still arrive
+        (dict(state_time_s=9.8), "stale_state"),  # a state that arrived just now, measured 0.2 s before
         (dict(consecutive_misses=25), "deadline_misses"),
     ]
     for over, reason in cases:
         assert supervisor().check(10.0, **nominal(10.0, **over)).reason == reason, reason
     # nothing at all for less than the link timeout: not yet a trigger (a short gap of a lossy link)
-    assert supervisor().check(10.0, **nominal(10.0, last_rx_s=9.85, state_rx_s=9.85)) is None
+    assert supervisor().check(10.0, **nominal(10.0, last_rx_s=9.85, state_rx_s=9.85, state_time_s=9.84)) is None
     assert supervisor(responses={"link_loss": "disarm"}).check(10.0, **nominal(10.0, last_rx_s=9.0)).response == "disarm"
     nan = supervisor().check_command(np.array([0.0, math.nan, 0.0, 0.0]), 1.0)
     assert nan.reason == "controller_nan" and nan.response == "hover_land"
@@ -146,6 +148,55 @@ def test_low_battery_is_debounced():
     assert s.check(10.3, **nominal(10.3, battery_v=13.0)) is None
     trigger = s.check(10.61, **nominal(10.61, battery_v=13.0))
     assert trigger.reason == "low_battery" and trigger.response == "land"
+
+
+def test_loss_of_control_is_a_rate_error_held_for_rate_error_s():
+    s = supervisor(max_rate_error_radps=7.0, rate_error_s=0.2)
+    tumbling = dict(omega_body_radps=np.array([-9.0, 8.0, 0.5]), rates_cmd_radps=np.zeros(3))
+    assert s.check(10.0, **nominal(10.0, **tumbling)) is None
+    assert s.check(10.1, **nominal(10.1, omega_body_radps=np.array([9.0, 0.0, 0.0]),
+                                   rates_cmd_radps=np.array([10.0, 0.0, 0.0]))) is None  # a flip, followed: no error
+    assert s.check(10.15, **nominal(10.15, **tumbling)) is None  # the error began again
+    assert s.check(10.3, **nominal(10.3, **tumbling)) is None
+    trigger = s.check(10.36, **nominal(10.36, **tumbling))
+    assert trigger.reason == "loss_of_control" and trigger.response == "disarm" and "210 ms" in trigger.detail
+    # a rate step the vehicle has not followed yet, shorter than rate_error_s, is flying
+    s = supervisor()
+    for i in range(8):  # 80 ms of a 20 rad/s step's error
+        assert s.check(10 + 0.01 * i, **nominal(10 + 0.01 * i, omega_body_radps=np.array([-10.0 + 2.5 * i, 0, 0]),
+                                                rates_cmd_radps=np.array([10.0, 0, 0]))) is None
+    # not checked where the loop gives no command
+    assert supervisor(rate_error_s=0.01).check(10.0, **nominal(10.0, rates_cmd_radps=None,
+                                                                 omega_body_radps=np.full(3, 20.0))) is None
+
+
+def test_the_specs_triggers_are_the_supervisors():
+    from typing import get_args
+
+    from platform.spec import Trigger
+    from workers.flight.supervisor import DEFAULT_RESPONSES, TRIGGERS
+
+    assert set(get_args(Trigger)) == set(TRIGGERS) == set(DEFAULT_RESPONSES)
+
+
+def test_the_vehicle_clock_sees_a_delay_that_arrival_times_hide():
+    from workers.flight.driver import VehicleClock
+
+    clock = VehicleClock(drift_per_s=0.0)
+    boot = 1000.0  # our clock when the vehicle booted; messages sent every 10 ms, 1-3 ms on the way
+    rng = np.random.default_rng(0)
+    for i in range(100):
+        sent = 5.0 + 0.01 * i
+        assert clock.to_local(sent, boot + sent + rng.uniform(0.001, 0.003)) == pytest.approx(boot + sent, abs=0.003)
+    sent = 6.0  # a 0.2 s delay spike: the message arrives 0.2 s late, its age says so
+    assert (boot + sent + 0.2) - clock.to_local(sent, boot + sent + 0.2) == pytest.approx(0.2, abs=0.003)
+    assert clock.to_local(0.0, 1234.5) == 1234.5  # an unstamped message: its arrival
+    # a reboot (the vehicle's clock goes back) starts again
+    assert clock.to_local(0.5, 2000.0) == pytest.approx(2000.0)
+    drifting = VehicleClock(drift_per_s=1e-4)
+    drifting.to_local(1.0, 11.0)
+    # 100 s later a message 12 ms later than the first one was: 10 ms of it is the allowed drift
+    assert 111.012 - drifting.to_local(101.0, 111.012) == pytest.approx(0.002, abs=1e-5)
 
 
 def test_preflight_checks():

@@ -8,7 +8,9 @@
     driver.set_mode("hold" | "land"); driver.disarm()
 
 State comes from ODOMETRY, or LOCAL_POSITION_NED + ATTITUDE_QUATERNION; battery from
-BATTERY_STATUS or SYS_STATUS; frames are converted here, once (workers.flight.frames). Heartbeats
+BATTERY_STATUS or SYS_STATUS; frames are converted here, once (workers.flight.frames). The state's
+timestamp (ODOMETRY.time_usec, LOCAL_POSITION_NED.time_boot_ms) is mapped to our clock
+(VehicleClock), so the supervisor sees how old the state is, not only when it arrived. Heartbeats
 go out at 1 Hz and TIMESYNC requests at 10 Hz (their round trip is the link latency). The
 ``virtual`` driver is this one, connected to a virtual drone process (workers.flight.virtual_drone).
 Sends are locked: the supervisor's watchdog thread may command a failsafe while the loop is stuck.
@@ -55,6 +57,10 @@ class VehicleState:
     state_rx_s: float = -math.inf
     """When the last state message arrived (monotonic seconds)."""
     battery_rx_s: float = -math.inf
+    state_time_s: float = -math.inf
+    """When the vehicle measured that state, on our clock (monotonic seconds): its timestamp mapped
+    through the least-delayed message seen (VehicleClock); its arrival where the vehicle gives none.
+    ``now - state_time_s`` is the state's age, which a delayed link makes large and arrival times hide."""
 
     @property
     def complete(self) -> bool:
@@ -64,7 +70,36 @@ class VehicleState:
     def copy(self) -> VehicleState:
         return VehicleState(self.p_world_m.copy(), self.v_world_mps.copy(), self.q_world_from_body_xyzw.copy(),
                             self.omega_body_radps.copy(), self.battery_voltage_v, self.battery_current_a, self.armed,
-                            self.mode, self.state_rx_s, self.battery_rx_s)
+                            self.mode, self.state_rx_s, self.battery_rx_s, self.state_time_s)
+
+
+class VehicleClock:
+    """The vehicle's timestamps (time since its boot) on our monotonic clock.
+
+    The offset is the least (arrival - timestamp) seen: the least-delayed message is taken as
+    delayed by nothing, so a message's age is how much later it came than the best one did (a
+    constant delay present from the first message on is not seen; a spike is). The offset may grow
+    by ``drift_per_s`` a second (clocks drift: 100 ppm is ten times a crystal's), and starts again
+    when the vehicle's clock goes back (a reboot).
+    """
+
+    def __init__(self, drift_per_s: float = 1e-4) -> None:
+        self.drift_per_s = drift_per_s
+        self.offset_s = math.inf
+        self._last_vehicle_s = -math.inf
+        self._last_rx_s = -math.inf
+
+    def to_local(self, vehicle_s: float, rx_s: float) -> float:
+        """When a message stamped ``vehicle_s`` (vehicle seconds) that arrived at ``rx_s`` was sent, on our clock."""
+        if vehicle_s <= 0:  # not stamped
+            return rx_s
+        if vehicle_s < self._last_vehicle_s - 1.0:  # the vehicle rebooted
+            self.offset_s = math.inf
+        if math.isfinite(self.offset_s):
+            self.offset_s += self.drift_per_s * max(0.0, rx_s - self._last_rx_s)
+        self.offset_s = min(self.offset_s, rx_s - vehicle_s)
+        self._last_vehicle_s, self._last_rx_s = vehicle_s, rx_s
+        return vehicle_s + self.offset_s
 
 
 class Driver(Protocol):
@@ -109,6 +144,7 @@ class MavlinkDriver:
         self._next_heartbeat_s = 0.0
         self._next_timesync_s = 0.0
         self._have_odometry_s = -math.inf
+        self.clock = VehicleClock()
 
     # -- receiving ------------------------------------------------------------------------------------
 
@@ -149,10 +185,12 @@ class MavlinkDriver:
             s.q_world_from_body_xyzw = frames.q_enu_flu_from_ned_frd(q_ned)
             s.omega_body_radps = frames.frd_to_flu([msg.rollspeed, msg.pitchspeed, msg.yawspeed])
             s.state_rx_s = now
+            s.state_time_s = self.clock.to_local(msg.time_usec / 1e6, now)
         elif kind == "LOCAL_POSITION_NED" and now - self._have_odometry_s > 0.2:
             s.p_world_m = frames.ned_to_enu([msg.x, msg.y, msg.z])
             s.v_world_mps = frames.ned_to_enu([msg.vx, msg.vy, msg.vz])
             s.state_rx_s = now
+            s.state_time_s = self.clock.to_local(msg.time_boot_ms / 1e3, now)
         elif kind == "ATTITUDE_QUATERNION" and now - self._have_odometry_s > 0.2:
             s.q_world_from_body_xyzw = frames.q_enu_flu_from_ned_frd(frames.wxyz_to_xyzw([msg.q1, msg.q2, msg.q3, msg.q4]))
             s.omega_body_radps = frames.frd_to_flu([msg.rollspeed, msg.pitchspeed, msg.yawspeed])

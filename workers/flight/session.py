@@ -381,8 +381,11 @@ class Loop:
                     if bool(info.lap_completed[0] & info.lap_timed[0]):
                         self.laps.append(float(info.lap_time_s[0]))
                     trigger = supervisor.check(cycle_start, p_world_m=state.p_world_m, v_world_mps=state.v_world_mps,
-                                               state_rx_s=state.state_rx_s, last_rx_s=driver.last_rx_s,
-                                               battery_v=state.battery_voltage_v, consecutive_misses=consecutive)
+                                               state_rx_s=state.state_rx_s, state_time_s=state.state_time_s,
+                                               last_rx_s=driver.last_rx_s,
+                                               battery_v=state.battery_voltage_v, consecutive_misses=consecutive,
+                                               omega_body_radps=state.omega_body_radps,
+                                               rates_cmd_radps=command[0, 1:].double().numpy())
                     crash = int(info.crash_reason[0])
                     if crash and trigger is None:
                         trigger = supervisor.trip("crash", CrashReason(crash).label, cycle_start)
@@ -425,7 +428,7 @@ class Loop:
                 cycles += 1
                 if info is not None:
                     loop = {"loop_time_ms": (done - cycle_start) * 1e3, "loop_jitter_ms": jitter_s * 1e3,
-                            "link_latency_ms": driver.latency_s * 1e3, "state_age_ms": (polled - state.state_rx_s) * 1e3,
+                            "link_latency_ms": driver.latency_s * 1e3, "state_age_ms": (polled - state.state_time_s) * 1e3,
                             "deadline_missed": missed}
                     self._log(quad, command, out.reward, info, loop, cycle_start)
                 if trigger is not None:
@@ -534,5 +537,5 @@ class Loop:
 
         info = StepInfo(nan, n - 1, n, n, false, n - 1, nan, nan, nan, false, nan, false, n, false)
         loop = {"loop_time_ms": math.nan, "loop_jitter_ms": math.nan, "link_latency_ms": self.driver.latency_s * 1e3,
-                "state_age_ms": (now - self.driver.state.state_rx_s) * 1e3, "deadline_missed": 0}
+                "state_age_ms": (now - self.driver.state.state_time_s) * 1e3, "deadline_missed": 0}
         self._log(quad, command, torch.zeros(1), info, loop, now)

@@ -2,7 +2,9 @@
 
     supervisor = Supervisor(SafetyConfig(...), arena_min_m, arena_max_m)
     problems = supervisor.preflight(link_alive=..., battery_v=..., p_world_m=..., first_call_s=..., period_s=...)
-    trigger = supervisor.check(now_s, state, last_rx_s=..., consecutive_misses=...)   # each cycle
+    trigger = supervisor.check(now_s, p_world_m=..., v_world_mps=..., state_rx_s=..., state_time_s=...,
+                               last_rx_s=..., battery_v=..., consecutive_misses=..., omega_body_radps=...,
+                               rates_cmd_radps=...)
     supervisor.trip("controller_error", "ValueError: ...", now_s)                       # from the loop
     supervisor.start_watchdog(lambda: loop_alive_s, on_trip)                            # its own thread
 
@@ -11,15 +13,43 @@ tests check them):
 
     geofence         outside the arena box less margin_m                 1 cycle after the state shows it
     speed_limit      |v| above max_speed_mps                              1 cycle
-    stale_state      no new state for stale_state_s, other messages flowing  stale_state_s + 1 cycle
+    stale_state      no new state for stale_state_s, other messages       stale_state_s + 1 cycle
+                     flowing; or a state that arrived more than           a delay spike of d: d + 1 cycle
+                     stale_state_s after the vehicle measured it
     link_loss        nothing received for link_timeout_s                  link_timeout_s + 1 cycle
     deadline_misses  max_consecutive_misses deadlines missed in a row     that many cycles
+    loss_of_control  a body rate off its command by max_rate_error_radps  rate_error_s + 1 cycle after the
+                     for rate_error_s (a motor failure, a tumble)         error first shows
     controller_error the controller raised                                the same cycle
     controller_nan   non-finite command                                   the same cycle
     controller_stall one controller call longer than stall_s              stall_s + 10 ms (watchdog thread)
+    stick_lost       a human pilot's sticks cannot be known               the same cycle
     low_battery      below land_battery_v for battery_debounce_s          debounce + the battery stream's period
     kill             Ctrl-C, job cancellation, or a kill command          1 cycle (a command file: 5 cycles)
     crash            the race saw a crash (gate frame, floor)             1 cycle
+
+A state's delay comes from the vehicle's own timestamps (workers.flight.driver.VehicleClock), not
+from when it arrived: a link that delays every message (a radio's buffer, a congested Wi-Fi; the
+virtual drone's delay_spike) delivers states regularly that are old, which arrival times hide. The
+delay is measured when the loop reads the state, so it includes up to one loop period spent in the
+socket: keep stale_state_s above a period. While everything is silent the trigger is link_loss, at
+link_timeout_s: a delay spike of d between stale_state_s and link_timeout_s is first d of silence,
+then states d old, stale_state when the first late one is read (d + 1 cycle); a longer one is
+link_loss.
+
+loss_of_control is the racing form of PX4's failure detector: an attitude limit (FD_FAIL_R/P) or
+an altitude-loss limit would trip on every split-S, so the supervisor asks whether the vehicle
+still does what it is told, like Betaflight's crash detection (its gyro-error threshold is
+400 deg/s = 7 rad/s): a body rate off the one commanded the cycle before by more than
+max_rate_error_radps (7 rad/s), on any axis, for rate_error_s (0.2 s) in a row. In flight the
+error of a rate step lasts only the rate loop's and motors' response (the kept PPO policy's
+bang-bang commands: above 7 rad/s for 60 ms at most on split_s; the baseline pilot never), while a
+failed motor keeps it above for good: on race_4s at hover the error passes 7 rad/s about 0.1 s
+after the motor stops, so the trigger comes about 0.3 s after, while the vehicle has fallen
+0.3 m (the floor would have been a crash 0.6 s after, from 1.5 m; from higher up a tumbling
+vehicle may leave the geofence at speed first). Its response is disarm: a quadrotor that lost a
+motor can neither hold nor land, so its motors are cut and it drops into the net (PX4's flight
+termination); ``responses: {loss_of_control: ...}`` changes that.
 
 The first trigger wins; its response (hover_land, land, disarm) comes from ``responses``. Pure
 Python and numpy: the supervisor knows nothing of controllers, torch or the link's protocol.
@@ -35,11 +65,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-TRIGGERS = ("geofence", "speed_limit", "stale_state", "link_loss", "deadline_misses", "controller_error",
+TRIGGERS = ("geofence", "speed_limit", "stale_state", "link_loss", "deadline_misses", "loss_of_control", "controller_error",
             "controller_nan", "controller_stall", "stick_lost", "low_battery", "kill", "crash")
 RESPONSES = ("hover_land", "land", "disarm")
 DEFAULT_RESPONSES = {"geofence": "hover_land", "speed_limit": "hover_land", "stale_state": "land", "link_loss": "land",
-                     "deadline_misses": "hover_land", "controller_error": "hover_land", "controller_nan": "hover_land",
+                     "deadline_misses": "hover_land", "loss_of_control": "disarm", "controller_error": "hover_land", "controller_nan": "hover_land",
                      "controller_stall": "hover_land", "stick_lost": "hover_land", "low_battery": "land", "kill": "disarm", "crash": "disarm"}
 
 
@@ -55,6 +85,10 @@ class SafetyConfig:
     stale_state_s: float = 0.1
     link_timeout_s: float = 0.25
     max_consecutive_misses: int = 10
+    max_rate_error_radps: float = 7.0
+    """loss_of_control: a measured body rate this far from the commanded one (any axis) ..."""
+    rate_error_s: float = 0.2
+    """... for this long in a row."""
     stall_s: float = 0.1
     hover_s: float = 1.0
     """hover_land: hold this long, then land."""
@@ -88,6 +122,7 @@ class Supervisor:
         self.tripped: Trigger | None = None
         self._lock = threading.Lock()
         self._low_battery_since: float | None = None
+        self._rate_error_since: float | None = None
         self._watchdog: threading.Thread | None = None
         self._stop = threading.Event()
 
@@ -127,14 +162,19 @@ class Supervisor:
             return self.tripped
 
     def check(self, now_s: float, *, p_world_m: np.ndarray, v_world_mps: np.ndarray, state_rx_s: float,
-              last_rx_s: float, battery_v: float, consecutive_misses: int) -> Trigger | None:
-        """The per-cycle checks on the measured state; returns the trigger in force, if any."""
+              state_time_s: float, last_rx_s: float, battery_v: float, consecutive_misses: int,
+              omega_body_radps: np.ndarray | None = None, rates_cmd_radps: np.ndarray | None = None) -> Trigger | None:
+        """The per-cycle checks on the measured state; returns the trigger in force, if any.
+        ``state_rx_s``: when the last state arrived, ``state_time_s``: when the vehicle measured it
+        (our clock; driver.VehicleClock), ``last_rx_s``: when anything last arrived; ``rates_cmd_radps``: the body rates the vehicle was last commanded (None: not checked)."""
         c = self.config
         silent_s = now_s - last_rx_s
         if silent_s > c.link_timeout_s:
             return self.trip("link_loss", f"nothing received for {silent_s * 1e3:.0f} ms", now_s)
-        if now_s - state_rx_s > c.stale_state_s and silent_s <= c.stale_state_s:  # the link talks, the state is old
+        if now_s - state_rx_s > c.stale_state_s and silent_s <= c.stale_state_s:  # the link talks, no new state
             return self.trip("stale_state", f"no new state for {(now_s - state_rx_s) * 1e3:.0f} ms", now_s)
+        if state_rx_s - state_time_s > c.stale_state_s:  # a new state, but an old one: the link delays
+            return self.trip("stale_state", f"the state arrived {(state_rx_s - state_time_s) * 1e3:.0f} ms old", now_s)
         if not self.inside(p_world_m):
             return self.trip("geofence", f"at {np.round(p_world_m, 2).tolist()}", now_s)
         speed = float(np.linalg.norm(v_world_mps))
@@ -142,6 +182,16 @@ class Supervisor:
             return self.trip("speed_limit", f"{speed:.1f} m/s above {c.max_speed_mps:g} m/s", now_s)
         if consecutive_misses >= c.max_consecutive_misses:
             return self.trip("deadline_misses", f"{consecutive_misses} deadlines missed in a row", now_s)
+        if rates_cmd_radps is not None and omega_body_radps is not None:
+            error = np.abs(np.asarray(rates_cmd_radps, dtype=float) - np.asarray(omega_body_radps, dtype=float))
+            if not np.isfinite(error).all() or error.max() > c.max_rate_error_radps:
+                self._rate_error_since = now_s if self._rate_error_since is None else self._rate_error_since
+                if now_s - self._rate_error_since >= c.rate_error_s:
+                    return self.trip("loss_of_control", f"body rates {np.round(omega_body_radps, 1).tolist()} rad/s "
+                                                        f"against {np.round(rates_cmd_radps, 1).tolist()} commanded, "
+                                                        f"for {(now_s - self._rate_error_since) * 1e3:.0f} ms", now_s)
+            else:
+                self._rate_error_since = None
         if battery_v < c.land_battery_v:
             self._low_battery_since = now_s if self._low_battery_since is None else self._low_battery_since
             if now_s - self._low_battery_since >= c.battery_debounce_s:
