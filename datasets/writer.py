@@ -18,7 +18,9 @@ Channels of every rollout file (docs/ARCHITECTURE.md, MCAP contract):
     /drone/telemetry_block   racing.TelemetryBlock: the same signals, columnar, one per second
     /race/events             racing.RaceEvent: gate passed, crash, lap completed, finished, timeout
 
-plus the metadata records ``run`` and ``signals`` and attachments (the spec, the track file). Message times are
+plus the metadata records ``run`` and ``signals`` and attachments (the spec, the track file). A
+channel whose metadata is :data:`LIVE_ONLY` is never written to the file: a live view's own channels
+(workers.flight.session serves the gates again to each client that subscribes). Message times are
 the rows' ``t_ns``: simulated time since the rollout began, measured time for flights and imports.
 Every ``flush_every_s`` of the nominal period the writer closes the chunk of per-step messages, writes that second's events
 and telemetry block and closes their chunk too: a killed process loses at most the last second,
@@ -47,6 +49,12 @@ from sim.signals import TELEMETRY, Signal, SignalSet
 from sim.track import TrackSpec
 
 EVENT_KINDS = ("gate_passed", "lap_completed", "crash", "finished", "timeout", "failsafe")
+LIVE_ONLY = {"live_only": "true"}
+"""Channel metadata: a channel of the file's context that goes to live servers only, never to the file."""
+
+
+def _to_file(channel: foxglove.ChannelDescriptor) -> bool:
+    return channel.metadata.get("live_only") != LIVE_ONLY["live_only"]
 
 
 def file_signals(produces: Iterable[str | Signal]) -> SignalSet:
@@ -136,7 +144,8 @@ class _RolloutFile:
         self.path = path
         self.tmp = path.with_name(f".{path.name}.{os.getpid()}-{os.urandom(3).hex()}.part")  # not *.mcap: unseen until close renames it
         self.context = foxglove.Context()
-        self.writer = foxglove.open_mcap(str(self.tmp), allow_overwrite=True, context=self.context, writer_options=options)
+        self.writer = foxglove.open_mcap(str(self.tmp), allow_overwrite=True, context=self.context, writer_options=options,
+                                         channel_filter=_to_file)
         self.writer.write_metadata(RUN_METADATA, info.record())
         self.writer.write_metadata(SIGNALS_METADATA, {s.name: json.dumps(s.declaration()) for s in signals})
         for name, (media_type, data) in attachments.items():
@@ -157,6 +166,7 @@ class _RolloutFile:
         if track is not None:  # an imported log flown without a track has no gates
             gates = foxglove.channels.SceneUpdateChannel(TOPICS["gates"], context=ctx)
             gates.log(gate_scene(track), log_time=0)
+            gates.close()  # logged once; its topic is free for a live view's channel, which replays it to late clients
         self.pending_events: list[tuple[bytes, int]] = []
         self.open = True
 
@@ -373,7 +383,8 @@ class RolloutWriter:
 
     def context(self, i: int = 0) -> foxglove.Context:
         """The foxglove context of rollout ``i``'s file: a live server started on it
-        (``foxglove.start_server(context=...)``) serves the same channels and messages as the file."""
+        (``foxglove.start_server(context=...)``) serves the same channels and messages as the file,
+        from when it starts (the gate scene, logged before, it must log again: workers.flight.session)."""
         return self._sink.files[i].context
 
     def end(self, indices: Iterable[int] | np.ndarray, *, outcome: list[str] | None = None) -> None:

@@ -382,56 +382,73 @@ def test_the_kept_policy_completes_a_lap_in_real_time_with_its_loop_figures_in_t
 
 
 def test_the_live_view_serves_the_files_channels_to_a_foxglove_client(tmp_path):
+    """A Foxglove client that connects after take-off (foxglove-sdk sends only what is logged after a
+    client subscribed) still gets the file's channels, live telemetry, and the static gate scene."""
     import asyncio
     import base64
 
     import aiohttp
     from mcap.reader import make_reader
 
+    from datasets.writer import gate_scene
+    from sim.track import load_track
     from tests.processes import free_ports
 
     (port,) = free_ports(1)
-    seen: dict = {"channels": [], "messages": 0}
+    seen: dict = {"channels": [], "messages": 0, "gates": [], "connected_after_armed_s": None}
+    events = tmp_path / "storage" / "logs" / "exp" / "s-000" / "virtual_drone.jsonl"
 
     async def client() -> None:
+        end = time.monotonic() + 120
+        while time.monotonic() < end:  # connect only once the vehicle is armed and flying
+            armed = next((e for e in read_events(events) if e["kind"] == "armed"), None)
+            if armed is not None:
+                break
+            await asyncio.sleep(0.05)
+        else:
+            return
+        await asyncio.sleep(0.5)
         async with aiohttp.ClientSession() as http:
-            for _ in range(400):  # until the session's server is up
-                try:
-                    ws = await http.ws_connect(f"ws://127.0.0.1:{port}", protocols=["foxglove.sdk.v1"])
-                    break
-                except aiohttp.ClientError:
-                    await asyncio.sleep(0.05)
-            else:
-                return
+            ws = await http.ws_connect(f"ws://127.0.0.1:{port}", protocols=["foxglove.sdk.v1"])
+            seen["connected_after_armed_s"] = time.monotonic() - armed["t_monotonic_s"]
             async with ws:
                 async for msg in ws:
                     if msg.type == aiohttp.WSMsgType.TEXT:
                         data = json.loads(msg.data)
                         if data["op"] == "advertise":
                             seen["channels"] += data["channels"]
-                            telemetry = next((c for c in data["channels"] if c["topic"] == "/drone/telemetry"), None)
-                            if telemetry is not None:
-                                await ws.send_str(json.dumps({"op": "subscribe",
-                                                              "subscriptions": [{"id": 1, "channelId": telemetry["id"]}]}))
-                    elif msg.type == aiohttp.WSMsgType.BINARY and msg.data[0] == 1:
-                        seen["messages"] += 1
-                        if seen["messages"] >= 20:
+                            wanted = {"/drone/telemetry": 1, "/track/gates": 2}
+                            subscriptions = [{"id": wanted[c["topic"]], "channelId": c["id"]} for c in data["channels"]
+                                             if c["topic"] in wanted]
+                            await ws.send_str(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
+                    elif msg.type == aiohttp.WSMsgType.BINARY and msg.data[0] == 1:  # message data
+                        subscription = int.from_bytes(msg.data[1:5], "little")
+                        if subscription == 2:
+                            seen["gates"].append(bytes(msg.data[13:]))  # after opcode, id and the uint64 time
+                        else:
+                            seen["messages"] += 1
+                        if seen["messages"] >= 20 and seen["gates"]:
                             return
                     elif msg.type in (aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.ERROR):
                         return
 
     watcher = threading.Thread(target=lambda: asyncio.run(client()), daemon=True)
     watcher.start()
-    summary, _, _ = fly(tmp_path, max_time_s=2.0, live={"enabled": True, "port": port})
+    summary, _, _ = fly(tmp_path, max_time_s=2.5, live={"enabled": True, "port": port})
     watcher.join(timeout=10)
     assert summary["outcome"] == "time_limit"
+    assert seen["connected_after_armed_s"] is not None and seen["connected_after_armed_s"] >= 0.5, seen
     assert seen["messages"] >= 20  # live telemetry while the session flew
+    assert seen["gates"] and seen["gates"][0] == gate_scene(load_track(TINY)).encode()  # the scene, sent on subscribing
     with open(tmp_path / "storage" / "logs" / "exp" / "s-000" / "session.mcap", "rb") as f:
-        summary_ = make_reader(f).get_summary()
-    in_file = {(c.topic, summary_.schemas[c.schema_id].name, bytes(summary_.schemas[c.schema_id].data))
-               for c in summary_.channels.values() if c.topic != "/track/gates"}  # logged before the server starts
+        reader = make_reader(f)
+        summary_ = reader.get_summary()
+        in_file = {(c.topic, summary_.schemas[c.schema_id].name, bytes(summary_.schemas[c.schema_id].data))
+                   for c in summary_.channels.values()}
+        gates_in_file = [m for _, c, m in reader.iter_messages() if c.topic == "/track/gates"]
     live = {(c["topic"], c["schemaName"], base64.b64decode(c["schema"])) for c in seen["channels"]}
     assert in_file <= live, (sorted(t for t, _, _ in in_file), sorted(t for t, _, _ in live))
+    assert len(gates_in_file) == 1 and gates_in_file[0].log_time == 0  # the file's scene, once: the view's is not in it
 
 
 def test_ctrl_c_of_a_session_disarms_through_its_kill_response(tmp_path):

@@ -25,6 +25,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -249,13 +250,14 @@ def _fly_with(controller: object, flight: dict[str, Any], env: RacingEnv, driver
                             code=code_version(flight), state_signals=MEASURED_SIGNALS, telemetry=measured_telemetry,
                             loop_signals=LOOP_SIGNALS, flush_every_s=0.25)
     summary["logged"] = True
-    live = _live_server(flight.get("live") or {}, logger)
+    loop = Loop(flight, env, controller, driver, supervisor, logger, config, period_s,
+                kill_file(root, experiment_id, flight["task_id"]), summary, race_fn)
+    live = _live_server(flight.get("live") or {}, logger, env.track.spec, loop.session_ns)
     try:
         hover = float(quad0.command_history[0, 0, 0])
         driver.start_offboard(hover, stream_s=drone.get("setpoint_stream_s", 0.5),
                               timeout_s=drone.get("offboard_timeout_s", 5.0))
-        Loop(flight, env, controller, driver, supervisor, logger, config, period_s,
-             kill_file(root, experiment_id, flight["task_id"]), summary, race_fn).run(quad, race, obs)
+        loop.run(quad, race, obs)
     finally:
         logger.close()
         if live is not None:
@@ -290,14 +292,34 @@ def _observe(env: RacingEnv, quad: QuadState, race: object) -> torch.Tensor:
     return observe(env.rules, quad, race)
 
 
-def _live_server(live: dict[str, Any], logger: object) -> object | None:
-    """foxglove-sdk's WebSocket server on the session file's context: the same channels, live."""
+def _live_server(live: dict[str, Any], logger: object, track: object, now_ns: Callable[[], int]) -> object | None:
+    """foxglove-sdk's WebSocket server on the session file's context: the same channels, live.
+
+    foxglove-sdk sends a client only what is logged after it subscribed (0.30 keeps no backlog of
+    past messages), and the file logs the static gate scene once, before the flight. So the view
+    has its own ``/track/gates`` channel (datasets.writer.LIVE_ONLY: never written to the file),
+    and logs the scene on it each time a client subscribes to it (the server's listener), whenever
+    that client connected, at the session's time (``now_ns``: the file's clock)."""
     if not live.get("enabled", False):
         return None
     import foxglove
+    from foxglove.websocket import ServerListener
 
+    from datasets.contract import TOPICS
+    from datasets.writer import LIVE_ONLY, gate_scene
+
+    context = logger.writer.context(0)
+    scene = gate_scene(track)
+    gates = foxglove.channels.SceneUpdateChannel(TOPICS["gates"], context=context, metadata=LIVE_ONLY)
+
+    class GatesOnSubscribe(ServerListener):
+        def on_subscribe(self, client: object, channel: object) -> None:
+            if channel.id == gates.id():
+                gates.log(scene, log_time=now_ns())
+
+    # the listener (which holds the channel) lives as long as the server
     return foxglove.start_server(name="drone-racing flight", host=live.get("host", "127.0.0.1"),
-                                 port=int(live.get("port", 8765)), context=logger.writer.context(0))
+                                 port=int(live.get("port", 8765)), context=context, server_listener=GatesOnSubscribe())
 
 
 class Loop:
@@ -312,12 +334,17 @@ class Loop:
         self.kill_path, self.summary = kill_path, summary
         self.params = env.params
         self.busy_since: float | None = None
+        self.started: float | None = None
         self.interrupted_s: float | None = None
         """When Ctrl-C (SIGINT, or Ray's cancellation) last came."""
         self.response_sent_s: float | None = None
         self.laps: list[float] = []
         self.present = getattr(controller, "present", None)
         """A human pilot's view (controllers.human): drawn after each command is sent, never before."""
+
+    def session_ns(self) -> int:
+        """The session's time now, as the file's rows count it (0 before the loop starts)."""
+        return 0 if self.started is None else int((time.monotonic() - self.started) * 1e9)
 
     # -- Ctrl-C and job cancellation: a flag the loop reads, never an exception in the middle of a cycle --
 
