@@ -487,12 +487,18 @@ def run_flight_job(plan: Plan, spec: Spec, job: FlightJob, settings: RunSettings
             summary = ray.get(ref)
         except KeyboardInterrupt:
             # the session's kill switch: cancelling raises KeyboardInterrupt inside the task, whose
-            # supervisor then commands its kill response (workers.flight.session) before it ends
+            # supervisor then commands its kill response (workers.flight.session), logs and indexes
+            # the session and returns its summary (outcome "failsafe: kill")
             ray.cancel(ref)
             try:
-                ray.get(ref, timeout=30)
-            except Exception:  # noqa: BLE001 - cancelled, as asked
-                pass
+                summary = ray.get(ref, timeout=30)
+            except Exception as exc:  # noqa: BLE001 - cancelled before it could answer
+                log.warning("flight %s cancelled: %s", flight.task_id, exc)
+                summary = None
+            if isinstance(summary, dict):
+                # it flew: its log and index rows are kept, and a resume must not fly it again over
+                # the same names (a flight is never retried); the interrupted message prints it
+                mark_done(store, plan.experiment_id, flight.task_id, {"kind": "flight", **summary})
             raise
         mark_done(store, plan.experiment_id, flight.task_id, {"kind": "flight", **summary})
         out.append(summary)

@@ -291,15 +291,33 @@ def resume_command(args: argparse.Namespace, store: Storage, experiment_id: str)
     return shlex.join(command)
 
 
+def flight_line(s: dict[str, Any]) -> str:
+    """One flight session's summary: its outcome, laps, loop and the trigger that ended it."""
+    failsafe = s.get("failsafe") or {}
+    why = (f", failsafe {failsafe['reason']} at {failsafe['t_s']:.2f} s ({failsafe.get('detail', '')}) -> "
+           f"{failsafe['response']}" if failsafe else "")
+    checks = f", pre-flight: {'; '.join(s['preflight'])}" if s.get("preflight") else ""
+    reason = f" ({s['stop_reason']})" if s.get("stop_reason") else ""
+    return (f"flight {s['task_id']}: {s['outcome']}{reason}, laps {s['laps_s']}, "
+            f"{s.get('deadline_misses', 0)} deadline misses in {s.get('steps', 0)} cycles{why}{checks}")
+
+
 def _interrupted(console: Console, args: argparse.Namespace, store: Storage, plan, experiment_id: str,  # noqa: ANN001
                  stored: bool) -> None:
     if not stored:
         console.print(f"interrupted before experiment {experiment_id} started; nothing was run", highlight=False)
         return
     kept = ""
+    try:
+        done = done_summaries(store, experiment_id)
+    except Exception:  # noqa: BLE001 - an unreachable object store: say what we can
+        done = {}
+    for s in done.values():  # a flight the Ctrl-C stopped: its kill response and how it ended
+        if s.get("kind") == "flight":
+            console.print(flight_line(s), highlight=False, soft_wrap=True)
     if not store.remote:
         total = len(plan.trials) + len(plan.evaluations) + len(plan.flights)
-        kept = f" ({len(done_summaries(store, experiment_id))} of {total} trials and tasks finished and kept)"
+        kept = f" ({len(done)} of {total} trials and tasks finished and kept)"
     console.print(f"interrupted: experiment {experiment_id} stopped{kept}; trials resume from their last "
                   f"checkpoint.\ncontinue with: {resume_command(args, store, experiment_id)}", highlight=False,
                   soft_wrap=True)
@@ -368,14 +386,7 @@ def _finish(console: Console, store: Storage, spec: Spec, experiment_id: str, re
         elif isinstance(job, FlightJob):
             for s in summaries.values():
                 if s.get("kind") == "flight" and s.get("job") == job.name:
-                    failsafe = s.get("failsafe") or {}
-                    why = (f", failsafe {failsafe['reason']} at {failsafe['t_s']:.2f} s ({failsafe.get('detail', '')}) -> "
-                           f"{failsafe['response']}" if failsafe else "")
-                    checks = f", pre-flight: {'; '.join(s['preflight'])}" if s.get("preflight") else ""
-                    reason = f" ({s['stop_reason']})" if s.get("stop_reason") else ""
-                    console.print(f"flight {s['task_id']}: {s['outcome']}{reason}, laps {s['laps_s']}, "
-                                  f"{s.get('deadline_misses', 0)} deadline misses in {s.get('steps', 0)} cycles{why}{checks}",
-                                  highlight=False)
+                    console.print(flight_line(s), highlight=False)
     table = _summary_table(spec, {k: v for k, v in summaries.items() if v.get("kind") == "evaluate"})
     if table is not None:
         console.print(table)

@@ -105,8 +105,11 @@ class VirtualDroneProcess:
                "--land-speed-mps", str(virtual.get("land_speed_mps", 1.0)),
                "--offboard-loss-s", str(virtual.get("offboard_loss_s", 0.5))]
         events.parent.mkdir(parents=True, exist_ok=True)
+        # its own session: a terminal's Ctrl-C (SIGINT to the whole foreground group) stops the
+        # flight through its kill trigger, not the vehicle; the session stops it by PID, and it stops
+        # by itself when its parent is gone (--parent-pid)
         self.process = subprocess.Popen(cmd, cwd=Path(__file__).resolve().parents[2], stdout=subprocess.DEVNULL,
-                                        stderr=events.with_suffix(".stderr").open("w"))
+                                        stderr=events.with_suffix(".stderr").open("w"), start_new_session=True)
         self.pid = self.process.pid
 
     def stop(self) -> None:
