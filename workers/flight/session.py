@@ -25,6 +25,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -104,8 +105,11 @@ class VirtualDroneProcess:
                "--land-speed-mps", str(virtual.get("land_speed_mps", 1.0)),
                "--offboard-loss-s", str(virtual.get("offboard_loss_s", 0.5))]
         events.parent.mkdir(parents=True, exist_ok=True)
+        # its own session: a terminal's Ctrl-C (SIGINT to the whole foreground group) stops the
+        # flight through its kill trigger, not the vehicle; the session stops it by PID, and it stops
+        # by itself when its parent is gone (--parent-pid)
         self.process = subprocess.Popen(cmd, cwd=Path(__file__).resolve().parents[2], stdout=subprocess.DEVNULL,
-                                        stderr=events.with_suffix(".stderr").open("w"))
+                                        stderr=events.with_suffix(".stderr").open("w"), start_new_session=True)
         self.pid = self.process.pid
 
     def stop(self) -> None:
@@ -249,13 +253,14 @@ def _fly_with(controller: object, flight: dict[str, Any], env: RacingEnv, driver
                             code=code_version(flight), state_signals=MEASURED_SIGNALS, telemetry=measured_telemetry,
                             loop_signals=LOOP_SIGNALS, flush_every_s=0.25)
     summary["logged"] = True
-    live = _live_server(flight.get("live") or {}, logger)
+    loop = Loop(flight, env, controller, driver, supervisor, logger, config, period_s,
+                kill_file(root, experiment_id, flight["task_id"]), summary, race_fn)
+    live = _live_server(flight.get("live") or {}, logger, env.track.spec, loop.session_ns)
     try:
         hover = float(quad0.command_history[0, 0, 0])
         driver.start_offboard(hover, stream_s=drone.get("setpoint_stream_s", 0.5),
                               timeout_s=drone.get("offboard_timeout_s", 5.0))
-        Loop(flight, env, controller, driver, supervisor, logger, config, period_s,
-             kill_file(root, experiment_id, flight["task_id"]), summary, race_fn).run(quad, race, obs)
+        loop.run(quad, race, obs)
     finally:
         logger.close()
         if live is not None:
@@ -290,14 +295,34 @@ def _observe(env: RacingEnv, quad: QuadState, race: object) -> torch.Tensor:
     return observe(env.rules, quad, race)
 
 
-def _live_server(live: dict[str, Any], logger: object) -> object | None:
-    """foxglove-sdk's WebSocket server on the session file's context: the same channels, live."""
+def _live_server(live: dict[str, Any], logger: object, track: object, now_ns: Callable[[], int]) -> object | None:
+    """foxglove-sdk's WebSocket server on the session file's context: the same channels, live.
+
+    foxglove-sdk sends a client only what is logged after it subscribed (0.30 keeps no backlog of
+    past messages), and the file logs the static gate scene once, before the flight. So the view
+    has its own ``/track/gates`` channel (datasets.writer.LIVE_ONLY: never written to the file),
+    and logs the scene on it each time a client subscribes to it (the server's listener), whenever
+    that client connected, at the session's time (``now_ns``: the file's clock)."""
     if not live.get("enabled", False):
         return None
     import foxglove
+    from foxglove.websocket import ServerListener
 
+    from datasets.contract import TOPICS
+    from datasets.writer import LIVE_ONLY, gate_scene
+
+    context = logger.writer.context(0)
+    scene = gate_scene(track)
+    gates = foxglove.channels.SceneUpdateChannel(TOPICS["gates"], context=context, metadata=LIVE_ONLY)
+
+    class GatesOnSubscribe(ServerListener):
+        def on_subscribe(self, client: object, channel: object) -> None:
+            if channel.id == gates.id():
+                gates.log(scene, log_time=now_ns())
+
+    # the listener (which holds the channel) lives as long as the server
     return foxglove.start_server(name="drone-racing flight", host=live.get("host", "127.0.0.1"),
-                                 port=int(live.get("port", 8765)), context=logger.writer.context(0))
+                                 port=int(live.get("port", 8765)), context=context, server_listener=GatesOnSubscribe())
 
 
 class Loop:
@@ -312,12 +337,17 @@ class Loop:
         self.kill_path, self.summary = kill_path, summary
         self.params = env.params
         self.busy_since: float | None = None
+        self.started: float | None = None
         self.interrupted_s: float | None = None
         """When Ctrl-C (SIGINT, or Ray's cancellation) last came."""
         self.response_sent_s: float | None = None
         self.laps: list[float] = []
         self.present = getattr(controller, "present", None)
         """A human pilot's view (controllers.human): drawn after each command is sent, never before."""
+
+    def session_ns(self) -> int:
+        """The session's time now, as the file's rows count it (0 before the loop starts)."""
+        return 0 if self.started is None else int((time.monotonic() - self.started) * 1e9)
 
     # -- Ctrl-C and job cancellation: a flag the loop reads, never an exception in the middle of a cycle --
 
@@ -381,8 +411,11 @@ class Loop:
                     if bool(info.lap_completed[0] & info.lap_timed[0]):
                         self.laps.append(float(info.lap_time_s[0]))
                     trigger = supervisor.check(cycle_start, p_world_m=state.p_world_m, v_world_mps=state.v_world_mps,
-                                               state_rx_s=state.state_rx_s, last_rx_s=driver.last_rx_s,
-                                               battery_v=state.battery_voltage_v, consecutive_misses=consecutive)
+                                               state_rx_s=state.state_rx_s, state_time_s=state.state_time_s,
+                                               last_rx_s=driver.last_rx_s,
+                                               battery_v=state.battery_voltage_v, consecutive_misses=consecutive,
+                                               omega_body_radps=state.omega_body_radps,
+                                               rates_cmd_radps=command[0, 1:].double().numpy())
                     crash = int(info.crash_reason[0])
                     if crash and trigger is None:
                         trigger = supervisor.trip("crash", CrashReason(crash).label, cycle_start)
@@ -425,7 +458,7 @@ class Loop:
                 cycles += 1
                 if info is not None:
                     loop = {"loop_time_ms": (done - cycle_start) * 1e3, "loop_jitter_ms": jitter_s * 1e3,
-                            "link_latency_ms": driver.latency_s * 1e3, "state_age_ms": (polled - state.state_rx_s) * 1e3,
+                            "link_latency_ms": driver.latency_s * 1e3, "state_age_ms": (polled - state.state_time_s) * 1e3,
                             "deadline_missed": missed}
                     self._log(quad, command, out.reward, info, loop, cycle_start)
                 if trigger is not None:
@@ -534,5 +567,5 @@ class Loop:
 
         info = StepInfo(nan, n - 1, n, n, false, n - 1, nan, nan, nan, false, nan, false, n, false)
         loop = {"loop_time_ms": math.nan, "loop_jitter_ms": math.nan, "link_latency_ms": self.driver.latency_s * 1e3,
-                "state_age_ms": (now - self.driver.state.state_rx_s) * 1e3, "deadline_missed": 0}
+                "state_age_ms": (now - self.driver.state.state_time_s) * 1e3, "deadline_missed": 0}
         self._log(quad, command, torch.zeros(1), info, loop, now)
