@@ -11,6 +11,13 @@ import torch
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # make test runs two workers on the two cores: one intra-op thread each (torch's and OpenMP's
+    # two threads spin-wait on each other's core, a PPO update ran 8x slower so), and the same for
+    # the commands and processes the tests start (they inherit the environment)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    torch.set_num_threads(1)
+
 
 def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist's ``--dist loadgroup`` (make test) a test file runs on one worker, so its

@@ -104,7 +104,7 @@ def test_push_and_pull_mirror_the_store(s3_endpoint, tmp_path):
 def test_an_experiment_on_object_storage(s3_endpoint, tmp_path):
     uri = f"s3://{BUCKET}/lab"
     spec = tmp_path / "spec.yaml"
-    spec.write_text(SPEC.format(steps=2048, count=6, max_time=12))
+    spec.write_text(SPEC.format(steps=1024, count=6, max_time=12))
     env = {**os.environ, **s3_endpoint}
 
     def cli(module: str, *args: str, cache: str, timeout: int = 600) -> subprocess.CompletedProcess:

@@ -11,7 +11,7 @@ from controllers.rl.ppo import train
 from sim.env import RacingEnv
 from tests.unit.test_rl import tiny_config
 
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.slow  # one torch thread: two spin-wait against the other pytest worker (8x slower under load)
 
 
 def deterministic_return(model, config, n: int = 64) -> float:
@@ -33,7 +33,7 @@ def test_a_short_training_run_improves_the_return():
     # progress towards the gate only (no crash or body-rate terms), so any gain is progress
     config = tiny_config(**{"ppo.num_envs": 128, "ppo.rollout_steps": 16, "ppo.minibatches": 2, "ppo.epochs": 2,
                             "ppo.critic_warmup_iterations": 1, "env.max_time_s": 1.0, "env.reward.crash_reward": 0.0,
-                            "env.reward.bodyrate_coef": 0.0, "total_env_steps": 128 * 16 * 100, "threads": 2})
+                            "env.reward.bodyrate_coef": 0.0, "total_env_steps": 128 * 16 * 100, "threads": 1})
     untrained = train(config.model_copy(update={"total_env_steps": 1}))
     trained = train(config)
     per_step = [r.reward_per_step for r in trained.reports]

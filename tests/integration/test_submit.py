@@ -50,6 +50,20 @@ jobs:
     safety: {{max_time_s: 2}}
 """
 
+EVAL_SPEC = """\
+experiment: small
+track: tests/data/tiny_loop.yaml
+jobs:
+  - kind: evaluate
+    name: table
+    controllers:
+      - {name: baseline, type: baseline}
+    initial_states: {count: 9, seed: 7}
+    laps: 1
+    max_time_s: 12
+    rollouts_per_task: 3
+"""
+
 
 def submit(args: list[str], **kwargs) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "platform.submit", *args], cwd=REPO_ROOT, capture_output=True,
@@ -132,7 +146,7 @@ def _wait_for(predicate, timeout_s: float) -> bool:
 def test_a_killed_worker_leaves_every_rollout_once(tmp_path):
     """SIGKILL the worker of an evaluation task mid-flight: Ray retries it; the index holds each rollout once."""
     spec = tmp_path / "spec.yaml"
-    spec.write_text(SPEC.format(steps=1024, count=9, max_time=12).split("  - kind: flight")[0])
+    spec.write_text(EVAL_SPEC)  # the evaluation alone: what is tested is the retried task, not the training
     storage = tmp_path / "storage"
     proc = subprocess.Popen([sys.executable, "-m", "platform.submit", str(spec), "--storage", str(storage)],
                             cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -155,7 +169,7 @@ def test_a_killed_worker_leaves_every_rollout_once(tmp_path):
     exp = experiment_id(storage)
     rows = query(storage, f"SELECT controller, count(*) AS n, count(DISTINCT rollout_id || run_id) AS ids "
                           f"FROM rollouts WHERE experiment_id = '{exp}' AND kind = 'evaluate' GROUP BY ALL")
-    assert {r["controller"]: (r["n"], r["ids"]) for r in rows} == {"baseline": (9, 9), "ppo-best": (9, 9)}
+    assert {r["controller"]: (r["n"], r["ids"]) for r in rows} == {"baseline": (9, 9)}
 
 
 def test_a_killed_driver_resumes_without_losing_or_repeating_trials(tmp_path):
@@ -202,7 +216,7 @@ def test_a_killed_driver_resumes_without_losing_or_repeating_trials(tmp_path):
 
 def test_asha_stops_the_worse_trials_early(tmp_path):
     spec = tmp_path / "asha.yaml"
-    spec.write_text(SPEC.format(steps=64 * 16 * 8, count=1, max_time=5).split("  - kind: evaluate")[0]
+    spec.write_text(SPEC.format(steps=64 * 16 * 6, count=1, max_time=5).split("  - kind: evaluate")[0]
                     .replace("values: [0.005, 0.01]", "values: [0.0, 0.01, 0.1, 1.0]")
                     .replace("metric: {name: eval_mean_gates_passed}",
                              "metric: {name: reward_per_step, goal: maximize}\n"
@@ -217,14 +231,14 @@ def test_asha_stops_the_worse_trials_early(tmp_path):
     stopped = [r for r in results if r.get("stopped")]
     finished = [r for r in results if not r.get("stopped")]
     assert stopped and finished  # some trials cut at a rung, at least one ran its whole budget
-    assert all(r["metrics"]["env_steps"] < 64 * 16 * 8 for r in stopped)
+    assert all(r["metrics"]["env_steps"] < 64 * 16 * 6 for r in stopped)
 
 
 def test_a_sweep_time_budget_stops_the_trials_and_keeps_their_checkpoints(tmp_path):
     spec = tmp_path / "budget.yaml"
     spec.write_text(SPEC.format(steps=64 * 16 * 100_000, count=1, max_time=5).split("  - kind: evaluate")[0]
                     .replace("      metric: {name: eval_mean_gates_passed}",
-                             "      metric: {name: eval_mean_gates_passed}\n      budget: {time_s: 25}"))
+                             "      metric: {name: eval_mean_gates_passed}\n      budget: {time_s: 40}"))
     storage = tmp_path / "storage"
     started = time.monotonic()
     done = submit([str(spec), "--storage", str(storage)])

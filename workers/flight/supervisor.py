@@ -84,7 +84,7 @@ class SafetyConfig:
     battery_debounce_s: float = 0.3
     stale_state_s: float = 0.1
     link_timeout_s: float = 0.25
-    max_consecutive_misses: int = 10
+    max_consecutive_misses: int = 25  # as a flight spec's default (platform.spec)
     max_rate_error_radps: float = 7.0
     """loss_of_control: a measured body rate this far from the commanded one (any axis) ..."""
     rate_error_s: float = 0.2
