@@ -10,7 +10,8 @@ the code version, the machine and its load, benchmarks.context):
 ``cycles``, ``loop_ms_p50`` / ``loop_ms_p99`` / ``loop_ms_max`` (a cycle's work: read the state,
 race bookkeeping, compute, send, log), ``jitter_ms_p50`` / ``jitter_ms_p99`` (how late cycles
 began), ``missed_per_1000`` (cycles that overran their period), ``link_latency_ms_p50`` (half the
-TIMESYNC round trip), ``outcome``, ``laps_s``, ``load_avg_before`` (the machine's 1-minute load
+TIMESYNC round trip), ``outcome``, ``laps_s``, ``scheduling`` (SCHED_FIFO or why not,
+workers.flight.realtime), ``load_avg_before`` (the machine's 1-minute load
 when the session began: the figures mean little without it). Targets: P99 loop time under half the
 period, fewer than 1 missed deadline per 1,000 cycles with nothing else running.
 """
@@ -44,6 +45,7 @@ def session(which: str, args: argparse.Namespace, root: Path) -> dict:
     rate = args.rate_hz
     flight = {"task_id": f"{which}-000", "job": which, "seed": 0, "rate_hz": rate, "max_speed_mps": 30,
               "max_time_s": args.cycles / rate, "compile": args.compile, "controller": CONTROLLERS[which],
+              "realtime_priority": args.realtime_priority,
               "env": {"track": args.track, "laps": args.laps, "max_time_s": 600, "physics": {"control_hz": rate}},
               "drone": {"driver": "virtual", "virtual": {"compile": "aot"}},
               "safety": {"land_timeout_s": 1.0, "hover_s": 0.2, "on_end": "land", "max_consecutive_misses": 10_000,
@@ -58,7 +60,7 @@ def session(which: str, args: argparse.Namespace, root: Path) -> dict:
     summary = fly_session(flight, root, "bench", {"kept-policy": POLICY})
     line = {"benchmark": "flight_loop", "controller": which, "rate_hz": summary.get("rate_hz", rate), "outcome": summary.get("outcome"),
             "laps_s": summary.get("laps_s"), "first_call_ms": summary.get("first_call_ms"), "load_avg_before": before,
-            "compiled_bookkeeping": args.compile, "failsafe": (summary.get("failsafe") or {}).get("reason"),
+            "compiled_bookkeeping": args.compile, "scheduling": summary.get("scheduling"), "failsafe": (summary.get("failsafe") or {}).get("reason"),
             "failsafe_detail": (summary.get("failsafe") or {}).get("detail"),
             "preflight_would_pass": summary.get("first_call_ms", 1e9) <= 500.0 / summary.get("rate_hz", rate)}
     if summary.get("logged"):
@@ -91,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--laps", type=int, default=2)
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                         help="compile the race bookkeeping (torch.compile, ~30 s once, cached)")
+    parser.add_argument("--realtime-priority", type=int, default=10,
+                        help="SCHED_FIFO priority of the loop and the virtual drone, as a flight job's default (0: normal scheduler)")
     parser.add_argument("--cache-dir", type=Path, default=Path(os.environ.get("RACING_STORAGE", "runs")) / "references",
                         help="planned MPC references (shared with benchmarks.optimal_control)")
     args = parser.parse_args(argv)

@@ -73,6 +73,7 @@ class FlightPlan:
     safety: dict[str, Any] = field(default_factory=dict)
     live: dict[str, Any] = field(default_factory=dict)
     compile: bool = False
+    realtime_priority: int = 0  # plans written before it existed flew on the normal scheduler
 
 
 @dataclass
@@ -300,7 +301,7 @@ def make_plan(spec: Spec, experiment_id: str, *, data: Any = None, source: str =
                                            env.model_dump(mode="json"), job.rate_hz, job.safety.max_speed_mps,
                                            job.safety.max_time_s, job.seed, job.drone.model_dump(mode="json"),
                                            job.safety.model_dump(mode="json"), job.live.model_dump(mode="json"),
-                                           job.compile))
+                                           job.compile, job.realtime_priority))
     return plan
 
 

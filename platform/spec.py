@@ -373,6 +373,10 @@ class FlightJob(_Strict):
     compile: bool = False
     """Compile the loop's race bookkeeping (torch.compile: about 30 s once, then cached): 0.3 ms a
     cycle instead of about 1.8 ms."""
+    realtime_priority: Annotated[int, Field(ge=0, le=99)] = 10
+    """SCHED_FIFO priority of the loop (and of the virtual drone the job starts) on Linux while the
+    session flies; 0: the normal scheduler. Needs CAP_SYS_NICE or an rtprio limit (ulimit -r);
+    refused, the session flies on the normal scheduler and its summary says so (workers.flight.realtime)."""
     seed: int = 0
 
 

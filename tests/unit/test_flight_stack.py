@@ -179,6 +179,47 @@ def test_the_specs_triggers_are_the_supervisors():
     assert set(get_args(Trigger)) == set(TRIGGERS) == set(DEFAULT_RESPONSES)
 
 
+def test_single_quaternions_take_the_fast_path_to_the_same_result():
+    a, b = random_quaternions(20, seed=3), random_quaternions(20, seed=4)
+    batched = frames.q_ned_frd_from_enu_flu(frames.quat_multiply_xyzw(a, b))
+    single = np.array([frames.q_ned_frd_from_enu_flu(frames.quat_multiply_xyzw(x, y)) for x, y in zip(a, b, strict=True)])
+    assert np.allclose(batched, single, atol=1e-12) and np.all(single[:, 3] >= 0)
+
+
+def test_realtime_scheduling_is_taken_and_given_back_or_says_why_not():
+    import os
+
+    from workers.flight.realtime import realtime
+
+    with realtime(0) as got:
+        assert got == "off"
+    before = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    with realtime(7) as got:
+        if got.startswith("SCHED_FIFO"):  # allowed here (CAP_SYS_NICE or an rtprio limit)
+            assert got == "SCHED_FIFO 7"
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO and os.sched_getparam(0).sched_priority == 7
+        else:  # refused: the thread keeps its scheduler, and the reason is given
+            assert got.startswith("refused: ") and len(got) > len("refused: ")
+            assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
+    assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
+
+
+def test_the_realtime_priority_of_a_flight_job_is_validated_and_planned(tmp_path):
+    from platform.plan import FlightPlan
+    from platform.spec import load_spec
+    from sim.errors import BadInputError
+
+    text = "experiment: f\njobs:\n  - kind: flight\n    name: s\n    controller: {name: b, type: baseline}\n"
+    (tmp_path / "ok.yaml").write_text(text)
+    assert load_spec(tmp_path / "ok.yaml")[0].jobs[0].realtime_priority == 10
+    (tmp_path / "bad.yaml").write_text(text + "    realtime_priority: 100\n")
+    with pytest.raises(BadInputError, match=r"bad\.yaml:6: jobs\.0\.realtime_priority"):
+        load_spec(tmp_path / "bad.yaml")
+    old = {"task_id": "s-000", "job": "s", "controller": {}, "env": {}, "rate_hz": 100.0, "max_speed_mps": 30.0,
+           "max_time_s": 10.0, "seed": 0}
+    assert FlightPlan(**old).realtime_priority == 0  # a plan written before the option flew without it
+
+
 def test_the_vehicle_clock_sees_a_delay_that_arrival_times_hide():
     from workers.flight.driver import VehicleClock
 

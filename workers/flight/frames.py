@@ -23,8 +23,14 @@ _FLIP = np.array([1.0, -1.0, -1.0])  # FLU <-> FRD (its own inverse)
 
 def quat_multiply_xyzw(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a * b of [..., 4] xyzw quaternions."""
-    ax, ay, az, aw = np.moveaxis(np.asarray(a, dtype=float), -1, 0)
-    bx, by, bz, bw = np.moveaxis(np.asarray(b, dtype=float), -1, 0)
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.ndim == 1 and b.ndim == 1:  # one message's quaternion (the flight loop): Python floats, 10x faster
+        ax, ay, az, aw = a.tolist()
+        bx, by, bz, bw = b.tolist()
+        return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                         aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
     return np.stack([aw * bx + ax * bw + ay * bz - az * by,
                      aw * by - ax * bz + ay * bw + az * bx,
                      aw * bz + ax * by - ay * bx + az * bw,
@@ -68,6 +74,9 @@ def q_enu_flu_from_ned_frd(q_ned_from_frd_xyzw: np.ndarray) -> np.ndarray:
 
 
 def _positive(q: np.ndarray) -> np.ndarray:
+    if q.ndim == 1:
+        norm = float(np.sqrt(q @ q))
+        return q / (-norm if q[3] < 0 else norm)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     return np.where(q[..., 3:4] < 0, -q, q)
 

@@ -48,6 +48,7 @@ from sim.task import CrashReason
 from workers.evaluate import controller_type, local_policies, make_controller, node_id, rollout_logger
 from workers.flight.driver import CommandFailed, MavlinkDriver, VehicleState
 from workers.flight.mavlink_io import bound_port
+from workers.flight.realtime import realtime
 from workers.flight.supervisor import SafetyConfig, Supervisor, Trigger
 
 log = logging.getLogger(__name__)
@@ -103,7 +104,8 @@ class VirtualDroneProcess:
                "--rate-hz", str(virtual.get("rate_hz", 100.0)), "--faults", json.dumps(virtual.get("faults", [])),
                "--events", str(events), "--seed", str(seed), "--parent-pid", str(__import__("os").getpid()),
                "--land-speed-mps", str(virtual.get("land_speed_mps", 1.0)),
-               "--offboard-loss-s", str(virtual.get("offboard_loss_s", 0.5))]
+               "--offboard-loss-s", str(virtual.get("offboard_loss_s", 0.5)),
+               "--realtime-priority", str(int(drone.get("realtime_priority", 0)))]
         events.parent.mkdir(parents=True, exist_ok=True)
         # its own session: a terminal's Ctrl-C (SIGINT to the whole foreground group) stops the
         # flight through its kill trigger, not the vehicle; the session stops it by PID, and it stops
@@ -166,8 +168,9 @@ def fly_session(flight: dict[str, Any], root: Path, experiment_id: str, policies
     try:
         if drone.get("driver", "virtual") == "virtual" and not drone.get("connection"):
             # started first: its few seconds of start-up overlap the controller's build and warm-up
-            virtual = VirtualDroneProcess(bound_port(driver.conn), env_config, drone, run_dir / "virtual_drone.jsonl",
-                                          flight["seed"])
+            virtual = VirtualDroneProcess(bound_port(driver.conn), env_config,
+                                          {**drone, "realtime_priority": flight.get("realtime_priority", 0)},
+                                          run_dir / "virtual_drone.jsonl", flight["seed"])
             summary["virtual_drone_pid"] = virtual.pid
         build, env_config = make_controller(flight["controller"], env_config, policies, root / "references")
         env = RacingEnv(env_config, num_envs=1, seed=flight["seed"])
@@ -260,7 +263,9 @@ def _fly_with(controller: object, flight: dict[str, Any], env: RacingEnv, driver
         hover = float(quad0.command_history[0, 0, 0])
         driver.start_offboard(hover, stream_s=drone.get("setpoint_stream_s", 0.5),
                               timeout_s=drone.get("offboard_timeout_s", 5.0))
-        loop.run(quad, race, obs)
+        with realtime(int(flight.get("realtime_priority", 0))) as scheduling:  # the loop and its watchdog
+            summary["scheduling"] = scheduling
+            loop.run(quad, race, obs)
     finally:
         logger.close()
         if live is not None:

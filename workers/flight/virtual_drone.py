@@ -59,6 +59,7 @@ from workers.flight.mavlink_io import (
     open_connection,
     px4_custom_mode,
 )
+from workers.flight.realtime import set_realtime
 
 DEFAULT_INTERVALS_S = {"HEARTBEAT": 1.0, "ATTITUDE_QUATERNION": 0.01, "LOCAL_POSITION_NED": 0.01, "ODOMETRY": 0.01,
                        "BATTERY_STATUS": 0.1, "SYS_STATUS": 0.5}
@@ -405,6 +406,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--duration-s", type=float, default=0.0, help="stop after this long (0: run until killed)")
     parser.add_argument("--parent-pid", type=int, default=0, help="stop when this process is gone")
+    parser.add_argument("--realtime-priority", type=int, default=0,
+                        help="SCHED_FIFO priority of its real-time loop (0: the normal scheduler; workers.flight.realtime)")
     return parser.parse_args(argv)
 
 
@@ -421,6 +424,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"--connection: {exc}", file=sys.stderr)
         return 2
     drone = VirtualDrone(args)
+    scheduling = set_realtime(args.realtime_priority)  # after the build and compile, before flying
+    if scheduling.startswith("refused"):
+        print(f"--realtime-priority {args.realtime_priority}: {scheduling}; the normal scheduler", file=sys.stderr)
     try:
         drone.run(args.duration_s)
     except KeyboardInterrupt:
