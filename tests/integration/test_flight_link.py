@@ -217,6 +217,7 @@ def fly(tmp_path: Path, *, mode: str = "hover", faults: list | None = None, safe
     flight = {"task_id": "s-000", "job": "s", "controller": {"name": "probe", "type": "probe", "params": {"mode": mode}},
               "env": {"track": TINY, "laps": 1, "max_time_s": 60, "physics": {"control_hz": rate_hz}},
               "rate_hz": rate_hz, "max_speed_mps": 25, "max_time_s": max_time_s, "seed": 0,
+              "realtime_priority": 10,  # a flight job's default: SCHED_FIFO where allowed (workers.flight.realtime)
               "drone": {"driver": "virtual", "virtual": {"faults": faults or []}},
               "safety": {"hover_s": 0.2, "land_timeout_s": 1.0, "on_end": "land", **(safety or {})}, "live": live or {}}
     root = tmp_path / "storage"
@@ -362,13 +363,14 @@ def test_the_kept_policy_completes_a_lap_in_real_time_with_its_loop_figures_in_t
     from workers.flight.session import fly_session
 
     flight = {"task_id": "s-000", "job": "s", "seed": 0, "rate_hz": 100, "max_speed_mps": 30, "max_time_s": 20,
-              "controller": {"name": "kept-policy", "type": "rl",
+              "realtime_priority": 10, "controller": {"name": "kept-policy", "type": "rl",
                              "policy": {"checkpoint": "examples/policies/split_s_race_4s.pt"}},
               "env": {"track": "split_s", "laps": 1, "max_time_s": 60, "physics": {"control_hz": 100}},
               "drone": {"driver": "virtual"}, "safety": {"land_timeout_s": 1.0, "hover_s": 0.2, "on_end": "land"}}
     root = tmp_path / "storage"
     summary = fly_session(flight, root, "exp", {"kept-policy": str(REPO_ROOT / "examples/policies/split_s_race_4s.pt")})
     assert summary["outcome"] == "finished", summary
+    assert summary["scheduling"] == "SCHED_FIFO 10" or summary["scheduling"].startswith("refused: "), summary
     assert len(summary["laps_s"]) == 1 and 8.0 < summary["laps_s"][0] < 13.0, summary  # 9.75 s in simulation
     index_run(root, "exp", "s-000")
     row = duckdb.sql(f"SELECT kind, outcome, laps_completed, cycles, loop_time_p50_ms, loop_time_p99_ms, "
