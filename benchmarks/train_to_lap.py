@@ -11,6 +11,15 @@ flown again from ``--holdout-starts`` fresh race starts it was never selected on
 the evaluations during training always fly the same 50 seeded starts, and the benchmark keeps the
 first policy that passes 95 % on them).
 
+With ``--lap-target RATIO`` (issue: 1.05) training goes on past 95 % until an evaluation has both
+>= 95 % success and a mean lap within RATIO x the time-optimal lap of the same track and drone
+(the planner's, controllers.oc.planner, cached under the storage root's references/: planned once,
+about a minute for split_s; or ``--optimal-lap-s``), or the budget ends; the kept policy is then the
+evaluation with the lowest mean lap among those with >= 95 % success. The summary adds
+``optimal_lap_s``, ``time_to_lap_target_s``, ``kept_mean_lap_time_s`` and ``kept_lap_ratio``.
+``--holdout-models realistic`` and ``--holdout-delays-s 0.02 0.06`` fly the kept policy again on
+another model and other actuation delays (``holdout_<model>_*``, ``holdout_delay_<ms>ms_*``).
+
 The trained policy is kept as a policy-only checkpoint that examples and evaluations can load:
 ``--out PATH``, by default ``<storage>/checkpoints/benchmarks/train_to_lap/<track>_<drone>-seed<seed>.pt``
 under the storage root (``--storage``, else ``$RACING_STORAGE``, else ./runs). It never writes over a
@@ -109,6 +118,39 @@ def _tracked_by_git(path: Path) -> bool:
     return done.returncode == 0
 
 
+def optimal_laps(args: argparse.Namespace, config: TrainConfig) -> tuple[float, float]:
+    """(first lap from the hover start, flying lap) of the time-optimal plan for the track and drone."""
+    if args.optimal_lap_s is not None:
+        return args.optimal_lap_s, args.optimal_lap_s
+    import os
+
+    from controllers.oc.planner import plan_for_env
+    from datasets.storage import Storage
+
+    root = Storage.open(args.storage or os.environ.get("RACING_STORAGE") or "runs").local
+    ref = plan_for_env(config.env, root / "references")
+    return float(ref.first_lap_time_s), float(ref.lap_time_s)
+
+
+def lap_ratio(mean_lap_s: float, optimal: tuple[float, float] | None, laps: int) -> float:
+    """A mean lap over ``laps``-lap races against the optimal mean (the first lap from the hover
+    start, the others flying laps): 1.0 is the limit."""
+    if optimal is None or not math.isfinite(mean_lap_s):
+        return math.nan
+    first, flying = optimal
+    return mean_lap_s / ((first + (laps - 1) * flying) / laps)
+
+
+def holdout_of(policy: torch.nn.Module, config: TrainConfig, env: RacingConfig, starts: int):  # noqa: ANN201
+    return summarize(evaluate(policy, env, num_starts=starts, seed=config.eval.seed + 1,
+                              stall_timeout_s=config.eval.stall_timeout_s))
+
+
+def _holdout_fields(prefix: str, summary) -> dict:  # noqa: ANN001
+    return {f"{prefix}_success_rate": summary.success_rate, f"{prefix}_mean_lap_time_s": _clean(summary.mean_lap_time_s),
+            f"{prefix}_crash_rate": summary.crash_rate}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--track", default="split_s")
@@ -129,6 +171,13 @@ def main(argv: list[str] | None = None) -> int:
                              "(e.g. ppo.num_envs=2048, env.physics.control_hz=50); repeatable")
     parser.add_argument("--holdout-starts", type=int, default=200,
                         help="fresh race starts (another seed) the kept policy is flown from at the end; 0: none")
+    parser.add_argument("--lap-target", type=float, default=None, metavar="RATIO",
+                        help="go on past 95 %% until the mean lap is within RATIO x the optimal lap (e.g. 1.05)")
+    parser.add_argument("--optimal-lap-s", type=float, default=None,
+                        help="the optimal lap for --lap-target (default: planned, controllers.oc.planner, cached)")
+    parser.add_argument("--holdout-models", nargs="*", default=[], help="more holdouts on these models (e.g. realistic)")
+    parser.add_argument("--holdout-delays-s", nargs="*", type=float, default=[],
+                        help="more holdouts at these actuation delays (e.g. 0.02 0.06)")
     parser.add_argument("--json", action="store_true", help="JSON lines (the default output)")
     args = parser.parse_args(argv)
 
@@ -142,12 +191,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines go to stdout, among the JSON
+    optimal = optimal_laps(args, config) if args.lap_target is not None else None
     first_lap_s: float | None = None
     first_95_s: float | None = None
+    first_target_s: float | None = None
     kept: dict = {}
+    kept_lap_s = math.inf
 
     def on_iteration(report: IterationReport, state) -> bool:  # noqa: ANN001 - the hook's signature
-        nonlocal first_lap_s, first_95_s
+        nonlocal first_lap_s, first_95_s, first_target_s, kept_lap_s
         if report.eval is not None:
             e = report.eval
             line = {"elapsed_s": round(report.elapsed_s, 2), "env_steps": report.env_steps,
@@ -156,13 +208,26 @@ def main(argv: list[str] | None = None) -> int:
                     "train_env_steps_per_s": round(report.env_steps_per_s),
                     "train_gates_per_episode": _clean(report.gates_passed),
                     "train_crash_reasons": report.crash_reasons}
+            ratio = lap_ratio(e.mean_lap_time_s, optimal, config.eval.laps) if optimal else None
+            if ratio is not None:
+                line["lap_ratio"] = _clean(round(ratio, 4))
             emit(line)
             if first_lap_s is None and math.isfinite(e.mean_lap_time_s):
                 first_lap_s = report.elapsed_s
-            kept.clear()  # the policy as it is now: training changes the weights in place afterwards
-            kept.update(copy.deepcopy(ckpt.policy_only(state())))
-            if e.success_rate >= 0.95:
+            passed = e.success_rate >= 0.95
+            if first_95_s is None and passed:
                 first_95_s = report.elapsed_s
+            # the policy as it is now (training changes the weights in place afterwards): the latest
+            # until one passes 95 %, then the fastest of those that pass
+            if (passed and not e.mean_lap_time_s >= kept_lap_s) or (not passed and math.isinf(kept_lap_s)):
+                kept.clear()
+                kept.update(copy.deepcopy(ckpt.policy_only(state())))
+                if passed:
+                    kept_lap_s = e.mean_lap_time_s
+            if optimal is None and passed:
+                return True
+            if optimal is not None and passed and ratio is not None and ratio <= args.lap_target:
+                first_target_s = report.elapsed_s
                 return True
         return report.elapsed_s >= args.budget_s
 
@@ -175,10 +240,19 @@ def main(argv: list[str] | None = None) -> int:
         ckpt.save(keep, kept)
     obs_dim = result.model.obs_dim
     holdout = None
+    more: dict = {}
     if kept and args.holdout_starts > 0:
-        holdout = summarize(evaluate(ckpt.load_policy(keep)[0].deterministic(), config.evaluation_env(),
-                                     num_starts=args.holdout_starts, seed=config.eval.seed + 1,
-                                     stall_timeout_s=config.eval.stall_timeout_s))
+        policy = ckpt.load_policy(keep)[0].deterministic()
+        holdout = holdout_of(policy, config, config.evaluation_env(), args.holdout_starts)
+        for model in args.holdout_models:
+            more.update(_holdout_fields(f"holdout_{model}", holdout_of(
+                policy, config, config.evaluation_env().model_copy(update={"model": model}), args.holdout_starts)))
+        for delay in args.holdout_delays_s:
+            env_delay = config.evaluation_env()
+            env_delay = env_delay.model_copy(update={"physics": env_delay.physics.model_copy(update={"delay_s": delay}),
+                                                     "randomize": env_delay.randomize.model_copy(update={"delay_s": None})})
+            more.update(_holdout_fields(f"holdout_delay_{round(delay * 1000)}ms",
+                                        holdout_of(policy, config, env_delay, args.holdout_starts)))
     summary = {
         "track": args.track, "drone": args.drone, "delay_s": config.env.physics.delay_s, "seed": args.seed,
         "overrides": args.overrides,
@@ -192,7 +266,14 @@ def main(argv: list[str] | None = None) -> int:
         "holdout_success_rate": holdout.success_rate if holdout else None,
         "holdout_mean_lap_time_s": _clean(holdout.mean_lap_time_s) if holdout else None,
         "holdout_crash_rate": holdout.crash_rate if holdout else None,
+        **more,
     }
+    if optimal is not None:
+        summary.update(optimal_first_lap_s=optimal[0], optimal_lap_s=optimal[1], lap_target=args.lap_target,
+                       time_to_lap_target_s=first_target_s, kept_mean_lap_time_s=_clean(kept_lap_s),
+                       kept_lap_ratio=_clean(lap_ratio(kept_lap_s, optimal, config.eval.laps)),
+                       holdout_lap_ratio=_clean(lap_ratio(holdout.mean_lap_time_s, optimal, config.eval.laps))
+                       if holdout else None)
     emit(summary)
     return 0
 

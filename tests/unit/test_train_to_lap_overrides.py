@@ -29,6 +29,16 @@ def test_bad_overrides_say_what_is_wrong(item, message):
         with_overrides(TrainConfig(), [item])
 
 
+def test_the_lap_ratio_weighs_the_first_lap_from_the_hover_start_and_the_flying_laps():
+    import math
+
+    from benchmarks.train_to_lap import lap_ratio
+
+    assert lap_ratio(5.5, (5.0, 5.0), 2) == 1.1
+    assert lap_ratio(6.0, (6.0, 4.0), 2) == 1.2  # the mean of a 2-lap race's optimum is 5.0
+    assert math.isnan(lap_ratio(float("nan"), (5.0, 5.0), 2)) and math.isnan(lap_ratio(5.0, None, 2))
+
+
 def test_the_kept_policy_goes_under_the_storage_root_never_over_a_tracked_file(tmp_path, monkeypatch):
     from benchmarks.train_to_lap import output_path
     from tests.conftest import REPO_ROOT
@@ -58,7 +68,8 @@ def test_a_tiny_benchmark_run_writes_its_policy_under_the_storage_root(tmp_path)
     kept = REPO_ROOT / "examples/policies/split_s_race_4s.pt"
     before = hashlib.sha256(kept.read_bytes()).hexdigest()
     args = [sys.executable, "-m", "benchmarks.train_to_lap", "--json", "--track", str(TINY_TRACK), "--budget-s", "0",
-            "--eval-every", "1", "--holdout-starts", "0", "--threads", "1", "--max-steps", "1024",
+            "--eval-every", "1", "--holdout-starts", "2", "--threads", "1", "--max-steps", "1024",
+            "--lap-target", "1.05", "--optimal-lap-s", "2.0", "--holdout-models", "realistic", "--holdout-delays-s", "0.06",
             "--set", "ppo.num_envs=64", "--set", "ppo.rollout_steps=8", "--set", "ppo.minibatches=2",
             "--set", "ppo.epochs=1", "--set", "ppo.compile_env=false", "--set", "eval.num_starts=2",
             "--set", "eval.max_time_s=0.5", "--set", "env.max_time_s=1.0"]
@@ -69,5 +80,10 @@ def test_a_tiny_benchmark_run_writes_its_policy_under_the_storage_root(tmp_path)
     assert summary["checkpoint"] is not None and Path(summary["checkpoint"]).is_relative_to(tmp_path)
     assert Path(summary["checkpoint"]).is_file()
     assert hashlib.sha256(kept.read_bytes()).hexdigest() == before
+    # the lap target and the extra holdouts: an untrained policy reaches neither 95 % nor the target
+    assert summary["optimal_lap_s"] == 2.0 and summary["lap_target"] == 1.05 and summary["time_to_lap_target_s"] is None
+    assert summary["time_to_95pct_s"] is None and summary["kept_mean_lap_time_s"] is None
+    for prefix in ("holdout", "holdout_realistic", "holdout_delay_60ms"):
+        assert 0.0 <= summary[f"{prefix}_success_rate"] <= 1.0 and 0.0 <= summary[f"{prefix}_crash_rate"] <= 1.0, summary
     refused = subprocess.run([*args, "--out", str(kept)], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
     assert refused.returncode == 2 and "git tracks this file" in refused.stderr
