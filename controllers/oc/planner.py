@@ -7,10 +7,14 @@ Formulation (segment times, as in the "equivalent formulation" of Foehn et al. 2
 * one shooting segment per waypoint pair, N_j nodes each, with its own node duration dt_j;
   minimise sum_j N_j dt_j (first lap + lap);
 * every segment ends on its gate's plane, inside the opening shrunk by the drone's collision
-  radius and a margin, crossing it forwards;
+  radius and a margin, crossing it forwards (the periodic lap's last node has no gate rows of its
+  own: it equals the lap's first node, whose rows hold already; repeating them made the Jacobian
+  rank-deficient, their multipliers grew to 1e30 and IPOPT stalled on marv_like);
 * full model (see controllers.oc.model): every rotor thrust command inside
   [0, thrust_fraction x max], body rates (commanded and flown) inside rate_fraction x limits,
-  altitude and arena walls kept;
+  altitude and arena walls kept; the quaternion's components are unbounded (the dynamics keep its
+  norm; bounds of [-1, 1] put a level start heading 0 exactly on qw's bound, where the barrier's
+  multiplier of that fixed component reached 3e6);
 * initial guess from a point-mass problem with the same structure (a few hundred milliseconds).
 
 ``plan_cached`` stores the result as ``<cache_dir>/<key>.npz`` where key hashes every input
@@ -57,7 +61,9 @@ from sim.track import TrackSpec
 
 log = logging.getLogger(__name__)
 
-FORMULATION_VERSION = "segment-times-hermite-simpson-v2"  # v2: attitude guess by parallel transport, real gate crossings
+# v2: attitude guess by parallel transport, real gate crossings; v3: no duplicated gate rows at the
+# periodic lap's end, quaternion components unbounded (marv_like converges)
+FORMULATION_VERSION = "segment-times-hermite-simpson-v3"
 
 
 class InfeasiblePlanError(SolverFailedError):
@@ -305,7 +311,12 @@ def _plan(track: TrackSpec, drone: DroneSpec, config: PlannerConfig | None = Non
     cons.add(motors, 0.0, thrust_hi, "rotor thrust limits")
     for j, (first, nodes) in enumerate(zip(layout.first, layout.nodes, strict=True)):
         gate, node_at = layout.gates[j], first + nodes
-        _gate_constraints(cons, xs[0:3, node_at], xs[3:6, node_at], gate, half_m, f"segment {j}")
+        if not (layout.lap_start_index >= 0 and node_at == total):
+            # the periodic lap's last node equals its first (a gate node constrained already): its
+            # gate rows again would be linearly dependent on those and the periodic rows, which
+            # leaves their multipliers undetermined (they grew to 1e30 on marv_like, IPOPT stalled)
+            # - its crossing rows below (the node before behind the plane) are not implied: kept
+            _gate_constraints(cons, xs[0:3, node_at], xs[3:6, node_at], gate, half_m, f"segment {j}")
         # a real crossing: the node before lies behind the gate's plane, the node after beyond it, by
         # ``gate_pass_depth_m`` (without
         # these a trajectory may touch the plane at the node between two nodes on the same side)
@@ -333,8 +344,10 @@ def _plan(track: TrackSpec, drone: DroneSpec, config: PlannerConfig | None = Non
 
     lo, hi = _box(track, config)
     rates = config.rate_fraction * model.rate_limit_radps
-    x_lo = np.concatenate((lo, np.full(3, -np.inf), np.full(4, -1.0), -rates, np.zeros(4)))
-    x_hi = np.concatenate((hi, np.full(3, np.inf), np.full(4, 1.0), rates, np.full(4, thrust_hi)))
+    # no bounds on the quaternion: a unit quaternion needs none, and [-1, 1] made a level start at
+    # heading 0 (qw = 1, fixed by the start rows) sit on a bound (IPOPT's multipliers 3e6, stall)
+    x_lo = np.concatenate((lo, np.full(3, -np.inf), np.full(4, -np.inf), -rates, np.zeros(4)))
+    x_hi = np.concatenate((hi, np.full(3, np.inf), np.full(4, np.inf), rates, np.full(4, thrust_hi)))
     u_lo = np.concatenate(([0.0], -rates))
     u_hi = np.concatenate(([config.thrust_fraction * model.collective_max_mps2], rates))
     lbx = np.concatenate((np.tile(x_lo, 2 * total + 1), np.tile(u_lo, total), np.full(total, config.min_node_dt_s)))
