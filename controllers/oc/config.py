@@ -67,7 +67,7 @@ class PlannerConfig(_Strict):
     mumps_ordering: Literal["auto", "amd", "amf", "pord", "qamd"] = "qamd"
     """The fill-reducing ordering of MUMPS, IPOPT's linear solver (``mumps_pivot_order``). On split_s
     qamd and amd factorise the KKT system 1.5-2x faster per iteration than auto's choice, and took
-    191 iterations instead of 335 to the same optimum (BENCHMARKS.md, optimal control)."""
+    191 iterations instead of 335 to the same optimum with formulation v2 (BENCHMARKS.md, optimal control)."""
 
     @model_validator(mode="after")
     def _dt_range(self) -> PlannerConfig:
