@@ -1,7 +1,9 @@
 # A reconstruction "in spirit" of the study's second track (Marv). Its layout is not public, so
 # this is NOT the study's track: seven gates in a 30 x 30 x 8 m arena with the same elements -
 # a power loop (g2 low, g3 above it flown back), a split-S (g4 above g5, flown in opposite
-# directions), a hairpin (g5 -> g6) and a climbing ladder (g6 -> g7). World frame ENU, metres;
+# directions), a hairpin (g5 -> g6) and a climbing ladder (g6 -> g7). The split-S stands at x = -3.5,
+# not -6: the time-optimal lap's return leg (g7 -> g1, swinging west to meet g1 along +x) passed
+# through g5's frame there. World frame ENU, metres;
 # heading = yaw of the passing direction in degrees (0 = +x, 90 = +y).
 name: marv_like
 description: reconstruction in spirit of the study's Marv track (power loop, split-S, hairpin, ladder)
@@ -12,8 +14,8 @@ gates:
   - {name: g1, center_m: [-6.0, -12.0, 1.5], heading_deg: 0}     # start straight
   - {name: g2, center_m: [6.0, -12.0, 1.5], heading_deg: 0}      # power loop: low pass...
   - {name: g3, center_m: [6.0, -12.0, 5.5], heading_deg: 180}    # ...and back over the top
-  - {name: g4, center_m: [-6.0, -3.0, 5.5], heading_deg: 90}     # split-S: high gate...
-  - {name: g5, center_m: [-6.0, -3.0, 1.5], heading_deg: -90}    # ...then under it, flown back
+  - {name: g4, center_m: [-3.5, -3.0, 5.5], heading_deg: 90}     # split-S: high gate...
+  - {name: g5, center_m: [-3.5, -3.0, 1.5], heading_deg: -90}    # ...then under it, flown back
   - {name: g6, center_m: [6.0, 2.0, 1.5], heading_deg: 90}       # hairpin out of g5; ladder foot
   - {name: g7, center_m: [6.0, 8.0, 4.0], heading_deg: 90}       # ladder: climbing
 start:
