@@ -1,13 +1,14 @@
 """The flight loop in real time: ``python -m benchmarks.flight_loop --json``.
 
 Flies whole sessions (workers.flight.session.fly_session, no Ray) against the virtual drone over
-real UDP on 127.0.0.1, at ``--rate-hz`` (100), with the kept PPO policy (examples/policies/; it
-flies at the rate it was trained at, 50 Hz, whatever the job asks: ``rate_hz`` says what flew),
+real UDP on 127.0.0.1, at ``--rate-hz`` (100), with the kept PPO policy (examples/policies/; the
+loop runs at ``--rate-hz`` and the policy at the rate it was trained at, 50 Hz, every k-th cycle with
+its command held in between: ``rate_hz`` is the loop's, ``controller_rate_hz`` the policy's),
 the scripted baseline, and with the tracking MPC (controllers/oc, rti, jit; its reference of split_s planned once and cached
 under ``--cache-dir``, 1-2 minutes the first time), and prints one JSON line per controller (with
 the code version, the machine and its load, benchmarks.context):
 
-``cycles``, ``loop_ms_p50`` / ``loop_ms_p99`` / ``loop_ms_max`` (a cycle's work: read the state,
+``cycles``, ``controller_calls``, ``loop_ms_p50`` / ``loop_ms_p99`` / ``loop_ms_max`` (a cycle's work: read the state,
 race bookkeeping, compute, send, log), ``jitter_ms_p50`` / ``jitter_ms_p99`` (how late cycles
 began), ``missed_per_1000`` (cycles that overran their period), ``link_latency_ms_p50`` (half the
 TIMESYNC round trip), ``outcome``, ``laps_s``, ``scheduling`` (SCHED_FIFO or why not,
@@ -58,7 +59,9 @@ def session(which: str, args: argparse.Namespace, root: Path) -> dict:
         link.symlink_to(references.resolve(), target_is_directory=True)
     before = load_average()
     summary = fly_session(flight, root, "bench", {"kept-policy": POLICY})
-    line = {"benchmark": "flight_loop", "controller": which, "rate_hz": summary.get("rate_hz", rate), "outcome": summary.get("outcome"),
+    line = {"benchmark": "flight_loop", "controller": which, "rate_hz": summary.get("rate_hz", rate),
+            "controller_rate_hz": summary.get("controller_rate_hz"), "controller_calls": summary.get("controller_calls"),
+            "outcome": summary.get("outcome"),
             "laps_s": summary.get("laps_s"), "first_call_ms": summary.get("first_call_ms"), "load_avg_before": before,
             "compiled_bookkeeping": args.compile, "scheduling": summary.get("scheduling"), "failsafe": (summary.get("failsafe") or {}).get("reason"),
             "failsafe_detail": (summary.get("failsafe") or {}).get("detail"),

@@ -295,6 +295,8 @@ def make_plan(spec: Spec, experiment_id: str, *, data: Any = None, source: str =
                         log_telemetry=job.log_telemetry))
         elif isinstance(job, FlightJob):
             _check_checkpoints([job.controller], at, number)
+            rate_line = line_of(data, ("jobs", number, "rate_hz")) if data is not None else None
+            _check_policy_rate(job, f"{source}:{rate_line}" if rate_line else source, number)
             env = _env_config(spec, job, laps=job.laps, max_time_s=job.safety.max_time_s,
                               physics={"control_hz": job.rate_hz})
             plan.flights.append(FlightPlan(f"{job.name}-000", job.name, job.controller.plan_entry(),
@@ -323,6 +325,22 @@ def _check_checkpoints(controllers: list, at: str, number: int) -> None:
             reason = str(exc) if isinstance(exc, BadInputError) else f"{type(exc).__name__}: {exc}"
             raise BadInputError(f"controller {controller.name!r}: checkpoint {ref.checkpoint} is not a usable "
                                 f"policy: {reason}", where=f"{at}: jobs.{number}") from None
+
+
+def _check_policy_rate(job: FlightJob, at: str, number: int) -> None:
+    """A flight's policy runs at the rate it was trained at, every k-th cycle of the job's loop
+    (workers.flight.rates): a rate_hz that is not a whole multiple of it is refused at plan time."""
+    ref = job.controller.policy
+    if ref is None or ref.checkpoint is None:
+        return
+    from controllers.rl.checkpoint import load_policy
+    from workers.flight.rates import controller_every
+
+    trained_hz = load_policy(ref.checkpoint)[1].env.physics.control_hz
+    try:
+        controller_every(job.rate_hz, trained_hz)
+    except BadInputError as exc:
+        raise BadInputError(f"controller {job.controller.name!r}: {exc}", where=f"{at}: jobs.{number}.rate_hz") from None
 
 
 def save_plan(plan: Plan, directory: Path) -> Path:

@@ -179,6 +179,9 @@ TELEMETRY = SignalSet([
     Signal("link_latency_ms", ("link_latency_ms",), "ms", description="flight: half the last TIMESYNC round trip"),
     Signal("state_age_ms", ("state_age_ms",), "ms", description="flight: age of the vehicle state the cycle used"),
     Signal("deadline_missed", ("deadline_missed",), "", dtype="int64", description="flight: 1 if the cycle overran its period"),
+    Signal("controller_evaluated", ("controller_evaluated",), "", dtype="int64",
+           description="flight: 1 if the controller was called in the cycle (a policy slower than the loop: every k-th, "
+                       "its command held in between)"),
     # a human pilot's sticks (controllers/human), normalised after the profile's calibration and deadband
     Signal("stick_roll", ("stick_roll",), "", description="roll stick in [-1, 1] (+1: roll right)"),
     Signal("stick_pitch", ("stick_pitch",), "", description="pitch stick in [-1, 1] (+1: forward, nose down)"),

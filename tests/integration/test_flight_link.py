@@ -4,7 +4,7 @@ An independent pymavlink client reads the virtual drone's stream and flies a kno
 raw MAVLink; the mavlink driver runs the offboard sequence against it; whole sessions fly with a
 fault each and must trigger their failsafe within the deadline the supervisor states for it
 (workers/flight/supervisor.py); the kept PPO policy completes a lap in real time with its loop
-figures in the index. Processes are stopped by their PID only (tests/processes.py).
+figures in the index (a 100 Hz loop, the policy at its trained 50 Hz). Processes are stopped by their PID only (tests/processes.py).
 """
 
 from __future__ import annotations
@@ -356,7 +356,9 @@ def test_the_kill_command_stops_the_session_within_five_cycles(tmp_path):
     assert any(e["kind"] == "disarmed" and "forced" in e["why"] for e in drone)
 
 
-def test_the_kept_policy_completes_a_lap_in_real_time_with_its_loop_figures_in_the_index(tmp_path):
+def test_the_kept_policy_completes_a_lap_in_a_100_hz_loop_at_its_own_50_hz_with_its_loop_figures_in_the_index(tmp_path):
+    """The loop, the supervisor, the race's bookkeeping and the rows at the job's 100 Hz; the policy
+    (trained at 50 Hz) every second cycle, its command held in between, as in training."""
     import duckdb
 
     from datasets.indexer import index_run
@@ -371,7 +373,9 @@ def test_the_kept_policy_completes_a_lap_in_real_time_with_its_loop_figures_in_t
     summary = fly_session(flight, root, "exp", {"kept-policy": str(REPO_ROOT / "examples/policies/split_s_race_4s.pt")})
     assert summary["outcome"] == "finished", summary
     assert summary["scheduling"] == "SCHED_FIFO 10" or summary["scheduling"].startswith("refused: "), summary
+    assert (summary["rate_hz"], summary["controller_rate_hz"], summary["controller_every"]) == (100, 50, 2), summary
     assert len(summary["laps_s"]) == 1 and 8.0 < summary["laps_s"][0] < 13.0, summary  # 9.75 s in simulation
+    assert summary["controller_calls"] == pytest.approx(summary["steps"] / 2, abs=1)  # the last cycle finishes
     index_run(root, "exp", "s-000")
     row = duckdb.sql(f"SELECT kind, outcome, laps_completed, cycles, loop_time_p50_ms, loop_time_p99_ms, "
                      f"loop_jitter_p99_ms, deadline_misses, missed_per_1000, link_latency_p50_ms "
@@ -381,6 +385,13 @@ def test_the_kept_policy_completes_a_lap_in_real_time_with_its_loop_figures_in_t
     assert cycles == summary["steps"] and misses == summary["deadline_misses"]
     assert 0 < p50 <= p99 and jitter is not None and 0 < latency < 50
     assert per_1000 == pytest.approx(1000 * misses / cycles)
+    # ~100 rows a second of measured time, every other one the policy's cycle (SQL tells which)
+    rows, span_ns, evaluated, first, second = duckdb.sql(
+        f"SELECT count(*), max(t_ns) - min(t_ns), sum(controller_evaluated), "
+        f"sum(controller_evaluated) FILTER (WHERE step % 2 = 1), sum(controller_evaluated) FILTER (WHERE step % 2 = 0) "
+        f"FROM read_parquet('{root}/index/telemetry/*/*.parquet') WHERE loop_time_ms IS NOT NULL").fetchall()[0]
+    assert rows == cycles and 95.0 < (rows - 1) / (span_ns * 1e-9) < 101.0, (rows, span_ns)
+    assert evaluated == summary["controller_calls"] and sorted((first, second))[0] == 0, (first, second)
 
 
 def test_the_live_view_serves_the_files_channels_to_a_foxglove_client(tmp_path):

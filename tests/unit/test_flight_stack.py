@@ -265,3 +265,73 @@ def test_the_watchdog_trips_a_stalled_call_from_its_own_thread():
     (trigger, when), = tripped
     assert trigger.reason == "controller_stall"
     assert 0.05 <= when - busy["since"] <= 0.05 + 0.05  # stall_s + the 10 ms poll (+ a loaded machine's slack)
+
+
+KEPT_POLICY = "examples/policies/split_s_race_4s.pt"  # trained at 50 Hz, 8 substeps
+
+
+@pytest.mark.parametrize(("loop_hz", "controller_hz", "every"),
+                         [(100.0, 50.0, 2), (100.0, 100.0, 1), (50.0, 50.0, 1), (120.0, 40.0, 3), (300.0, 100.0, 3),
+                          (1000.0, 50.0, 20)])
+def test_a_policy_is_evaluated_every_kth_cycle_of_the_loop(loop_hz, controller_hz, every):
+    from workers.flight.rates import controller_every
+
+    assert controller_every(loop_hz, controller_hz) == every
+
+
+@pytest.mark.parametrize(("loop_hz", "controller_hz"), [(100.0, 30.0), (75.0, 50.0), (50.0, 100.0), (100.0, 0.0)])
+def test_a_loop_rate_that_is_not_a_whole_multiple_of_the_policys_is_refused_naming_both(loop_hz, controller_hz):
+    from sim.errors import BadInputError
+    from workers.flight.rates import controller_every
+
+    with pytest.raises(BadInputError, match=rf"{loop_hz:g} Hz.*{controller_hz:g} Hz"):
+        controller_every(loop_hz, controller_hz)
+
+
+def test_the_bookkeeping_of_a_100_hz_loop_with_a_50_hz_policy_counts_loop_cycles():
+    """The env of the session's race bookkeeping: the loop's control_hz (time, lap times, delay line
+    in loop cycles), the policy's observation (its frame and extras); the policy every second cycle."""
+    import torch
+
+    from controllers.rl.controller import RLController
+    from sim.config import RacingConfig
+    from sim.env import RacingEnv
+    from sim.quadrotor import history_length
+    from workers.flight.rates import loop_config
+    from workers.flight.session import measured_race_step
+
+    job = RacingConfig.model_validate({"track": "split_s", "laps": 1, "physics": {"control_hz": 100, "delay_s": 0.04}})
+    policy = RLController.from_checkpoint(KEPT_POLICY)
+    flown = policy.fly_config(job)
+    assert (flown.physics.control_hz, flown.physics.substeps) == (50.0, 8)  # what the policy was trained at
+    config, every = loop_config(job, flown, 100.0)
+    assert every == 2
+    assert config.physics == job.physics and config.physics.control_hz == 100.0
+    assert config.observation == flown.observation and "last_action" in config.observation.extras
+    env = RacingEnv(config, num_envs=1, seed=0)
+    assert env.rules.control_dt_s == 0.01 and env.history == history_length(0.04, 0.01) == 5
+    env.reset(seed=0)
+    quad, race = env.state, env.race
+    held = torch.tensor([[0.1, -0.2, 0.3, -0.4]])
+    for _ in range(100):  # one second of a still vehicle at 100 Hz: 100 cycles, 1.0 s of race time
+        out = measured_race_step(env.rules, env.params, quad, race, held, quad)
+        quad, race = out.quad, out.race
+    assert int(race.steps[0]) == 100 and float(race.t_s[0]) == pytest.approx(1.0)
+    assert torch.equal(out.observation[0, -4:], held[0])  # last_action: the held action, the policy's own
+
+
+def test_a_flight_job_whose_rate_is_not_a_multiple_of_its_policys_is_refused_at_plan_time(tmp_path):
+    from platform.plan import make_plan
+    from platform.spec import load_spec
+    from sim.errors import BadInputError
+
+    text = ("experiment: f\ntrack: split_s\njobs:\n  - kind: flight\n    name: s\n"
+            f"    controller: {{name: p, policy: {{checkpoint: {KEPT_POLICY}}}}}\n    rate_hz: {{rate}}\n")
+    for rate in (50, 100, 200):
+        (tmp_path / "ok.yaml").write_text(text.replace("{rate}", str(rate)))
+        spec, data = load_spec(tmp_path / "ok.yaml")
+        assert make_plan(spec, "f-1", data=data, source="ok.yaml").flights[0].rate_hz == rate
+    (tmp_path / "bad.yaml").write_text(text.replace("{rate}", "75"))
+    spec, data = load_spec(tmp_path / "bad.yaml")
+    with pytest.raises(BadInputError, match=r"bad\.yaml:7: jobs\.0\.rate_hz: controller 'p': .*75 Hz.*50 Hz"):
+        make_plan(spec, "f-1", data=data, source="bad.yaml")

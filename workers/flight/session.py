@@ -7,7 +7,9 @@ advance the race's bookkeeping on the measured positions (sim.race.race_step wit
 its physics: gates, laps, crashes exactly as in simulation), let the supervisor check it, compute
 the command (policy, MPC, scripted pilot), send it, and log the row like any rollout (kind
 ``flight``, through datasets.sim_source.RolloutLogger, measured time) with the loop's own signals
-(loop time, jitter, link latency, state age, missed deadline). The session ends on finishing the
+(loop time, jitter, link latency, state age, missed deadline, controller evaluated). A policy
+trained at a lower rate than the loop's is evaluated every k-th cycle, its command held in between
+(workers.flight.rates); everything else runs every cycle. The session ends on finishing the
 laps, the time limit, or a supervisor trigger (workers.flight.supervisor), whose response (hover
 then land, land, disarm) the autopilot flies while the session keeps logging; the trigger is a
 ``failsafe`` race event and the summary names it. ``drone.driver: virtual`` starts the virtual
@@ -48,6 +50,7 @@ from sim.task import CrashReason
 from workers.evaluate import controller_type, local_policies, make_controller, node_id, rollout_logger
 from workers.flight.driver import CommandFailed, MavlinkDriver, VehicleState
 from workers.flight.mavlink_io import bound_port
+from workers.flight.rates import loop_config
 from workers.flight.realtime import realtime
 from workers.flight.supervisor import SafetyConfig, Supervisor, Trigger
 
@@ -56,7 +59,8 @@ log = logging.getLogger(__name__)
 MEASURED_SIGNALS = ("position_m", "velocity_mps", "orientation_xyzw", "body_rates_radps", "battery_voltage_v",
                     "battery_current_a")
 """What a flight's vehicle gives (the rest of a model's signals, motor thrusts, are not measured)."""
-LOOP_SIGNALS = ("loop_time_ms", "loop_jitter_ms", "link_latency_ms", "state_age_ms", "deadline_missed")
+LOOP_SIGNALS = ("loop_time_ms", "loop_jitter_ms", "link_latency_ms", "state_age_ms", "deadline_missed",
+                "controller_evaluated")
 
 
 @dataclass
@@ -172,7 +176,12 @@ def fly_session(flight: dict[str, Any], root: Path, experiment_id: str, policies
                                           {**drone, "realtime_priority": flight.get("realtime_priority", 0)},
                                           run_dir / "virtual_drone.jsonl", flight["seed"])
             summary["virtual_drone_pid"] = virtual.pid
-        build, env_config = make_controller(flight["controller"], env_config, policies, root / "references")
+        build, flown = make_controller(flight["controller"], env_config, policies, root / "references")
+        # the loop (and the race's bookkeeping) at the job's rate; a policy at its trained rate, every
+        # k-th cycle (refused unless k is whole)
+        loop_hz = float(flight.get("rate_hz") or env_config.physics.control_hz)
+        env_config, every = loop_config(env_config, flown, loop_hz)
+        summary.update(rate_hz=loop_hz, controller_rate_hz=flown.physics.control_hz, controller_every=every)
         env = RacingEnv(env_config, num_envs=1, seed=flight["seed"])
         try:
             controller = build(env)
@@ -180,7 +189,7 @@ def fly_session(flight: dict[str, Any], root: Path, experiment_id: str, policies
             summary.update(outcome="preflight_failed", preflight=[f"pilot sticks: {lost.reason}"], stop_reason=lost.reason)
             return summary
         try:
-            return _fly_with(controller, flight, env, driver, drone, config, root, experiment_id, summary)
+            return _fly_with(controller, flight, env, driver, drone, config, root, experiment_id, summary, every)
         finally:
             _close_controller(controller, root, experiment_id, flight["task_id"], summary)
     finally:
@@ -204,12 +213,13 @@ def _close_controller(controller: object, root: Path, experiment_id: str, task_i
 
 
 def _fly_with(controller: object, flight: dict[str, Any], env: RacingEnv, driver: MavlinkDriver, drone: dict[str, Any],
-              config: SafetyConfig, root: Path, experiment_id: str, summary: dict[str, Any]) -> dict[str, Any]:
-    """Warm up, check, connect and fly ``controller`` (fly_session's part once the controller exists)."""
+              config: SafetyConfig, root: Path, experiment_id: str, summary: dict[str, Any],
+              every: int = 1) -> dict[str, Any]:
+    """Warm up, check, connect and fly ``controller`` (fly_session's part once the controller exists),
+    evaluated every ``every`` cycles of the loop."""
     summary["controller"] = controller.name
     kind = controller_type(flight["controller"])
-    period_s = env.control_dt_s  # the job's rate_hz, or the rate a trained policy flies at
-    summary["rate_hz"] = 1.0 / period_s
+    period_s = env.control_dt_s  # the loop's: the job's rate_hz (a policy's own rate is every x this)
     obs = env.reset(seed=flight["seed"])
     params, quad0, race = env.params, env.state, env.race
     driver.collective_max_mps2 = float(params.collective_max_mps2[0])
@@ -257,7 +267,7 @@ def _fly_with(controller: object, flight: dict[str, Any], env: RacingEnv, driver
                             loop_signals=LOOP_SIGNALS, flush_every_s=0.25)
     summary["logged"] = True
     loop = Loop(flight, env, controller, driver, supervisor, logger, config, period_s,
-                kill_file(root, experiment_id, flight["task_id"]), summary, race_fn)
+                kill_file(root, experiment_id, flight["task_id"]), summary, race_fn, every)
     live = _live_server(flight.get("live") or {}, logger, env.track.spec, loop.session_ns)
     try:
         hover = float(quad0.command_history[0, 0, 0])
@@ -335,8 +345,11 @@ class Loop:
 
     def __init__(self, flight: dict[str, Any], env: RacingEnv, controller: object, driver: MavlinkDriver,
                  supervisor: Supervisor, logger: object, config: SafetyConfig, period_s: float, kill_path: Path,
-                 summary: dict[str, Any], race_fn: object) -> None:
+                 summary: dict[str, Any], race_fn: object, every: int = 1) -> None:
         self.race_fn = race_fn
+        self.every = every
+        """The controller is evaluated every ``every``-th cycle, its command held in between (a policy
+        trained at loop rate / every, workers.flight.rates); 1: every cycle."""
         self.flight, self.env, self.controller, self.driver = flight, env, controller, driver
         self.supervisor, self.logger, self.config, self.period_s = supervisor, logger, config, period_s
         self.kill_path, self.summary = kill_path, summary
@@ -390,7 +403,8 @@ class Loop:
         self.started = started
         deadline = started
         max_time_s = float(self.flight["max_time_s"])
-        misses = consecutive = cycles = 0
+        misses = consecutive = cycles = calls = 0
+        every = self.every
         outcome = None
         supervisor.start_watchdog(lambda: self.busy_since, self._respond_now)
         previous_handler = self._catch_sigint()
@@ -402,6 +416,7 @@ class Loop:
             while outcome is None:
                 info = None
                 cycle_start = jitter_s = 0.0
+                evaluated = 0
                 try:
                     now = time.monotonic()
                     if now < deadline:
@@ -429,7 +444,10 @@ class Loop:
                     if cycles % 5 == 0 and self.kill_path.exists():
                         trigger = supervisor.trip("kill", f"kill command ({self.kill_path.name})", cycle_start)
                     action = None
-                    if trigger is None and not bool(info.success[0]):
+                    flying = trigger is None and not bool(info.success[0])
+                    if flying and cycles % every == 0:  # the controller's cycle (a slower policy: every k-th)
+                        evaluated = 1
+                        calls += 1
                         self.busy_since = time.monotonic()
                         try:
                             action = self.controller.act(ControllerInput(obs, quad, race.next_gate, race.t_s))
@@ -442,9 +460,12 @@ class Loop:
                         trigger = supervisor.tripped or trigger  # the watchdog may have tripped meanwhile
                         if trigger is None:
                             trigger = supervisor.check_command(action.detach().numpy()[0], time.monotonic())
-                    if trigger is None and action is not None:
-                        last_action = action.clamp(-1, 1)
-                        command = clip_command(params, task.action_to_command(params, last_action))
+                        if trigger is None:
+                            # held until the controller's next cycle: the command the vehicle flies, and
+                            # the observation's last_action, are the policy's own, as in training
+                            last_action = action.clamp(-1, 1)
+                            command = clip_command(params, task.action_to_command(params, last_action))
+                    if flying and trigger is None:  # every cycle: the new command or the held one
                         c = command[0].double().numpy()
                         driver.send_rates(float(c[0]), c[1:])
                         if self.present is not None:  # a human pilot's view, drawn after the command is sent
@@ -464,7 +485,7 @@ class Loop:
                 if info is not None:
                     loop = {"loop_time_ms": (done - cycle_start) * 1e3, "loop_jitter_ms": jitter_s * 1e3,
                             "link_latency_ms": driver.latency_s * 1e3, "state_age_ms": (polled - state.state_time_s) * 1e3,
-                            "deadline_missed": missed}
+                            "deadline_missed": missed, "controller_evaluated": evaluated}
                     self._log(quad, command, out.reward, info, loop, cycle_start)
                 if trigger is not None:
                     outcome = f"failsafe: {trigger.reason}"
@@ -479,7 +500,7 @@ class Loop:
             grad.__exit__(None, None, None)
             self._restore_sigint(previous_handler)
             supervisor.stop_watchdog()
-        self.summary.update(steps=cycles, deadline_misses=misses, laps_s=self.laps, outcome=outcome,
+        self.summary.update(steps=cycles, controller_calls=calls, deadline_misses=misses, laps_s=self.laps, outcome=outcome,
                             wall_s=time.monotonic() - started, missed_per_1000=1000.0 * misses / max(cycles, 1))
         trigger = supervisor.tripped
         if trigger is not None:
@@ -572,5 +593,6 @@ class Loop:
 
         info = StepInfo(nan, n - 1, n, n, false, n - 1, nan, nan, nan, false, nan, false, n, false)
         loop = {"loop_time_ms": math.nan, "loop_jitter_ms": math.nan, "link_latency_ms": self.driver.latency_s * 1e3,
-                "state_age_ms": (now - self.driver.state.state_time_s) * 1e3, "deadline_missed": 0}
+                "state_age_ms": (now - self.driver.state.state_time_s) * 1e3, "deadline_missed": 0,
+                "controller_evaluated": 0}
         self._log(quad, command, torch.zeros(1), info, loop, now)
