@@ -1,5 +1,6 @@
-# A flight session: the kept PPO policy flies two laps in real time at its own rate (it was trained at
-# 50 Hz and flies at 50 Hz whatever rate_hz says; the summary's rate_hz tells) against
+# A flight session: the kept PPO policy flies two laps in real time in a 100 Hz loop (rate_hz: the
+# loop, the supervisor and the log) at its own rate (it was trained at 50 Hz: evaluated every second
+# cycle, its command held in between; the summary's controller_rate_hz tells) against
 # the virtual drone, a separate process speaking MAVLink over UDP on 127.0.0.1 (started by the job),
 # under the safety supervisor. A weak battery is injected 12 s in: the supervisor lands the drone
 # (low_battery, within its debounce), and the summary and the index name the trigger.

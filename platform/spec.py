@@ -367,7 +367,9 @@ class FlightJob(_Strict):
     drone: DroneDriver = DroneDriver()
     laps: Annotated[int, Field(ge=1, le=100)] = 3
     rate_hz: Annotated[float, Field(gt=0, le=1000)] = 100.0
-    """Control rate, paced to the wall clock."""
+    """The loop's rate, paced to the wall clock (link, bookkeeping, supervisor, log, command). A
+    trained policy is called at the rate it was trained at, every k-th cycle (k = rate_hz / that
+    rate, a whole number or the plan is refused), its command held in between."""
     safety: SafetyLimits = SafetyLimits()
     live: LiveView = LiveView()
     compile: bool = False
