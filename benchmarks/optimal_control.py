@@ -4,7 +4,8 @@ One JSON object per line (each with the code version and the machine, benchmarks
 
 * ``kind: planner`` per track: ``wall_s`` and ``cpu_s`` of the time-optimal planner (from the
   reference's metadata when it came from the cache, ``cache_hit`` says which), iterations,
-  ``first_lap_s`` and ``lap_s`` of the plan;
+  ``first_lap_s`` and ``lap_s`` of the plan, ``frame_hits`` (where the path cuts another gate's
+  frame: a race along it crashes there; controllers.oc.planner.frame_hits);
 * ``kind: controller`` per track and controller (mpc, mpcc) with their default configs (the rti
   method): ``solve_ms_p50`` / ``solve_ms_p99`` (wall) and ``solve_cpu_ms_*`` (process CPU) over
   every control step of every race, ``act_ms_p50`` / ``act_ms_p99`` (the whole ``act`` per env:
@@ -114,8 +115,10 @@ def run(args: argparse.Namespace, track: str) -> None:
     import torch
 
     from controllers.oc.config import MPCCConfig, MPCConfig
-    from controllers.oc.planner import plan_for_env
+    from controllers.oc.planner import frame_hits, plan_for_env
     from sim.config import InitialStateConfig, RacingConfig
+    from sim.drone import load_drone
+    from sim.track import load_track
 
     torch.set_num_threads(1)
     config = RacingConfig(track=track, laps=args.laps, max_time_s=args.max_time_s,
@@ -127,7 +130,8 @@ def run(args: argparse.Namespace, track: str) -> None:
           "wall_s": round(ref.meta.get("wall_s", time.perf_counter() - started), 1),
           "cpu_s": round(solver.get("solve_cpu_s", time.process_time() - cpu), 1), "status": solver.get("status"),
           "iterations": solver.get("iterations"), "first_lap_s": round(ref.first_lap_time_s, 3),
-          "lap_s": round(ref.lap_time_s, 3), "nodes": len(ref.t_s)})
+          "lap_s": round(ref.lap_time_s, 3), "nodes": len(ref.t_s),
+          "frame_hits": frame_hits(ref, load_track(config.track), load_drone(config.drone).collision_radius_m)})
     configs = {"mpc": MPCConfig(jit=args.jit), "mpcc": MPCCConfig(jit=args.jit)}
     for name in args.controllers:
         figures = _race(config, ref, name, configs[name], args.starts)

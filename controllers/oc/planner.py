@@ -376,9 +376,40 @@ def _plan(track: TrackSpec, drone: DroneSpec, config: PlannerConfig | None = Non
                     omega_body_radps=x_sol[:, 10:13], motor_thrust_n=x_sol[:, 13:17], command=command,
                     gate_node=np.array(layout.gate_node, dtype=np.int64), lap_start_index=layout.lap_start_index,
                     meta=meta)
+    hits = frame_hits(ref, track, drone.collision_radius_m)
+    meta["frame_hits"] = hits
+    if hits:
+        log.warning("the plan of %s flies through a gate's frame (the planner keeps only the gate it flies to; "
+                    "a race along it crashes there): %s", track.name,
+                    "; ".join(f"{h['gate']} at t = {h['t_s']:.2f} s, {-h['margin_m']:.2f} m outside its opening" for h in hits))
     log.info("planned %s with %s: first lap %.3f s, lap %.3f s, %d iterations, %.1f s", track.name, drone.name,
              ref.first_lap_time_s, ref.lap_time_s, info["iterations"], meta["wall_s"])
     return ref
+
+
+def frame_hits(ref: Reference, track: TrackSpec, radius_m: float, samples_per_s: float = 2000.0) -> list[dict[str, Any]]:
+    """Where the planned path crosses a gate's plane on its frame (the simulator's crash rule,
+    sim.task.gate_crossings, with the drone's collision radius), sampled every 0.5 ms: the problem
+    constrains only the gate each segment flies to, so the path may cut through another one's frame.
+    One entry per crossing: gate, t_s, margin_m (negative: that far outside the opening)."""
+    t = np.linspace(0.0, ref.duration_s, max(2, int(ref.duration_s * samples_per_s)))
+    p, _ = ref.sample(t)
+    p = p[:, :3]
+    half = track.gate.opening_m / 2
+    outer = half + track.gate.frame_width_m
+    out = []
+    for gate in _gates(track):
+        rel = (p - gate.center) @ gate.axes  # gate frame: x through, y left, z up
+        x0, x1 = rel[:-1, 0], rel[1:, 0]
+        crossed = np.nonzero((x0 < 0) != (x1 < 0))[0]
+        for i in crossed:
+            f = x0[i] / (x0[i] - x1[i])
+            point = rel[i] + f * (rel[i + 1] - rel[i])
+            extent = max(abs(point[1]), abs(point[2]))
+            if half - extent < radius_m and extent < outer + radius_m:
+                out.append({"gate": gate.name, "t_s": round(float(t[i] + f * (t[i + 1] - t[i])), 3),
+                            "margin_m": round(float(half - extent), 3)})
+    return sorted(out, key=lambda h: h["t_s"])
 
 
 def _initial_guess(layout: _Layout, model: CommandModel, p: np.ndarray, v: np.ndarray, a: np.ndarray,

@@ -65,6 +65,33 @@ pytestmark_slow = pytest.mark.slow  # planning the small track takes ~10-60 s of
 
 
 @pytestmark_slow
+def _straight(small_track, gate_index: int, offset_up_m: float, seconds: float = 1.0) -> Reference:
+    """A path straight through gate ``gate_index``'s plane, ``offset_up_m`` above its centre."""
+    gate = small_track.gates[gate_index]
+    a = math.radians(gate.heading_deg)
+    ahead = np.array([math.cos(a), math.sin(a), 0.0])
+    centre = np.array(gate.center_m) + [0.0, 0.0, offset_up_m]
+    p = np.stack([centre - 2 * ahead, centre + 2 * ahead])
+    z4 = np.zeros((2, 4))
+    return Reference(t_s=np.array([0.0, seconds]), p_world_m=p, v_world_mps=np.tile(4 * ahead / seconds, (2, 1)),
+                     q_world_from_body_xyzw=np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)), omega_body_radps=np.zeros((2, 3)),
+                     motor_thrust_n=z4, command=z4, gate_node=np.array([1]), lap_start_index=-1, meta={"num_gates": 1})
+
+
+def test_a_path_through_a_gates_frame_is_reported_and_the_plan_has_none(reference, small_track, drone):
+    from controllers.oc.planner import frame_hits
+
+    assert frame_hits(reference, small_track, drone.collision_radius_m) == []
+    assert reference.meta["frame_hits"] == []
+    half = small_track.gate.opening_m / 2
+    (hit,) = frame_hits(_straight(small_track, 1, half + 0.1), small_track, drone.collision_radius_m)
+    assert hit["gate"] == small_track.gates[1].name and hit["margin_m"] == pytest.approx(-0.1, abs=1e-3)
+    assert hit["t_s"] == pytest.approx(0.5, abs=1e-3)
+    assert frame_hits(_straight(small_track, 1, 0.0), small_track, drone.collision_radius_m) == []  # through the opening
+    beyond = half + small_track.gate.frame_width_m + drone.collision_radius_m + 0.05
+    assert frame_hits(_straight(small_track, 1, beyond), small_track, drone.collision_radius_m) == []  # over the frame
+
+
 def test_plan_passes_every_gate_inside_its_opening(reference, small_track, drone):
     assert reference.periodic and len(reference.gate_node) == 2 * len(small_track.gates)
     half = small_track.gate.opening_m / 2 - drone.collision_radius_m
