@@ -17,7 +17,7 @@ import pytest
 from tests.conftest import REPO_ROOT
 from tests.integration.test_embedded_ray import is_loopback
 
-pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.independent]
+pytestmark = [pytest.mark.ray, pytest.mark.slow]  # one worker: run beside each other at the end of a loaded CI run, both Ctrl-C drivers once failed to exit in 180 s (not reproduced alone)
 
 # the quickstart, shrunk: a long training of small batches that checkpoints every iteration, then the
 # evaluation that depends on it (the one that used to fail with "left no checkpoint")
