@@ -74,6 +74,7 @@ class FlightPlan:
     live: dict[str, Any] = field(default_factory=dict)
     compile: bool = False
     realtime_priority: int = 0  # plans written before it existed flew on the normal scheduler
+    link_delay_s: float = 0.02
 
 
 @dataclass
@@ -303,7 +304,7 @@ def make_plan(spec: Spec, experiment_id: str, *, data: Any = None, source: str =
                                            env.model_dump(mode="json"), job.rate_hz, job.safety.max_speed_mps,
                                            job.safety.max_time_s, job.seed, job.drone.model_dump(mode="json"),
                                            job.safety.model_dump(mode="json"), job.live.model_dump(mode="json"),
-                                           job.compile, job.realtime_priority))
+                                           job.compile, job.realtime_priority, job.link_delay_s))
     return plan
 
 

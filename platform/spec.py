@@ -267,6 +267,9 @@ class VirtualDroneSpec(_Strict):
     model: ModelName | None = None
     """Its dynamics model; default the job's (nominal). realistic has a battery that sags."""
     rate_hz: Annotated[float, Field(gt=0, le=1000)] = 100.0
+    delay_s: Annotated[float, Field(ge=0, le=0.5)] | None = None
+    """Its actuation delay; default the job's env's ``physics.delay_s`` (what its controllers are
+    built for: the MPCs predict through it). The link's latency comes on top."""
     compile: Literal["auto", "aot", "eager"] = "auto"
     """Its physics: aot (compiled once, about 80 s, cached on disk), eager, auto (aot when cached)."""
     faults: list[FaultSpec] = Field(default_factory=list)
@@ -375,6 +378,12 @@ class FlightJob(_Strict):
     compile: bool = False
     """Compile the loop's race bookkeeping (torch.compile: about 30 s once, then cached): 0.3 ms a
     cycle instead of about 1.8 ms."""
+    link_delay_s: Annotated[float, Field(ge=0, le=0.5)] = 0.02
+    """The link's share of the delay from a measured state to the command it causes acting: the
+    state's age when it arrives plus the command's way to the vehicle. Model-based controllers (the
+    MPCs, the session's motor observer) predict through the env's ``physics.delay_s`` (the
+    vehicle's own) plus this; about 10 + 10 ms against the virtual drone over 127.0.0.1 at 100 Hz
+    (the session's ``state_age_ms`` and ``link_latency_ms`` signals measure it on any link)."""
     realtime_priority: Annotated[int, Field(ge=0, le=99)] = 10
     """SCHED_FIFO priority of the loop (and of the virtual drone the job starts) on Linux while the
     session flies; 0: the normal scheduler. Needs CAP_SYS_NICE or an rtprio limit (ulimit -r);

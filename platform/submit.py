@@ -265,8 +265,14 @@ def _run(args: argparse.Namespace, console: Console, plan, spec: Spec, store: St
                       f"arena {resources.get('arena', 0):g})")
         return _run_with_progress(console, plan, spec, store)
     except KeyboardInterrupt:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # let the shutdown below finish: a second Ctrl-C broke it
-        _interrupted(console, args, store, plan, experiment_id, stored)
+        # let the shutdown below finish (a second Ctrl-C broke it); restored after, for a caller in-process
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            _interrupted(console, args, store, plan, experiment_id, stored)
+            if ray.is_initialized():
+                ray.shutdown()
+        finally:
+            signal.signal(signal.SIGINT, previous)
         return 130
     except ray.exceptions.RayError as exc:
         cli.error(console, exc, label="failed")

@@ -71,3 +71,27 @@ def _alive(process: psutil.Process) -> bool:
         return process.is_running() and process.status() != psutil.STATUS_ZOMBIE
     except psutil.NoSuchProcess:
         return False
+
+
+def like_a_terminal() -> None:
+    """``preexec_fn`` of a child that a test Ctrl-C's: SIGINT at its default and unblocked, as a
+    shell leaves it for a program it starts in the foreground. A child inherits an ignored or blocked
+    SIGINT from the test's process (a pytest-xdist worker that has run other suites' code), and
+    Python then installs no KeyboardInterrupt handler: the Ctrl-C would be lost."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def sigint_disposition(pid: int) -> str:
+    """How process ``pid`` takes SIGINT now (Linux /proc): ``caught`` (Python's KeyboardInterrupt
+    handler, or another), ``ignored``, ``blocked`` (by its main thread) or ``default``."""
+    fields = {}
+    with open(f"/proc/{pid}/status") as status:
+        for line in status:
+            key, _, value = line.partition(":")
+            fields[key] = value.strip()
+    bit = 1 << (signal.SIGINT - 1)
+    for key, name in (("SigBlk", "blocked"), ("SigIgn", "ignored"), ("SigCgt", "caught")):
+        if int(fields.get(key, "0"), 16) & bit:
+            return name
+    return "default"

@@ -19,7 +19,7 @@ import pytest
 from tests.conftest import REPO_ROOT
 from tests.integration.test_flight_link import read_events
 from tests.integration.test_interrupt import Output, _alive, _wait_for
-from tests.processes import descendants, kill
+from tests.processes import descendants, kill, like_a_terminal, sigint_disposition
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
@@ -46,7 +46,8 @@ def test_ctrl_c_of_submit_cancels_the_flight_task_which_trips_the_kill_trigger_a
     storage = tmp_path / "storage"
     proc = subprocess.Popen([sys.executable, "-m", "platform.submit", str(spec), "--storage", str(storage),
                              "--num-cpus", "2"], cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, start_new_session=True, env={**os.environ, "COLUMNS": "200"})
+                            text=True, start_new_session=True, env={**os.environ, "COLUMNS": "200"},
+                            preexec_fn=like_a_terminal)
     output = Output(proc)
     started: list[psutil.Process] = []
     try:
@@ -58,6 +59,7 @@ def test_ctrl_c_of_submit_cancels_the_flight_task_which_trips_the_kill_trigger_a
         assert proc.poll() is None, output.join()
         time.sleep(1.0)  # flying its laps (5 laps, 60 s: it would fly on long after the test)
         started = descendants(proc.pid)
+        assert sigint_disposition(proc.pid) == "caught", sigint_disposition(proc.pid)  # KeyboardInterrupt's handler
         sent = time.monotonic()
         os.kill(proc.pid, signal.SIGINT)  # submit's Ctrl-C: SIGINT to the driver, which cancels the task
         rc = proc.wait(timeout=90)

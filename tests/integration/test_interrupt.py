@@ -16,6 +16,7 @@ import pytest
 
 from tests.conftest import REPO_ROOT
 from tests.integration.test_embedded_ray import is_loopback
+from tests.processes import like_a_terminal, sigint_disposition
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]  # one worker: run beside each other at the end of a loaded CI run, both Ctrl-C drivers once failed to exit in 180 s (not reproduced alone)
 
@@ -77,7 +78,7 @@ def test_ctrl_c_during_training_exits_130_with_a_resume_command_that_works(tmp_p
     command = [sys.executable, "-m", "platform.submit", "examples/quickstart.yaml", "--storage", str(storage),
                "--num-cpus", "2", *SHRINK]
     proc = subprocess.Popen(command, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True, env={**os.environ, "COLUMNS": "200"})
+                            start_new_session=True, env={**os.environ, "COLUMNS": "200"}, preexec_fn=like_a_terminal)
     output = Output(proc)
     ray_pids: set[int] = set()
     try:
@@ -90,6 +91,7 @@ def test_ctrl_c_during_training_exits_130_with_a_resume_command_that_works(tmp_p
         # the CLI's own embedded Ray (ray is imported before start_ray runs) also listens on loopback only
         exposed = [(pid, c.laddr) for pid in {proc.pid, *ray_pids} for c in _listening(pid) if not is_loopback(c.laddr.ip)]
         assert exposed == [], exposed
+        assert sigint_disposition(proc.pid) == "caught", sigint_disposition(proc.pid)  # KeyboardInterrupt's handler
         if to_group:  # what a terminal does on Ctrl-C: the whole foreground process group
             os.killpg(proc.pid, signal.SIGINT)
         else:

@@ -335,3 +335,19 @@ def test_a_flight_job_whose_rate_is_not_a_multiple_of_its_policys_is_refused_at_
     spec, data = load_spec(tmp_path / "bad.yaml")
     with pytest.raises(BadInputError, match=r"bad\.yaml:7: jobs\.0\.rate_hz: controller 'p': .*75 Hz.*50 Hz"):
         make_plan(spec, "f-1", data=data, source="bad.yaml")
+
+
+def test_the_link_delay_of_a_flight_job_is_validated_and_planned(tmp_path):
+    from platform.plan import make_plan
+    from platform.spec import load_spec
+    from sim.errors import BadInputError
+
+    text = "experiment: f\njobs:\n  - kind: flight\n    name: s\n    controller: {name: b, type: baseline}\n"
+    (tmp_path / "ok.yaml").write_text(text + "    link_delay_s: 0.035\n")
+    spec = load_spec(tmp_path / "ok.yaml")[0]
+    assert spec.jobs[0].link_delay_s == 0.035
+    (tmp_path / "bad.yaml").write_text(text + "    link_delay_s: -0.01\n")
+    with pytest.raises(BadInputError, match=r"bad\.yaml:6: jobs\.0\.link_delay_s"):
+        load_spec(tmp_path / "bad.yaml")
+    (flight,) = make_plan(spec, "f-1").flights
+    assert flight.link_delay_s == 0.035

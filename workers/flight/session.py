@@ -50,6 +50,7 @@ from sim.task import CrashReason
 from workers.evaluate import controller_type, local_policies, make_controller, node_id, rollout_logger
 from workers.flight.driver import CommandFailed, MavlinkDriver, VehicleState
 from workers.flight.mavlink_io import bound_port
+from workers.flight.observer import MotorObserver
 from workers.flight.rates import loop_config
 from workers.flight.realtime import realtime
 from workers.flight.supervisor import SafetyConfig, Supervisor, Trigger
@@ -59,6 +60,8 @@ log = logging.getLogger(__name__)
 MEASURED_SIGNALS = ("position_m", "velocity_mps", "orientation_xyzw", "body_rates_radps", "battery_voltage_v",
                     "battery_current_a")
 """What a flight's vehicle gives (the rest of a model's signals, motor thrusts, are not measured)."""
+LINK_DELAY_S = 0.02
+"""The link's delay a flight's controllers predict through by default (platform.spec.FlightJob.link_delay_s)."""
 LOOP_SIGNALS = ("loop_time_ms", "loop_jitter_ms", "link_latency_ms", "state_age_ms", "deadline_missed",
                 "controller_evaluated")
 
@@ -79,17 +82,21 @@ def measured_telemetry(params: object, sample: Sample) -> dict[str, torch.Tensor
             "battery_current_a": torch.tensor([sample.battery_current_a])}
 
 
-def measured_quad(state: VehicleState, previous: QuadState, command: torch.Tensor) -> QuadState:
-    """The vehicle's state as a QuadState; motor thrusts kept from before (not measured), the
-    command history shifted by the command just sent (model-based controllers read it)."""
+def measured_quad(state: VehicleState, previous: QuadState, command: torch.Tensor,
+                  motors: MotorObserver | None = None) -> QuadState:
+    """The vehicle's state as a QuadState, the command history shifted by the command sent last
+    cycle (model-based controllers read it); motor thrusts (not measured) estimated by ``motors``
+    (workers.flight.observer) from the measured rates and the command that acted, or kept from
+    before without one."""
     dtype = previous.p_world_m.dtype
 
     def t(x: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=dtype)[None]
 
     history = torch.cat((command[:, None, :].to(dtype), previous.command_history[:, :-1]), 1)
-    return QuadState(t(state.p_world_m), t(state.v_world_mps), t(state.q_world_from_body_xyzw), t(state.omega_body_radps),
-                     previous.motor_thrust_n.clone(), history)
+    omega = t(state.omega_body_radps)
+    thrust = previous.motor_thrust_n.clone() if motors is None else motors.update(previous.motor_thrust_n, omega, history)
+    return QuadState(t(state.p_world_m), t(state.v_world_mps), t(state.q_world_from_body_xyzw), omega, thrust, history)
 
 
 def measured_race_step(rules: object, params: object, quad: QuadState, race: object, action: torch.Tensor,
@@ -105,7 +112,11 @@ class VirtualDroneProcess:
         virtual = drone.get("virtual") or {}
         cmd = [sys.executable, "-m", "workers.flight.virtual_drone", "--connection", f"udpout:127.0.0.1:{port}",
                "--track", str(env.track), "--drone", env.drone, "--model", virtual.get("model") or env.model,
-               "--rate-hz", str(virtual.get("rate_hz", 100.0)), "--faults", json.dumps(virtual.get("faults", [])),
+               "--rate-hz", str(virtual.get("rate_hz", 100.0)),
+               # the simulated vehicle's actuation delay: the env's (what its controllers were built
+               # for), unless the spec names another; the link adds its own on top
+               "--delay-s", str(float(env.physics.delay_s if virtual.get("delay_s") is None else virtual["delay_s"])),
+               "--faults", json.dumps(virtual.get("faults", [])),
                "--events", str(events), "--seed", str(seed), "--parent-pid", str(__import__("os").getpid()),
                "--land-speed-mps", str(virtual.get("land_speed_mps", 1.0)),
                "--offboard-loss-s", str(virtual.get("offboard_loss_s", 0.5)),
@@ -181,7 +192,12 @@ def fly_session(flight: dict[str, Any], root: Path, experiment_id: str, policies
         # k-th cycle (refused unless k is whole)
         loop_hz = float(flight.get("rate_hz") or env_config.physics.control_hz)
         env_config, every = loop_config(env_config, flown, loop_hz)
-        summary.update(rate_hz=loop_hz, controller_rate_hz=flown.physics.control_hz, controller_every=every)
+        # what model-based controllers predict through: the vehicle's delay (the env's, which the
+        # virtual drone flies) plus the link's (the state's age, the command's way to the vehicle)
+        delay_s = env_config.physics.delay_s + float(flight.get("link_delay_s", LINK_DELAY_S))
+        env_config = env_config.model_copy(update={"physics": env_config.physics.model_copy(update={"delay_s": delay_s})})
+        summary.update(rate_hz=loop_hz, controller_rate_hz=flown.physics.control_hz, controller_every=every,
+                       controller_delay_s=delay_s)
         env = RacingEnv(env_config, num_envs=1, seed=flight["seed"])
         try:
             controller = build(env)
@@ -354,6 +370,9 @@ class Loop:
         self.supervisor, self.logger, self.config, self.period_s = supervisor, logger, config, period_s
         self.kill_path, self.summary = kill_path, summary
         self.params = env.params
+        self.motors = MotorObserver.for_drone(env.drone, delay_s=env.config.physics.delay_s, period_s=period_s,
+                                              dtype=env.state.p_world_m.dtype)
+        """The rotor thrusts' estimate (not measured; the MPCs' model has them as state)."""
         self.busy_since: float | None = None
         self.started: float | None = None
         self.interrupted_s: float | None = None
@@ -425,7 +444,7 @@ class Loop:
                     jitter_s = cycle_start - deadline
                     state = driver.poll()
                     polled = time.monotonic()
-                    sample_quad = measured_quad(state, quad, command)
+                    sample_quad = measured_quad(state, quad, command, self.motors)
                     out = self.race_fn(params, quad, race, last_action, sample_quad)
                     quad, race, obs, info = out.quad, out.race, out.observation, out.info
                     if bool(info.lap_completed[0] & info.lap_timed[0]):
