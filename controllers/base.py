@@ -31,6 +31,10 @@ class Controller(Protocol):
         """Actions [N, 4] in [-1, 1]."""
 
 
+# Optional: ``uses_motor_state = True`` says the controller reads ``state.motor_thrust_n`` (the MPCs'
+# 17-state model). A flight measures no rotor thrusts, so its session estimates them for such a
+# controller (workers.flight.observer, ~0.3 ms a cycle) and leaves them as they were for others.
+#
 # Optional: a controller whose type declares diagnostic signals (controllers.registry.ControllerType
 # .signals, e.g. solve_time_ms, solver_iterations, tracking_error_m) exposes their values of the last
 # ``act`` as ``diagnostics: dict[str, numpy [N] array]``; the evaluation and flight loops log them

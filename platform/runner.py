@@ -340,15 +340,18 @@ def _trial_payload(plan: Plan, job: TrainJob, trial: TrialPlan, store: Storage) 
 
 
 def select_policy(plan: Plan, spec: Spec, job_name: str, select: str, root: Storage | Path,
-                  snapshot: str = "best_eval") -> str:
-    """The checkpoint of a training job's best (or last) trial: its best-evaluated policy or its final one."""
+                  snapshot: str = "best_eval", seed: int | None = None) -> str:
+    """The checkpoint of a training job's best (or last) trial, among those of ``seed`` if given:
+    its best-evaluated policy or its final one."""
     job = spec.job(job_name)
     assert isinstance(job, TrainJob)
     store = Storage.of(root)
     done = done_summaries(store, plan.experiment_id)
-    trials = [t for t in plan.trials_of(job_name) if t.trial_id in done and store.exists(done[t.trial_id]["checkpoint"])]
+    trials = [t for t in plan.trials_of(job_name) if t.trial_id in done and store.exists(done[t.trial_id]["checkpoint"])
+              and (seed is None or t.seed == seed)]
     if not trials:
-        raise InfrastructureError(f"training job {job_name!r} left no checkpoint")
+        of_seed = "" if seed is None else f" for seed {seed}"
+        raise InfrastructureError(f"training job {job_name!r} left no checkpoint{of_seed}")
     def policy_of(summary: dict[str, Any]) -> str:
         best = summary.get("best_policy")
         return best if snapshot == "best_eval" and best and store.exists(best) else summary["checkpoint"]
@@ -378,7 +381,7 @@ def resolve_policies(plan: Plan, spec: Spec, controllers: list[dict[str, Any]], 
             policies[c["name"]] = given if is_remote(given) else str(Path(given).resolve())
         else:
             policies[c["name"]] = select_policy(plan, spec, ref["from_job"], ref.get("select", "best"), root,
-                                                ref.get("snapshot", "best_eval"))
+                                                ref.get("snapshot", "best_eval"), ref.get("seed"))
     return policies
 
 

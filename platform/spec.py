@@ -128,6 +128,9 @@ class PolicyRef(_Strict):
     from_job: Name | None = None
     select: Literal["best", "last"] = "best"
     """best: the trial with the best sweep metric; last: the last trial of the list."""
+    seed: int | None = None
+    """Only that seed's trials (one of the training job's ``seeds``): a seeds table evaluates each
+    seed's policy as a controller of its own."""
     snapshot: Literal["best_eval", "final"] = "best_eval"
     """Which of that trial's policies: best_eval, the one of its best evaluation during training
     (success rate, then gates, then lap time; ranks trials by their best evaluation when the sweep
@@ -418,6 +421,10 @@ class Spec(_Strict):
                                          f"from_job {ref.from_job!r}, which is not an earlier training job (earlier: {known})")
                     if seen[ref.from_job] != "train":
                         raise ValueError(f"jobs[{index}] ({job.name}): from_job {ref.from_job!r} is a {seen[ref.from_job]} job, not train")
+                    seeds = self.job(ref.from_job).seeds
+                    if ref.seed is not None and ref.seed not in seeds:
+                        raise ValueError(f"jobs[{index}] ({job.name}): controller {controller.name!r} asks for seed {ref.seed} "
+                                         f"of {ref.from_job!r}, whose seeds are {seeds}")
             seen[job.name] = job.kind
         return self
 

@@ -93,7 +93,7 @@ class _OCPController:
         x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
         step_fn = ca.Function("delay_step", [x, u], [self.model.rk4(1)(x, u, control_dt_s)])
         self._predict_step = compiled(step_fn, _jit_dir(config))
-        self._predict_maps: dict[int, ca.Function] = {}
+        self._predict_maps: dict[tuple[int, int], ca.Function] = {}
         self.u_lo = np.concatenate(([0.0], -config.rate_fraction * self.model.rate_limit_radps))
         self.u_hi = np.concatenate(([config.thrust_fraction * self.model.collective_max_mps2],
                                     config.rate_fraction * self.model.rate_limit_radps))
@@ -156,13 +156,15 @@ class _OCPController:
             return x
         history = state.command_history.detach().to(torch.float64).cpu().numpy()
         n, steps = x.shape[0], min(self.delay_steps, history.shape[1])
-        if n not in self._predict_maps:
-            self._predict_maps[n] = self._predict_step.map(n, "serial")
-        fn = self._predict_maps[n]
-        xs = x.T
-        for k in range(steps - 1, -1, -1):  # oldest first
-            xs = fn(xs, history[:, k].T)
-        return np.asarray(xs).T
+        if (n, steps) not in self._predict_maps:
+            # the whole delay line in one call: the step accumulated over the commands, for each env
+            line = self._predict_step.mapaccum(steps)
+            last = ca.Function("delay_line", [line.mx_in(0), line.mx_in(1)],
+                               [line(line.mx_in(0), line.mx_in(1))[:, -1]])
+            self._predict_maps[(n, steps)] = last.map(n, "serial")
+        oldest_first = history[:, :steps][:, ::-1]  # [n, steps, 4]
+        commands = oldest_first.reshape(n * steps, NU).T  # [4, n x steps]: env-major blocks
+        return np.asarray(self._predict_maps[(n, steps)](x.T, commands)).T
 
     def to_action(self, commands: np.ndarray, *, dtype: torch.dtype = torch.float32) -> Tensor:
         collective = commands[:, :1] / self.model.collective_max_mps2 * 2 - 1

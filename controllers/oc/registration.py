@@ -48,6 +48,8 @@ class ContouringParams(MPCCConfig):
 class _Reporting:
     """An MPC whose per-step diagnostics carry the platform's signal names."""
 
+    uses_motor_state = True  # its model's rotor thrusts (controllers.base)
+
     def __init__(self, inner: Any, name: str) -> None:  # noqa: ANN401 - a TrackingMPC or ContouringMPC
         self.inner, self.name = inner, name
 

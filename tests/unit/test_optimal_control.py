@@ -277,6 +277,30 @@ def _inputs(env):
     return ControllerInput(env.observe(), env.state, env.next_gate, env.t_s)
 
 
+def test_the_delay_line_prediction_steps_the_model_through_each_command_in_flight(hover_env):
+    """One CasADi call for the whole delay line and every env: the model's RK4 step under each
+    command of ``command_history`` (newest first), oldest first, for each env."""
+    from controllers.oc.config import MPCConfig
+    from controllers.oc.mpc import TrackingMPC
+
+    env = hover_env
+    mpc = TrackingMPC(env.track, env.drone, _hover_reference(env.track.start_position_m.double().numpy()),
+                      MPCConfig(horizon_nodes=5), control_dt_s=0.01, delay_s=0.04)
+    assert mpc.delay_steps == 4
+    rng = np.random.default_rng(0)
+    history = rng.uniform([5.0, -3.0, -3.0, -1.0], [30.0, 3.0, 3.0, 1.0], size=(2, 6, 4))
+    state = env.state._replace(command_history=torch.as_tensor(history),
+                               v_world_mps=torch.as_tensor(rng.normal(size=(2, 3))))
+    predicted = mpc.predict(state)
+    rk4 = mpc.model.rk4(1)
+    for i in range(2):
+        x = np.concatenate([t[i].double().numpy() for t in state[:5]])
+        for k in (3, 2, 1, 0):  # the oldest command in flight first
+            x = np.asarray(rk4(x, history[i, k], 0.01)).ravel()
+        np.testing.assert_allclose(predicted[i], x, rtol=1e-12, atol=1e-12)
+    assert not np.allclose(predicted[0], predicted[1])  # each env its own line
+
+
 @pytest.mark.slow  # ~120 solves: 5-25 s on the shared 2-core machine
 def test_tracking_mpc_holds_a_hover_reference_through_the_delay(hover_env):
     from controllers.base import Controller

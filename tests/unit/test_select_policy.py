@@ -38,3 +38,20 @@ def test_best_trial_by_its_best_evaluation_and_its_best_policy(tmp_path):
     assert best.endswith(f"{ids[1]}/best.pt")
     assert select_policy(plan, spec, "ppo", "best", tmp_path, "final").endswith(f"{ids[0]}/checkpoint.pt")
     assert select_policy(plan, spec, "ppo", "last", tmp_path).endswith(f"{ids[2]}/checkpoint.pt")  # no best.pt
+
+
+def test_a_seeds_policy_is_chosen_among_that_seeds_trials_only(tmp_path):
+    import pytest
+
+    from sim.errors import BadInputError
+
+    spec = Spec.model_validate(SPEC)
+    plan = make_plan(spec, "sel")
+    _finished(tmp_path, plan, finals=[0.5, 0.04, 0.2], bests=[0.6, 0.98, None])
+    ids = {t.seed: t.trial_id for t in plan.trials_of("ppo")}
+    for seed, expected in ((0, "best.pt"), (1, "best.pt"), (2, "checkpoint.pt")):
+        chosen = select_policy(plan, spec, "ppo", "best", tmp_path, seed=seed)
+        assert chosen.endswith(f"{ids[seed]}/{expected}"), (seed, chosen)
+    evaluate = {"kind": "evaluate", "name": "table", "controllers": [{"name": "s5", "policy": {"from_job": "ppo", "seed": 5}}]}
+    with pytest.raises((BadInputError, ValueError), match=r"seed 5 of 'ppo', whose seeds are \[0, 1, 2\]"):
+        Spec.model_validate({**SPEC, "jobs": [*SPEC["jobs"], evaluate]})

@@ -371,8 +371,10 @@ class Loop:
         self.kill_path, self.summary = kill_path, summary
         self.params = env.params
         self.motors = MotorObserver.for_drone(env.drone, delay_s=env.config.physics.delay_s, period_s=period_s,
-                                              dtype=env.state.p_world_m.dtype)
-        """The rotor thrusts' estimate (not measured; the MPCs' model has them as state)."""
+                                              dtype=env.state.p_world_m.dtype) \
+            if getattr(controller, "uses_motor_state", False) else None
+        """The rotor thrusts' estimate, for a controller that reads them (controllers.base: the MPCs'
+        model has them as state); not measured, and left as they were for the others."""
         self.busy_since: float | None = None
         self.started: float | None = None
         self.interrupted_s: float | None = None

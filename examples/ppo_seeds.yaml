@@ -1,0 +1,52 @@
+# The seeds table of issue 20 through the platform: PPO trained from scratch on split_s with five
+# seeds (the set-up of `python -m benchmarks.train_to_lap`: race_4s, nominal model, 40 ms delay,
+# the defaults of controllers/rl/config.py), then each seed's best-evaluated policy flown from the
+# same 200 noisy race starts on the nominal and the realistic model at 20, 40 and 60 ms of delay,
+# and the time-optimal reference planned once (the tracking MPC from one start) so that every lap
+# can be set against the limit. One trial at a time on 2 cores (cpus: 2 each): about 5 x 20
+# minutes of training on the 2-core machine, then a few minutes of evaluation.
+#   python -m platform.submit examples/ppo_seeds.yaml
+#
+# Success of each seed's policy per model and delay (2-lap races; the delay is in the task's run id):
+#   python -m platform.query "SELECT controller, model, regexp_extract(run_id, '-d([0-9]+)-', 1)::INT AS delay_ms,
+#     avg(success::INT) AS success, count(*) AS rollouts FROM rollouts
+#     WHERE experiment_id LIKE 'ppo-seeds-%' AND kind = 'eval' GROUP BY ALL ORDER BY ALL"
+# Each lap against the planned limit (1.0 is the time-optimal lap; the issue's target 1.05):
+#   python -m platform.query "SELECT controller, model, reference_lap, median(limit_ratio) AS median_ratio,
+#     count(*) AS laps FROM lap_time_to_limit WHERE controller LIKE 'seed%' GROUP BY ALL ORDER BY ALL"
+# Time to 95 % per seed: each trial's evaluations during training, in Ray Tune's result.json lines:
+#   python -m platform.query "SELECT regexp_extract(filename, 'seed=([0-9]+)', 1) AS seed,
+#     min(elapsed_s) FILTER (WHERE eval_success_rate >= 0.95) AS time_to_95pct_s
+#     FROM read_json_auto('runs/tune/ppo-seeds-*/*/result.json', filename = true) GROUP BY ALL ORDER BY ALL"
+experiment: ppo-seeds
+track: split_s
+drone: race_4s
+jobs:
+  - kind: train
+    name: ppo
+    total_steps: 40_000_000         # the benchmark's default budget of env steps
+    seeds: [0, 1, 2, 3, 4]
+    resources: {cpus: 2}
+  - kind: evaluate
+    name: seeds
+    controllers:
+      - {name: seed0, policy: {from_job: ppo, seed: 0}}
+      - {name: seed1, policy: {from_job: ppo, seed: 1}}
+      - {name: seed2, policy: {from_job: ppo, seed: 2}}
+      - {name: seed3, policy: {from_job: ppo, seed: 3}}
+      - {name: seed4, policy: {from_job: ppo, seed: 4}}
+    models: [nominal, realistic]
+    delay_s: [0.02, 0.04, 0.06]
+    initial_states: {count: 200, seed: 99, noise_m: 0.3}
+    laps: 2
+    max_time_s: 30
+    rollouts_per_task: 100
+  - kind: evaluate
+    name: limit                     # plans the time-optimal reference (reference_laps), flies it once
+    controllers:
+      - {name: tt, type: mpc, params: {horizon_nodes: 20, node_dt_s: 0.05, jit: true}}
+    models: [nominal]
+    initial_states: {count: 1, seed: 99, noise_m: 0.0}
+    delay_s: 0.04
+    laps: 2
+    rollouts_per_task: 1
