@@ -237,7 +237,9 @@ def main(argv: list[str] | None = None) -> int:
     final = result.final
     last_eval = next((r.eval for r in reversed(result.reports) if r.eval is not None), None)
     if kept:
-        ckpt.save(keep, kept)
+        from datasets.provenance import code_version
+
+        ckpt.save(keep, {**kept, "code_version": code_version().as_dict()})  # the code that trained it
     obs_dim = result.model.obs_dim
     holdout = None
     more: dict = {}

@@ -10,14 +10,16 @@
 # Success of each seed's policy per model and delay (2-lap races; the delay is in the task's run id):
 #   python -m platform.query "SELECT controller, model, regexp_extract(run_id, '-d([0-9]+)-', 1)::INT AS delay_ms,
 #     avg(success::INT) AS success, count(*) AS rollouts FROM rollouts
-#     WHERE experiment_id LIKE 'ppo-seeds-%' AND kind = 'eval' GROUP BY ALL ORDER BY ALL"
+#     WHERE experiment_id LIKE 'ppo-seeds-%' AND kind = 'evaluate' GROUP BY ALL ORDER BY ALL"
 # Each lap against the planned limit (1.0 is the time-optimal lap; the issue's target 1.05):
 #   python -m platform.query "SELECT controller, model, reference_lap, median(limit_ratio) AS median_ratio,
 #     count(*) AS laps FROM lap_time_to_limit WHERE controller LIKE 'seed%' GROUP BY ALL ORDER BY ALL"
-# Time to 95 % per seed: each trial's evaluations during training, in Ray Tune's result.json lines:
-#   python -m platform.query "SELECT regexp_extract(filename, 'seed=([0-9]+)', 1) AS seed,
-#     min(elapsed_s) FILTER (WHERE eval_success_rate >= 0.95) AS time_to_95pct_s
-#     FROM read_json_auto('runs/tune/ppo-seeds-*/*/result.json', filename = true) GROUP BY ALL ORDER BY ALL"
+# Time to 95 % per seed (trial ppo-00K is seed K): each trial's evaluations during training, as Ray
+# Tune wrote them (a JSON line per iteration under the storage root's tune/; DuckDB reads them):
+#   .venv/bin/python -c "import duckdb; duckdb.sql(\"SELECT regexp_extract(filename, '(ppo-[0-9]+)/result', 1)
+#     AS trial, min(elapsed_s) FILTER (WHERE eval_success_rate >= 0.95) AS time_to_95pct_s,
+#     min(eval_mean_lap_time_s) FILTER (WHERE eval_success_rate >= 0.95) AS best_lap_s
+#     FROM read_json_auto('runs/tune/ppo-seeds-*/*/result.json', filename = true) GROUP BY ALL ORDER BY ALL\").show()"
 experiment: ppo-seeds
 track: split_s
 drone: race_4s

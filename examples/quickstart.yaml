@@ -1,6 +1,6 @@
 # The `make demo` experiment: two short PPO smoke runs that differ in the body-rate penalty (far
 # too short to race: they show the loop, the logs and the table), then the better of them, the
-# policy the 10-minute benchmark kept (examples/policies, it races split_s) and the scripted
+# policy the training benchmark kept (examples/policies, it races split_s) and the scripted
 # baseline, flown from the same 20 noisy race starts.
 # About 3-5 minutes on 2 CPU cores with the embedded Ray:
 #   python -m platform.submit examples/quickstart.yaml
@@ -25,7 +25,7 @@ jobs:
     name: table
     controllers:
       - {name: ppo-smoke-run, policy: {from_job: ppo, select: best}}   # 1 M steps: it does not race yet
-      - {name: kept-policy, policy: {checkpoint: examples/policies/split_s_race_4s.pt}}   # 390 s of training
+      - {name: kept-policy, policy: {checkpoint: examples/policies/split_s_race_4s.pt}}   # 18 minutes of training
       - {name: baseline, type: baseline}
     models: [nominal]
     initial_states: {count: 20, seed: 7, noise_m: 0.3}

@@ -426,4 +426,5 @@ def test_imported_human_laps_sit_beside_a_policy_and_the_baseline_and_replay_wit
         assert f"/world/{base}/drone" in chunks and f"/world/{base}/path" in chunks
         rows = _sql(root, f"SELECT count(*) AS n FROM telemetry WHERE rollout_id = '{lap['rollout_id']}' "
                           f"AND lap_index = {lap['lap_index']}")[0]["n"]
-        assert sum(b.num_rows for b in chunks[f"/{base}/speed_mps"]) == rows > 400  # the policy flies at 50 Hz
+        # every row of the lap replayed, and rows at the rate flown: the policy's 50 Hz, the log's own
+        assert sum(b.num_rows for b in chunks[f"/{base}/speed_mps"]) == rows > 40 * lap["lap_time_s"], (rows, lap)
