@@ -351,3 +351,20 @@ def test_the_link_delay_of_a_flight_job_is_validated_and_planned(tmp_path):
         load_spec(tmp_path / "bad.yaml")
     (flight,) = make_plan(spec, "f-1").flights
     assert flight.link_delay_s == 0.035
+
+
+def test_the_setpoint_stream_goes_on_while_an_acknowledgement_is_awaited():
+    """A lost COMMAND_ACK waits ack_timeout_s (1 s), longer than a vehicle in OFFBOARD waits for
+    setpoints (PX4's COM_OF_LOSS_T, 0.5 s in the virtual drone): the offboard sequence's keep-alive
+    runs every 20 ms meanwhile (a CI run lost its vehicle to LAND on a lossy link without it)."""
+    from workers.flight.driver import CommandFailed, MavlinkDriver
+
+    driver = MavlinkDriver("udpin:127.0.0.1:0", collective_max_mps2=30.0, ack_timeout_s=0.3, retries=2)
+    calls: list[float] = []
+    try:
+        with pytest.raises(CommandFailed, match="no COMMAND_ACK in 2 x 0.3 s"):
+            driver.arm(keep_alive=lambda: calls.append(time.monotonic()))
+    finally:
+        driver.close()
+    assert len(calls) >= 20, len(calls)  # 0.6 s of waiting
+    assert max(np.diff(calls)) < 0.1, max(np.diff(calls))  # never a gap a vehicle would notice

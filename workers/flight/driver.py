@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -265,9 +266,13 @@ class MavlinkDriver:
                                                    self.target_component, ATTITUDE_IGNORE, [1.0, 0.0, 0.0, 0.0],
                                                    float(p), float(q), float(r), self.thrust(collective_mps2))
 
-    def command(self, command: int, *params: float, wait: bool = True) -> int | None:
+    def command(self, command: int, *params: float, wait: bool = True,
+                keep_alive: Callable[[], None] | None = None) -> int | None:
         """COMMAND_LONG, resent up to ``retries`` times until its COMMAND_ACK; returns the result
-        (None when not waiting). Raises CommandFailed when no acknowledgement comes."""
+        (None when not waiting). Raises CommandFailed when no acknowledgement comes. ``keep_alive``
+        is called every 20 ms while the acknowledgement is awaited (the offboard sequence's setpoint
+        stream: a vehicle in OFFBOARD leaves it when setpoints stop for COM_OF_LOSS_T, 0.5 s here,
+        and a lost acknowledgement waits ``ack_timeout_s``, 1 s)."""
         padded = [float(p) for p in params] + [0.0] * (7 - len(params))
         for confirmation in range(self.retries if wait else 1):
             sent = time.monotonic()
@@ -275,22 +280,27 @@ class MavlinkDriver:
                 self.conn.mav.command_long_send(self.target_system, self.target_component, command, confirmation, *padded)
             if not wait:
                 return None
+            kept = sent
             while time.monotonic() - sent < self.ack_timeout_s:
                 self.poll()
                 ack = self.acks.get(command)
                 if ack is not None and ack[1] >= sent:
                     return ack[0]
+                if keep_alive is not None and time.monotonic() - kept >= 0.02:
+                    keep_alive()
+                    kept = time.monotonic()
                 time.sleep(0.005)
         raise CommandFailed(f"command {command} got no COMMAND_ACK in {self.retries} x {self.ack_timeout_s:g} s")
 
-    def set_mode(self, mode: str, *, wait: bool = True) -> bool:
-        result = self.command(mavlink.MAV_CMD_DO_SET_MODE, *mode_params(self.autopilot, mode), wait=wait)
+    def set_mode(self, mode: str, *, wait: bool = True, keep_alive: Callable[[], None] | None = None) -> bool:
+        result = self.command(mavlink.MAV_CMD_DO_SET_MODE, *mode_params(self.autopilot, mode), wait=wait,
+                              keep_alive=keep_alive)
         if result == mavlink.MAV_RESULT_ACCEPTED:
             self.state.mode = mode  # the next heartbeat (1 Hz) confirms it
         return result == mavlink.MAV_RESULT_ACCEPTED
 
-    def arm(self) -> bool:
-        return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
+    def arm(self, *, keep_alive: Callable[[], None] | None = None) -> bool:
+        return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, keep_alive=keep_alive) == mavlink.MAV_RESULT_ACCEPTED
 
     def disarm(self, *, force: bool = True, wait: bool = True) -> bool:
         result = self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM_MAGIC if force else 0, wait=wait)
@@ -308,9 +318,14 @@ class MavlinkDriver:
                 self.send_rates(hover_collective_mps2, np.zeros(3))
                 time.sleep(0.02)
 
-        stream(stream_s)
-        for what, ok in (("OFFBOARD", lambda: self.set_mode("offboard")), ("ARM", self.arm)):
+        def hover() -> None:
             self.send_rates(hover_collective_mps2, np.zeros(3))
+
+        stream(stream_s)
+        # the stream goes on while each acknowledgement is awaited (a lost one waits ack_timeout_s)
+        for what, ok in (("OFFBOARD", lambda: self.set_mode("offboard", keep_alive=hover)),
+                         ("ARM", lambda: self.arm(keep_alive=hover))):
+            hover()
             if not ok():
                 raise CommandFailed(f"the vehicle refused {what} ({'; '.join(self.texts[-3:]) or 'no reason given'})")
             stream(0.05)
