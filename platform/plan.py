@@ -74,7 +74,7 @@ class FlightPlan:
     live: dict[str, Any] = field(default_factory=dict)
     compile: bool = False
     realtime_priority: int = 0  # plans written before it existed flew on the normal scheduler
-    link_delay_s: float = 0.02
+    link_delay_s: float = FlightJob.model_fields["link_delay_s"].default
 
 
 @dataclass

@@ -254,6 +254,7 @@ def _run(args: argparse.Namespace, console: Console, plan, spec: Spec, store: St
     import ray
 
     stored = args.resume is not None
+    sigint = None  # the handler before an interrupt's SIG_IGN, restored after the shutdown (a caller in-process)
     try:
         resources = start_ray(RunSettings(root=store, address=args.address, num_cpus=args.num_cpus, dashboard=args.dashboard,
                                           extra_env={PROVENANCE_ENV: json.dumps(plan.code_version)}))
@@ -265,14 +266,8 @@ def _run(args: argparse.Namespace, console: Console, plan, spec: Spec, store: St
                       f"arena {resources.get('arena', 0):g})")
         return _run_with_progress(console, plan, spec, store)
     except KeyboardInterrupt:
-        # let the shutdown below finish (a second Ctrl-C broke it); restored after, for a caller in-process
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-        try:
-            _interrupted(console, args, store, plan, experiment_id, stored)
-            if ray.is_initialized():
-                ray.shutdown()
-        finally:
-            signal.signal(signal.SIGINT, previous)
+        sigint = signal.signal(signal.SIGINT, signal.SIG_IGN)  # let the shutdown below finish: a second Ctrl-C broke it
+        _interrupted(console, args, store, plan, experiment_id, stored)
         return 130
     except ray.exceptions.RayError as exc:
         cli.error(console, exc, label="failed")
@@ -280,6 +275,8 @@ def _run(args: argparse.Namespace, console: Console, plan, spec: Spec, store: St
     finally:
         if ray.is_initialized():
             ray.shutdown()
+        if sigint is not None:
+            signal.signal(signal.SIGINT, sigint)
 
 
 def resume_command(args: argparse.Namespace, store: Storage, experiment_id: str) -> str:

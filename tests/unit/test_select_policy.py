@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from platform.plan import make_plan
 from platform.runner import done_dir, select_policy
 from platform.spec import Spec
@@ -41,10 +43,6 @@ def test_best_trial_by_its_best_evaluation_and_its_best_policy(tmp_path):
 
 
 def test_a_seeds_policy_is_chosen_among_that_seeds_trials_only(tmp_path):
-    import pytest
-
-    from sim.errors import BadInputError
-
     spec = Spec.model_validate(SPEC)
     plan = make_plan(spec, "sel")
     _finished(tmp_path, plan, finals=[0.5, 0.04, 0.2], bests=[0.6, 0.98, None])
@@ -53,5 +51,5 @@ def test_a_seeds_policy_is_chosen_among_that_seeds_trials_only(tmp_path):
         chosen = select_policy(plan, spec, "ppo", "best", tmp_path, seed=seed)
         assert chosen.endswith(f"{ids[seed]}/{expected}"), (seed, chosen)
     evaluate = {"kind": "evaluate", "name": "table", "controllers": [{"name": "s5", "policy": {"from_job": "ppo", "seed": 5}}]}
-    with pytest.raises((BadInputError, ValueError), match=r"seed 5 of 'ppo', whose seeds are \[0, 1, 2\]"):
+    with pytest.raises(ValueError, match=r"seed 5 of 'ppo', whose seeds are \[0, 1, 2\]"):
         Spec.model_validate({**SPEC, "jobs": [*SPEC["jobs"], evaluate]})

@@ -53,8 +53,7 @@ class MotorObserver:
 
     def update(self, thrust_n: torch.Tensor, omega_body_radps: torch.Tensor, command_history: torch.Tensor) -> torch.Tensor:
         """[1, 4] rotor thrusts now, from ``thrust_n`` one cycle ago, the measured body rates [1, 3]
-        and the delay line [1, H, 4] whose newest entry is the command sent a cycle ago."""
-        dtype = thrust_n.dtype
-        target = self.scale.to(dtype) * motor_commands(self.params, omega_body_radps.to(self.params.mass_kg.dtype),
-                                                       self.applied(command_history).to(self.params.mass_kg.dtype)).to(dtype)
+        and the delay line [1, H, 4] whose newest entry is the command sent a cycle ago (all in the
+        dtype the observer was made for)."""
+        target = self.scale * motor_commands(self.params, omega_body_radps, self.applied(command_history))
         return target + (thrust_n - target) * self.decay
