@@ -35,8 +35,17 @@ CONTROLLERS = {
     "ppo": {"name": "kept-policy", "type": "rl", "policy": {"checkpoint": POLICY}},
     "baseline": {"name": "baseline", "type": "baseline"},
     "mpc": {"name": "tt", "type": "mpc",
-            "params": {"horizon_nodes": 20, "node_dt_s": 0.05, "jit": True, "planner": {"thrust_fraction": 0.9}}},
+            "params": {"jit": True, "planner": {"thrust_fraction": 0.9}}},
 }
+
+
+def controller(which: str, args: argparse.Namespace) -> dict:
+    """The controller entry of ``which``; the MPC's horizon from ``--mpc-horizon``."""
+    entry = json.loads(json.dumps(CONTROLLERS[which]))
+    if which == "mpc":
+        nodes, node_dt_s = args.mpc_horizon
+        entry["params"].update(horizon_nodes=int(nodes), node_dt_s=float(node_dt_s))
+    return entry
 
 
 def session(which: str, args: argparse.Namespace, root: Path) -> dict:
@@ -45,7 +54,7 @@ def session(which: str, args: argparse.Namespace, root: Path) -> dict:
 
     rate = args.rate_hz
     flight = {"task_id": f"{which}-000", "job": which, "seed": 0, "rate_hz": rate, "max_speed_mps": 30,
-              "max_time_s": args.cycles / rate, "compile": args.compile, "controller": CONTROLLERS[which],
+              "max_time_s": args.cycles / rate, "compile": args.compile, "controller": controller(which, args),
               "realtime_priority": args.realtime_priority,
               "env": {"track": args.track, "laps": args.laps, "max_time_s": 600, "physics": {"control_hz": rate}},
               "drone": {"driver": "virtual", "virtual": {"compile": "aot"}},
@@ -65,6 +74,7 @@ def session(which: str, args: argparse.Namespace, root: Path) -> dict:
             "laps_s": summary.get("laps_s"), "first_call_ms": summary.get("first_call_ms"), "load_avg_before": before,
             "compiled_bookkeeping": args.compile, "scheduling": summary.get("scheduling"), "failsafe": (summary.get("failsafe") or {}).get("reason"),
             "failsafe_detail": (summary.get("failsafe") or {}).get("detail"),
+            "controller_params": {k: v for k, v in flight["controller"].get("params", {}).items() if k != "planner"},
             "preflight_would_pass": summary.get("first_call_ms", 1e9) <= 500.0 / summary.get("rate_hz", rate)}
     if summary.get("logged"):
         tel = read_rollout(root / "logs" / "bench" / f"{which}-000" / "session.mcap").telemetry
@@ -98,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="compile the race bookkeeping (torch.compile, ~30 s once, cached)")
     parser.add_argument("--realtime-priority", type=int, default=10,
                         help="SCHED_FIFO priority of the loop and the virtual drone, as a flight job's default (0: normal scheduler)")
+    parser.add_argument("--mpc-horizon", nargs=2, type=float, default=(20, 0.05), metavar=("NODES", "NODE_DT_S"),
+                        help="the tracking MPC's horizon: nodes and node duration")
     parser.add_argument("--cache-dir", type=Path, default=Path(os.environ.get("RACING_STORAGE", "runs")) / "references",
                         help="planned MPC references (shared with benchmarks.optimal_control)")
     args = parser.parse_args(argv)

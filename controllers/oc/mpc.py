@@ -11,7 +11,8 @@ Every ``act`` does, for each of the N envs in turn:
 3. return the first input as an action in [-1, 1]^4 (collective thrust, body rates; the RL
    interface, flown through the same delay and low-level controller).
 
-``controller.diagnostics`` (after each ``act``): ``solve_ms`` (wall), ``solve_cpu_ms`` (process CPU), ``iterations``, ``success``,
+``controller.diagnostics`` (after each ``act``): ``solve_ms`` (wall), ``solve_cpu_ms`` (process CPU), ``iterations``
+(rti: the SQP steps taken; nlp: the NLP solver's iterations), ``success``,
 ``fallback`` (a failed solve flew the previous plan's next input, or a hover command), and
 ``tracking_error_m`` (distance to the reference's position at the current time), each [N].
 """
@@ -33,6 +34,7 @@ from torch import Tensor
 
 from controllers.base import ControllerInput
 from controllers.oc.config import MPCCConfig, MPCConfig, _MPCBase
+from controllers.oc.inplace import InPlace
 from controllers.oc.model import (
     NU,
     NX,
@@ -93,7 +95,7 @@ class _OCPController:
         x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
         step_fn = ca.Function("delay_step", [x, u], [self.model.rk4(1)(x, u, control_dt_s)])
         self._predict_step = compiled(step_fn, _jit_dir(config))
-        self._predict_maps: dict[tuple[int, int], ca.Function] = {}
+        self._predict_maps: dict[tuple[int, int], InPlace] = {}
         self.u_lo = np.concatenate(([0.0], -config.rate_fraction * self.model.rate_limit_radps))
         self.u_hi = np.concatenate(([config.thrust_fraction * self.model.collective_max_mps2],
                                     config.rate_fraction * self.model.rate_limit_radps))
@@ -127,6 +129,7 @@ class _OCPController:
     def _act(self, inputs: ControllerInput) -> Tensor:
         state = inputs.state
         n = state.p_world_m.shape[0]
+        self._p_now_m = state.p_world_m.detach().to(torch.float64).cpu().numpy()
         predicted = self.predict(state)
         # the reference starts when the first command can act (after the delay): its clock runs
         # ``delay`` behind the race's, so the predicted state x(t + delay) meets the reference at t
@@ -161,10 +164,12 @@ class _OCPController:
             line = self._predict_step.mapaccum(steps)
             last = ca.Function("delay_line", [line.mx_in(0), line.mx_in(1)],
                                [line(line.mx_in(0), line.mx_in(1))[:, -1]])
-            self._predict_maps[(n, steps)] = last.map(n, "serial")
+            self._predict_maps[(n, steps)] = InPlace(last.map(n, "serial"))
         oldest_first = history[:, :steps][:, ::-1]  # [n, steps, 4]
-        commands = oldest_first.reshape(n * steps, NU).T  # [4, n x steps]: env-major blocks
-        return np.asarray(self._predict_maps[(n, steps)](x.T, commands)).T
+        # in place (controllers.oc.inplace): the states [17, n] as [n, 17], the commands [4, n x steps]
+        # (env-major blocks) as [n x steps, 4], the result [17, n] as [n, 17]
+        (predicted,) = self._predict_maps[(n, steps)](x, oldest_first.reshape(n * steps, NU))
+        return predicted.copy()
 
     def to_action(self, commands: np.ndarray, *, dtype: torch.dtype = torch.float32) -> Tensor:
         collective = commands[:, :1] / self.model.collective_max_mps2 * 2 - 1
@@ -272,7 +277,7 @@ class TrackingMPC(_OCPController):
         scale = np.ones(n + 1)
         scale[-1] = c.terminal_scale
         self._q_nodes = q[None, :] * scale[:, None]  # [N+1, nx]
-        self._state_hessian = np.einsum("ki,ij->kij", 2 * self._q_nodes, np.eye(self._nx))
+        self._state_hessian = 2 * self._q_nodes  # diagonal: each node's Hessian diagonal [N+1, nx]
         self._r = r
         self._input_hessian = np.diag(np.tile(2 * r, n))
         self._node_t = np.arange(n + 1) * c.node_dt_s
@@ -283,23 +288,25 @@ class TrackingMPC(_OCPController):
             return self._solve_rti(env, x0, t_s, inputs)
         return self._solve_nlp(env, x0, t_s, inputs)
 
-    def _reference_window(self, x0: np.ndarray, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        xr, ur = self.reference.sample(t_s + self._node_t)
+    def _reference_window(self, x0: np.ndarray, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(x0, the reference's states [N+1] and commands [N] over the horizon from ``t_s``, its position
+        now: at ``t_s`` less the reference's lag, for the tracking error); one sample of the reference."""
+        xr, ur = self.reference.sample(np.concatenate(([t_s - self.reference_lag_s], t_s + self._node_t)))
+        p_ref_now, xr, ur = xr[0, 0:3], xr[1:], ur[1:]
         if self._nx == 14:  # the reduced model
             x0, xr = reduce_state(x0, self.model.mass_kg), reduce_state(xr, self.model.mass_kg)
         # quaternion signs: the reference's hemisphere follows the predicted state
         sign = np.where(np.sum(xr[:, 6:10] * x0[6:10], 1) < 0, -1.0, 1.0)
         xr[:, 6:10] *= sign[:, None]
-        return x0, xr, ur[:-1]
+        return x0, xr, ur[:-1], p_ref_now
 
-    def _tracking_error(self, env: int, inputs: ControllerInput) -> float:
-        p_now = inputs.state.p_world_m[env].detach().double().cpu().numpy()
-        x_now, _ = self.reference.sample(float(inputs.t_s[env]) - self.reference_lag_s)
-        return float(np.linalg.norm(p_now - x_now[0:3]))
+    def _tracking_error(self, env: int, p_ref_now: np.ndarray) -> float:
+        """Distance from the env's position now to the reference's position now."""
+        return float(np.linalg.norm(self._p_now_m[env] - p_ref_now))
 
     def _solve_rti(self, env: int, x0: np.ndarray, t_s: float, inputs: ControllerInput) -> tuple[np.ndarray, dict]:
         c: MPCConfig = self.config  # type: ignore[assignment]
-        x0, xr, ur = self._reference_window(x0, t_s)
+        x0, xr, ur, p_ref_now = self._reference_window(x0, t_s)
         warm = self._warm.get(env)
         if warm is None:
             u_bar, iterations = ur.copy(), c.first_sqp_iterations
@@ -314,12 +321,12 @@ class TrackingMPC(_OCPController):
             return input_hessian, (2 * r * (u - ur)).ravel()
 
         started, cpu = time.perf_counter(), time.process_time()
-        ok, u_bar, _, qp_iterations, status = iterate(self.rti, x0, u_bar, state_cost, input_cost, self.u_lo, self.u_hi,
+        ok, u_bar, _, sqp_steps, status = iterate(self.rti, x0, u_bar, state_cost, input_cost, self.u_lo, self.u_hi,
                                                       iterations)
         solve_ms = (time.perf_counter() - started) * 1e3
         solve_cpu_ms = (time.process_time() - cpu) * 1e3
-        info = {"solve_ms": solve_ms, "solve_cpu_ms": solve_cpu_ms, "iterations": qp_iterations, "success": ok,
-                "fallback": not ok, "tracking_error_m": self._tracking_error(env, inputs)}
+        info = {"solve_ms": solve_ms, "solve_cpu_ms": solve_cpu_ms, "iterations": sqp_steps, "success": ok,
+                "fallback": not ok, "tracking_error_m": self._tracking_error(env, p_ref_now)}
         if ok:
             self._warm[env] = {"u": u_bar, "age": 0}
             return np.clip(u_bar[0], self.u_lo, self.u_hi), info
@@ -327,7 +334,7 @@ class TrackingMPC(_OCPController):
         return self._failure(env, status or "qp failed", "tracking QP"), info
 
     def _solve_nlp(self, env: int, x0: np.ndarray, t_s: float, inputs: ControllerInput) -> tuple[np.ndarray, dict]:
-        x0, xr, ur = self._reference_window(x0, t_s)
+        x0, xr, ur, p_ref_now = self._reference_window(x0, t_s)
         NX_MPC = self._nx
         warm = self._warm.get(env)
         guess = warm["w"] if warm is not None else self._pack(xr, ur)
@@ -343,7 +350,7 @@ class TrackingMPC(_OCPController):
         w = np.asarray(sol["x"]).ravel()
         ok = bool(stats.get("success", False)) and np.isfinite(w).all()
         info = {"solve_ms": solve_ms, "solve_cpu_ms": solve_cpu_ms, "iterations": int(stats.get("iter_count", -1)), "success": ok,
-                "fallback": not ok, "tracking_error_m": self._tracking_error(env, inputs)}
+                "fallback": not ok, "tracking_error_m": self._tracking_error(env, p_ref_now)}
         if ok:
             xs, us = self._unpack(w)
             self._warm[env] = {"w": w, "u": us, "age": 0}
@@ -557,7 +564,7 @@ class ContouringMPC(_OCPController):
         return state_cost, input_cost
 
     def _iterate(self, xa: np.ndarray, u_bar: np.ndarray, u_prev: np.ndarray, iterations: int):  # noqa: ANN202
-        """SQP steps from the augmented state ``xa`` [18]: (ok, u_bar, x_bar, qp iterations, status)."""
+        """SQP steps from the augmented state ``xa`` [18]: (ok, u_bar, x_bar, SQP steps, status)."""
         state_cost, input_cost = self._costs(u_prev)
         return iterate(self.rti, xa, u_bar, state_cost, input_cost, self.v_lo, self.v_hi, iterations)
 
@@ -623,10 +630,10 @@ class ContouringMPC(_OCPController):
         else:
             u_bar, u_prev, iterations = shift(warm["u"], self._shift_fraction), warm["u_flown"], c.sqp_iterations
         started, cpu = time.perf_counter(), time.process_time()
-        ok, u_bar, x_bar, qp_iterations, status = self._iterate(xa, u_bar, u_prev, iterations)
+        ok, u_bar, x_bar, sqp_steps, status = self._iterate(xa, u_bar, u_prev, iterations)
         solve_ms = (time.perf_counter() - started) * 1e3
         solve_cpu_ms = (time.process_time() - cpu) * 1e3
-        info = {"solve_ms": solve_ms, "solve_cpu_ms": solve_cpu_ms, "iterations": qp_iterations, "success": ok,
+        info = {"solve_ms": solve_ms, "solve_cpu_ms": solve_cpu_ms, "iterations": sqp_steps, "success": ok,
                 "fallback": not ok, **self._errors_now(env, inputs)}
         if ok:
             u_flown = np.clip(u_bar[0], self.v_lo, self.v_hi)

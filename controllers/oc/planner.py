@@ -25,6 +25,7 @@ indexer turns each such file into a row of the ``reference_laps`` table (dataset
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import hashlib
 import json
@@ -485,12 +486,12 @@ def plan_cached(track: TrackSpec, drone: DroneSpec, config: PlannerConfig | None
         with _planning_lock(path):
             if not path.is_file():  # not planned by the holder we waited for
                 ref = plan(track, drone, config, model=model)
-                ref = Reference(**{**ref.__dict__, "meta": {**(meta or {}), **ref.meta, "cache_key": path.stem}})
+                ref = dataclasses.replace(ref, meta={**(meta or {}), **ref.meta, "cache_key": path.stem})
                 ref.save(path)
-                return Reference(**{**ref.__dict__, "meta": {**ref.meta, "cache_path": str(path), "cache_hit": False}})
+                return dataclasses.replace(ref, meta={**ref.meta, "cache_path": str(path), "cache_hit": False})
     log.info("reference from cache %s", path)
     ref = Reference.load(path)
-    return Reference(**{**ref.__dict__, "meta": {**ref.meta, "cache_path": str(path), "cache_hit": True}})
+    return dataclasses.replace(ref, meta={**ref.meta, "cache_path": str(path), "cache_hit": True})
 
 
 def plan_for_env(env_or_config: Any, cache_dir: str | Path, config: PlannerConfig | None = None, *,

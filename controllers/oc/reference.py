@@ -22,6 +22,7 @@ Beyond the last sample the reference repeats its periodic lap.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import tempfile
@@ -51,12 +52,14 @@ class Reference:
 
     # -- views -------------------------------------------------------------------------------------
 
-    @property
+    @functools.cached_property
     def x(self) -> np.ndarray:
-        """[M, 17] model states (p, v, q, omega, rotor thrust)."""
-        return np.concatenate(
+        """[M, 17] model states (p, v, q, omega, rotor thrust); made once (the MPCs sample every step), read-only."""
+        x = np.concatenate(
             (self.p_world_m, self.v_world_mps, self.q_world_from_body_xyzw, self.omega_body_radps, self.motor_thrust_n), 1
         )
+        x.flags.writeable = False
+        return x
 
     @property
     def periodic(self) -> bool:

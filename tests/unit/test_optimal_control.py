@@ -301,6 +301,78 @@ def test_the_delay_line_prediction_steps_the_model_through_each_command_in_fligh
     assert not np.allclose(predicted[0], predicted[1])  # each env its own line
 
 
+def test_in_place_evaluation_equals_casadis_call_and_refuses_sparse_results():
+    """controllers.oc.inplace: the same numbers as a CasADi call (matrices as their transposes),
+    buffers reused call after call, a sparse result refused with its name."""
+    import casadi as ca
+
+    from controllers.oc.inplace import InPlace
+
+    x, m = ca.SX.sym("x", 3), ca.SX.sym("m", 3, 2)
+    fn = ca.Function("f", [x, m], [ca.densify(ca.jacobian(ca.sin(x) * x[0], x)), ca.mtimes(m.T, x)], ["x", "m"], ["j", "y"])
+    in_place = InPlace(fn)
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        xv, mv = rng.normal(size=3), rng.normal(size=(3, 2))
+        j, y = in_place(xv, mv.T)  # the (3, 2) argument as its (2, 3) transpose
+        j_ref, y_ref = (np.asarray(v) for v in fn(xv, mv))
+        np.testing.assert_allclose(j.T, j_ref, rtol=1e-15, atol=1e-15)
+        np.testing.assert_allclose(y.T, y_ref, rtol=1e-15, atol=1e-15)
+    with pytest.raises(ValueError, match="result 'j' is sparse"):
+        InPlace(ca.Function("g", [x], [ca.jacobian(x * 2, x)], ["x"], ["j"]))
+
+
+@pytest.mark.parametrize("solver", ["daqp", "qrqp", "osqp", "qpoases"])
+def test_an_in_place_qp_solution_passes_the_optimality_check_and_a_wrong_one_does_not(solver):
+    """The RTI's QP is evaluated in place (no solver status): its solution is accepted by the box-
+    constrained QP's optimality conditions (rti.kkt_check), the same for every solver."""
+    import casadi as ca
+
+    from controllers.oc.inplace import InPlace
+    from controllers.oc.rti import _qp_options, kkt_check
+
+    rng = np.random.default_rng(3)
+    n = 24
+    m = rng.normal(size=(n, n))
+    hess, grad = m @ m.T + np.eye(n), rng.normal(scale=20.0, size=n)
+    lo, hi = -np.ones(n), np.ones(n)
+    qp = ca.conic("qp", solver, {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity(0, n)}, _qp_options(solver))
+    x, _, _, lam = (a.ravel().copy() for a in InPlace(qp)(h=hess, g=grad, lbx=lo, ubx=hi))
+    reference = np.asarray(qp(h=hess, g=grad, lbx=lo, ubx=hi)["x"]).ravel()
+    np.testing.assert_allclose(x, reference, atol=1e-6)
+    active = np.isclose(np.abs(x), 1.0, atol=1e-6)
+    assert 0 < active.sum() < n  # some bounds active, some not: the check sees both kinds
+    assert kkt_check(hess, grad, x, lam, lo, hi) == "optimal"
+    assert kkt_check(hess, grad, x + 0.01, lam, lo, hi).startswith("stationarity")
+    assert kkt_check(hess, grad, x, -lam, lo, hi) != "optimal"
+    assert kkt_check(hess, grad, np.full(n, np.nan), lam, lo, hi) == "not finite"
+
+
+def test_the_rti_linearisation_is_the_models_rollout_and_jacobians():
+    """CondensedRTI.linearised (in place) against the model evaluated node by node."""
+    import casadi as ca
+
+    from controllers.oc.model import NU, NX
+    from controllers.oc.rti import CondensedRTI
+
+    model = command_model(load_drone("race_4s"))
+    x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+    node = ca.Function("node", [x, u], [model.rk4(1)(x, u, 0.05)])
+    rti = CondensedRTI(node, NX, NU, 6)
+    x0 = np.concatenate(([0.0, 0.0, 1.0, 1.0, -0.5, 0.2], [0.0, 0.0, 0.0, 1.0], [0.3, -0.2, 0.1], np.full(4, 2.0)))
+    u_bar = np.tile([9.81, 0.5, -0.3, 0.2], (6, 1)) + np.random.default_rng(2).normal(scale=0.2, size=(6, 4))
+    x_bar, a, b = rti.linearised(x0, u_bar)
+    jac = ca.Function("node_jacobians", [x, u], [ca.jacobian(node(x, u), x), ca.jacobian(node(x, u), u)])
+    xk = x0
+    for k in range(6):
+        np.testing.assert_allclose(x_bar[k], xk, rtol=1e-12, atol=1e-12)
+        a_ref, b_ref = (np.asarray(v) for v in jac(xk, u_bar[k]))
+        np.testing.assert_allclose(a[k], a_ref, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(b[k], b_ref, rtol=1e-12, atol=1e-12)
+        xk = np.asarray(node(xk, u_bar[k])).ravel()
+    np.testing.assert_allclose(x_bar[6], xk, rtol=1e-12, atol=1e-12)
+
+
 @pytest.mark.slow  # ~120 solves: 5-25 s on the shared 2-core machine
 def test_tracking_mpc_holds_a_hover_reference_through_the_delay(hover_env):
     from controllers.base import Controller

@@ -8,6 +8,7 @@ logged on the tiny track, under two controller names.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -285,7 +286,7 @@ def test_the_plan_ahead_step_of_an_evaluate_job_uses_the_key_its_tasks_look_up(t
     def stand_in(*args, **kwargs):  # the solve is not what is tested; plan() itself records no code version
         planned.append(args)
         ref = make_reference(FIRST_A, LAP_A)
-        return Reference(**{**ref.__dict__, "meta": {k: v for k, v in ref.meta.items() if k != "code_version"}})
+        return dataclasses.replace(ref, meta={k: v for k, v in ref.meta.items() if k != "code_version"})
 
     monkeypatch.setattr(planner, "plan", stand_in)
     first = run_plan_ahead({"controller": task.controller, "env": task.env, "code_version": plan.code_version}, str(root))
