@@ -293,6 +293,10 @@ class DroneDriver(_Strict):
     None: collective / the drone's collective maximum (right for the virtual drone)."""
     connect_timeout_s: Annotated[float, Field(gt=0, le=300)] = 30.0
     ack_timeout_s: Annotated[float, Field(gt=0, le=30)] = 1.0
+    command_retries: Annotated[int, Field(ge=1, le=20)] = 3
+    """Times a COMMAND_LONG (arm, mode) is sent before the sequence gives up: on a link that loses a
+    fraction p of packets each way a command and its acknowledgement both pass with (1 - p)^2, so
+    k tries fail with (1 - (1 - p)^2)^k (20 % loss: 4.7 % for 3 tries, 0.6 % for 5)."""
     virtual: VirtualDroneSpec | None = None
 
     @field_validator("connection")

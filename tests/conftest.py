@@ -26,6 +26,23 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("independent") is None and item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
+    # longest first: xdist hands out work in collection order, so a long Ray test collected last ran
+    # alone on one worker while the other idled (3 minutes of a 12.5-minute run). Files keep their
+    # tests together and in order (module fixtures are built once); files with Ray tests go first,
+    # then files with slow tests, then the rest, each tier in collection order. Files marked
+    # ``realtime`` (deadlines of a real-time loop) go with the rest: beside a Ray experiment on the
+    # other worker their loop starved (a stale state tripped before the delay spike that was to trip it).
+    tier: dict[str, int] = {}
+    realtime: set[str] = set()
+    for item in items:
+        path = item.nodeid.split("::", 1)[0]
+        rank = 0 if item.get_closest_marker("ray") else 1 if item.get_closest_marker("slow") else 2
+        tier[path] = min(tier.get(path, 2), rank)
+        if item.get_closest_marker("realtime"):
+            realtime.add(path)
+    tier.update(dict.fromkeys(realtime, 2))
+    order = {path: k for k, path in enumerate(dict.fromkeys(item.nodeid.split("::", 1)[0] for item in items))}
+    items.sort(key=lambda item: (tier[item.nodeid.split("::", 1)[0]], order[item.nodeid.split("::", 1)[0]]))
 
 
 @pytest.fixture(autouse=True)

@@ -28,7 +28,7 @@ jobs:
     controllers: [{{name: baseline, type: baseline}}]
     initial_states: {{count: 4, seed: 1}}
     laps: 1
-    max_time_s: 12
+    max_time_s: 4  # where tasks run is what is tested, not the lap (the baseline's takes 10.4 s)
     rollouts_per_task: 1
   - kind: flight
     name: session

@@ -31,7 +31,7 @@ from tests.processes import kill
 from workers.flight import frames
 from workers.flight.mavlink_io import CMD_INJECT_FAULT, bound_port, mavlink, open_connection
 
-pytestmark = [pytest.mark.slow, pytest.mark.independent]  # each test starts a virtual drone process (2-5 s) and flies seconds in real time
+pytestmark = [pytest.mark.slow, pytest.mark.independent, pytest.mark.realtime]  # each test starts a virtual drone process (2-5 s) and flies seconds in real time
 
 TINY = str(REPO_ROOT / "tests" / "data" / "tiny_loop.yaml")
 START_ENU = np.array([-4.0, -4.0, 1.5])  # tiny_loop's start, heading east
@@ -512,7 +512,8 @@ def test_a_session_flies_a_virtual_drone_started_by_hand_through_a_lossy_link(tm
         flight = {"task_id": "s-000", "job": "s", "controller": {"name": "probe", "type": "probe"}, "seed": 0,
                   "env": {"track": TINY, "laps": 1, "max_time_s": 60, "physics": {"control_hz": 50}},
                   "rate_hz": 50, "max_speed_mps": 25, "max_time_s": 3.0,
-                  "drone": {"driver": "virtual", "connection": f"udpin:127.0.0.1:{port}"},
+                  # 20 % loss each way: arm or mode and its ack pass with 0.64, 3 tries fail 4.7 % of sessions
+                  "drone": {"driver": "virtual", "connection": f"udpin:127.0.0.1:{port}", "command_retries": 8},
                   "safety": {"land_timeout_s": 1.0, "on_end": "land"}}
         summary = fly_session(flight, tmp_path / "storage", "exp", {})
     assert "virtual_drone_pid" not in summary  # the job started none

@@ -19,7 +19,7 @@ import yaml
 
 from controllers.oc.reference import Reference
 
-pytestmark = [pytest.mark.slow]  # the loop's plan (once a test session), a virtual drone, ~10 s of real time
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]  # the loop's plan (once a test session), a virtual drone, ~10 s of real time
 
 
 def test_the_tracking_mpc_flies_the_planned_lap_in_real_time(tmp_path, small_loop_reference_file):

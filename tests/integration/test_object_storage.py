@@ -1,8 +1,9 @@
 """An object-store storage root (s3://) served by a real S3-compatible server (moto's, on 127.0.0.1).
 
-The store round trip (push, pull, deletions, unchanged files not fetched again), then a whole
-small experiment submitted with ``--storage s3://...``: the workers publish logs, index fragments
-and checkpoints; a reader with an empty cache queries, lists and replays from the store alone.
+The store round trip (push, pull, deletions, unchanged files not fetched again), then the platform's
+end-to-end test: a whole small experiment submitted with ``--storage s3://...`` (the workers publish
+logs, index fragments and checkpoints; a reader with an empty cache queries, lists and replays from
+the store alone). Local storage roots go through the same submit in tests/integration/test_submit.py.
 """
 
 from __future__ import annotations
@@ -101,15 +102,28 @@ def test_push_and_pull_mirror_the_store(s3_endpoint, tmp_path):
 
 @pytest.mark.ray
 @pytest.mark.slow
-def test_an_experiment_on_object_storage(s3_endpoint, tmp_path):
+def test_a_small_experiment_end_to_end_on_object_storage(s3_endpoint, tmp_path):
+    """The whole small experiment (a 2-trial sweep, an evaluation of its best policy beside the
+    baseline, a flight session) submitted with ``--storage s3://...``; then, from another machine's
+    point of view (an empty cache), every rollout once, the loop figures, the provenance, the status,
+    a replayed lap, all from the store alone."""
+    import torch
+
+    from datasets.provenance import capture
+
     uri = f"s3://{BUCKET}/lab"
     spec = tmp_path / "spec.yaml"
-    spec.write_text(SPEC.format(steps=1024, count=6, max_time=12))
+    spec.write_text(SPEC.format(steps=2048, count=4, max_time=12, per_task=4))  # one task per controller
     env = {**os.environ, **s3_endpoint}
 
     def cli(module: str, *args: str, cache: str, timeout: int = 600) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, "-m", module, *args], cwd=REPO_ROOT, capture_output=True, text=True,
                               timeout=timeout, env={**env, "RACING_CACHE": str(tmp_path / cache)})
+
+    def query(sql: str) -> list[dict]:
+        out = cli("platform.query", "--storage", uri, "--format", "jsonl", sql, cache="reader", timeout=120)
+        assert out.returncode == 0, out.stderr
+        return [json.loads(line) for line in out.stdout.splitlines() if line.strip()]
 
     done = cli("platform.submit", str(spec), "--storage", uri, cache="driver")
     assert done.returncode == 0, done.stdout + done.stderr
@@ -123,20 +137,46 @@ def test_an_experiment_on_object_storage(s3_endpoint, tmp_path):
     assert any(name.startswith(f"index/telemetry/experiment_id={exp}/") for name in stored)
     hidden = [n for n in stored if not n.startswith("tune/") and (".tmp" in n or "/." in n)]
     assert not hidden, hidden  # no temporary file of ours is ever published
+    # no Ray left behind by the driver
+    leftover = subprocess.run(["pgrep", "-f", f"ray.*{tmp_path.name}"], capture_output=True, text=True)
+    assert leftover.stdout.strip() == ""
 
     # another machine: a reader with an empty cache sees every rollout exactly once, from the store alone
     shutil.rmtree(tmp_path / "driver")
-    sql = (f"SELECT r.kind, r.run_id, count(o.rollout_id) AS n, count(DISTINCT o.rollout_id) AS ids FROM runs r "
-           f"LEFT JOIN rollouts o USING (experiment_id, run_id) WHERE experiment_id = '{exp}' GROUP BY ALL ORDER BY ALL")
-    out = cli("platform.query", "--storage", uri, "--format", "jsonl", sql, cache="reader", timeout=120)
-    assert out.returncode == 0, out.stderr
-    by = {r["run_id"]: (r["kind"], r["n"], r["ids"]) for r in map(json.loads, out.stdout.splitlines())}
-    assert {"ppo-000", "ppo-001", "session-000"} <= set(by)  # the trials indexed their own training logs
-    evaluated = [v for k, v in by.items() if k.startswith("table-")]
-    assert len(evaluated) == 4 and sum(n for _, n, _ in evaluated) == 12 and all(n == ids for _, n, ids in evaluated)
-    assert by["session-000"] == ("flight", 1, 1)
+    rows = query(f"SELECT kind, controller, count(*) AS n, count(DISTINCT rollout_id) AS ids, "
+                 f"sum(success::int)::BIGINT AS ok FROM rollouts WHERE experiment_id = '{exp}' GROUP BY ALL ORDER BY ALL")
+    by = {(r["kind"], r["controller"]): r for r in rows}
+    assert by[("evaluate", "baseline")]["n"] == 4 and by[("evaluate", "baseline")]["ok"] == 4
+    assert by[("evaluate", "ppo-best")]["n"] == 4
+    assert all(r["n"] == r["ids"] for r in rows if r["kind"] != "train")  # (a trial's episodes: ids per run)
+    assert by[("flight", "baseline")]["n"] == 1
+    runs = {r["run_id"]: r["kind"] for r in query(f"SELECT run_id, kind FROM runs WHERE experiment_id = '{exp}'")}
+    assert {"ppo-000": "train", "ppo-001": "train", "session-000": "flight"}.items() <= runs.items()  # trials indexed their logs
+    # the flight flew the virtual drone over UDP: its loop figures are in the index, per session
+    (loops,) = query(f"SELECT outcome, cycles, loop_time_p50_ms, loop_time_p99_ms, link_latency_p50_ms FROM flight_loops "
+                     f"WHERE experiment_id = '{exp}'")
+    assert loops["outcome"] == "timeout" and loops["cycles"] >= 150, loops  # 2 s at 100 Hz (its time limit)
+    assert 0 < loops["loop_time_p50_ms"] <= loops["loop_time_p99_ms"] and loops["link_latency_p50_ms"] > 0, loops
+    # provenance: workers run from a copy without .git, yet every rollout, result and checkpoint names the code
+    code = capture().as_dict()
+    assert code["git_sha"]
+    assert json.loads(store.fetch(store.uri_of(f"experiments/{exp}/plan.json")).read_text())["code_version"] == code
+    shas = query(f"SELECT DISTINCT kind, git_sha FROM rollouts WHERE experiment_id = '{exp}' ORDER BY ALL")
+    assert shas == [{"kind": k, "git_sha": code["git_sha"]} for k in ("evaluate", "flight", "train")]
+    dirty = query(f"SELECT DISTINCT json_extract_string(metadata_json, '$.git_dirty') AS dirty, "
+                  f"json_extract_string(metadata_json, '$.git_diff_sha256') AS diff FROM rollouts "
+                  f"WHERE experiment_id = '{exp}' AND kind <> 'train'")  # (train rows: episode metadata)
+    assert dirty == [{"dirty": str(code["git_dirty"]).lower(), "diff": code["git_diff_sha256"]}]
+    assert query(f"SELECT n_runs > 0 AND n_rollouts > 0 AS ok FROM experiments WHERE experiment_id = '{exp}'") == [
+        {"ok": True}]  # the experiments row, without an index --rebuild
+    for trial in ("ppo-000", "ppo-001"):
+        result = json.loads(store.fetch(store.uri_of(f"checkpoints/{exp}/{trial}/result.json")).read_text())
+        assert result["best_policy"].endswith(f"{trial}/best.pt") and "success_rate" in result["best_eval"]
+        assert result["code_version"] == code
+        saved = torch.load(store.fetch(store.uri_of(f"checkpoints/{exp}/{trial}/checkpoint.pt")), weights_only=True)
+        assert saved["code_version"] == code
     status = cli("platform.status", "--storage", uri, exp, cache="reader", timeout=120)
-    assert status.returncode == 0 and "2/2" in status.stdout and "4/4" in status.stdout, status.stdout + status.stderr
+    assert status.returncode == 0 and "2/2" in status.stdout, status.stdout + status.stderr  # trials, tasks
     rrd = tmp_path / "lap.rrd"
     replay = cli("platform.replay", "--storage", uri, "--save", str(rrd), "--sql",
                  f"SELECT lap_id FROM laps WHERE experiment_id = '{exp}' AND controller = 'baseline' "

@@ -1,4 +1,6 @@
-"""platform.submit on an embedded local Ray: a whole small experiment, a killed worker, a killed driver."""
+"""platform.submit on an embedded local Ray: a killed worker, a killed driver, ASHA, a time budget, both
+models. (The whole small experiment end to end, every job kind, runs on an object store:
+tests/integration/test_object_storage.py.)"""
 
 from __future__ import annotations
 
@@ -42,7 +44,7 @@ jobs:
     initial_states: {{count: {count}, seed: 7}}
     laps: 1
     max_time_s: {max_time}
-    rollouts_per_task: 3
+    rollouts_per_task: {per_task}
   - kind: flight
     name: session
     controller: {{name: baseline, type: baseline}}
@@ -58,7 +60,7 @@ jobs:
     name: table
     controllers:
       - {name: baseline, type: baseline}
-    initial_states: {count: 9, seed: 7}
+    initial_states: {count: 6, seed: 7}
     laps: 1
     max_time_s: 12
     rollouts_per_task: 3
@@ -79,59 +81,6 @@ def query(storage: Path, sql: str) -> list[dict]:
 def experiment_id(storage: Path) -> str:
     (exp,) = [p.name for p in (storage / "experiments").iterdir()]
     return exp
-
-
-def test_a_small_experiment_end_to_end(tmp_path):
-    spec = tmp_path / "spec.yaml"
-    spec.write_text(SPEC.format(steps=2048, count=6, max_time=12))
-    storage = tmp_path / "storage"
-    done = submit([str(spec), "--storage", str(storage)])
-    assert done.returncode == 0, done.stdout + done.stderr
-    assert "evaluation: success rate and lap time" in done.stdout
-    exp = experiment_id(storage)
-    rows = query(storage, f"SELECT kind, controller, count(*) AS n, count(DISTINCT rollout_id) AS ids, "
-                          f"sum(success::int)::BIGINT AS ok FROM rollouts WHERE experiment_id = '{exp}' GROUP BY ALL ORDER BY ALL")
-    by = {(r["kind"], r["controller"]): r for r in rows}
-    assert by[("evaluate", "baseline")]["n"] == 6 and by[("evaluate", "baseline")]["ok"] == 6
-    assert by[("evaluate", "ppo-best")]["n"] == 6
-    assert by[("flight", "baseline")]["n"] == 1
-    # the flight flew the virtual drone over UDP: its loop figures are in the index, per session
-    (loops,) = query(storage, f"SELECT outcome, cycles, loop_time_p50_ms, loop_time_p99_ms, deadline_misses, "
-                              f"missed_per_1000, link_latency_p50_ms FROM flight_loops WHERE experiment_id = '{exp}'")
-    assert loops["outcome"] == "timeout" and loops["cycles"] >= 150, loops  # 2 s at 100 Hz (its time limit)
-    assert 0 < loops["loop_time_p50_ms"] <= loops["loop_time_p99_ms"] and loops["link_latency_p50_ms"] > 0, loops
-    # provenance: workers run from a copy without .git, yet every rollout, result and checkpoint names the code
-    import torch
-
-    from datasets.provenance import capture
-
-    code = capture().as_dict()
-    assert code["git_sha"]
-    plan = json.loads((storage / "experiments" / exp / "plan.json").read_text())
-    assert plan["code_version"] == code
-    shas = query(storage, f"SELECT DISTINCT kind, git_sha FROM rollouts WHERE experiment_id = '{exp}' ORDER BY ALL")
-    assert shas == [{"kind": k, "git_sha": code["git_sha"]} for k in ("evaluate", "flight", "train")]
-    dirty = query(storage, f"SELECT DISTINCT json_extract_string(metadata_json, '$.git_dirty') AS dirty, "
-                           f"json_extract_string(metadata_json, '$.git_diff_sha256') AS diff FROM rollouts "
-                           f"WHERE experiment_id = '{exp}' AND kind <> 'train'")  # (train rows: episode metadata)
-    assert dirty == [{"dirty": str(code["git_dirty"]).lower(), "diff": code["git_diff_sha256"]}]
-    # the experiments row, without an index --rebuild
-    assert query(storage, f"SELECT n_runs > 0 AND n_rollouts > 0 AS ok FROM experiments WHERE experiment_id = '{exp}'") == [
-        {"ok": True}]
-    for trial in ("ppo-000", "ppo-001"):
-        assert (storage / "checkpoints" / exp / trial / "checkpoint.pt").is_file()
-        assert (storage / "logs" / exp / trial / "train.mcap").is_file()
-        result = json.loads((storage / "checkpoints" / exp / trial / "result.json").read_text())
-        assert result["best_policy"].endswith(f"{trial}/best.pt") and "success_rate" in result["best_eval"]
-        assert result["code_version"] == code
-        saved = torch.load(storage / "checkpoints" / exp / trial / "checkpoint.pt", weights_only=True)
-        assert saved["code_version"] == code
-    status = subprocess.run([sys.executable, "-m", "platform.status", "--storage", str(storage), exp], cwd=REPO_ROOT,
-                            capture_output=True, text=True, timeout=120)
-    assert status.returncode == 0 and "2/2" in status.stdout and "4/4" in status.stdout
-    # no Ray left behind
-    leftover = subprocess.run(["pgrep", "-f", f"ray.*{tmp_path.name}"], capture_output=True, text=True)
-    assert leftover.stdout.strip() == ""
 
 
 def _wait_for(predicate, timeout_s: float) -> bool:
@@ -169,12 +118,12 @@ def test_a_killed_worker_leaves_every_rollout_once(tmp_path):
     exp = experiment_id(storage)
     rows = query(storage, f"SELECT controller, count(*) AS n, count(DISTINCT rollout_id || run_id) AS ids "
                           f"FROM rollouts WHERE experiment_id = '{exp}' AND kind = 'evaluate' GROUP BY ALL")
-    assert {r["controller"]: (r["n"], r["ids"]) for r in rows} == {"baseline": (9, 9)}
+    assert {r["controller"]: (r["n"], r["ids"]) for r in rows} == {"baseline": (6, 6)}
 
 
 def test_a_killed_driver_resumes_without_losing_or_repeating_trials(tmp_path):
     spec = tmp_path / "spec.yaml"
-    spec.write_text(SPEC.format(steps=64 * 16 * 12, count=3, max_time=5).split("  - kind: evaluate")[0]
+    spec.write_text(SPEC.format(steps=64 * 16 * 8, count=3, max_time=5, per_task=3).split("  - kind: evaluate")[0]
                     .replace("values: [0.005, 0.01]", "values: [0.005, 0.01, 0.02]"))
     storage = tmp_path / "storage"
     proc = subprocess.Popen([sys.executable, "-m", "platform.submit", str(spec), "--storage", str(storage)],
@@ -205,7 +154,7 @@ def test_a_killed_driver_resumes_without_losing_or_repeating_trials(tmp_path):
     for trial, mtime in before.items():  # finished before the kill: not run again
         assert (checkpoints / exp / trial / "result.json").stat().st_mtime == mtime
     for r in results.values():
-        assert r["metrics"]["env_steps"] == 64 * 16 * 12
+        assert r["metrics"]["env_steps"] == 64 * 16 * 8
     # a trial interrupted mid-way resumed from its checkpoint: its log of the resumed part starts later
     interrupted = [t for t in iterations if t not in before]
     assert interrupted, f"the kill interrupted no trial (checkpoints {iterations}, finished {sorted(before)})"
@@ -216,7 +165,7 @@ def test_a_killed_driver_resumes_without_losing_or_repeating_trials(tmp_path):
 
 def test_asha_stops_the_worse_trials_early(tmp_path):
     spec = tmp_path / "asha.yaml"
-    spec.write_text(SPEC.format(steps=64 * 16 * 6, count=1, max_time=5).split("  - kind: evaluate")[0]
+    spec.write_text(SPEC.format(steps=64 * 16 * 4, count=1, max_time=5, per_task=3).split("  - kind: evaluate")[0]
                     .replace("values: [0.005, 0.01]", "values: [0.0, 0.01, 0.1, 1.0]")
                     .replace("metric: {name: eval_mean_gates_passed}",
                              "metric: {name: reward_per_step, goal: maximize}\n"
@@ -231,14 +180,14 @@ def test_asha_stops_the_worse_trials_early(tmp_path):
     stopped = [r for r in results if r.get("stopped")]
     finished = [r for r in results if not r.get("stopped")]
     assert stopped and finished  # some trials cut at a rung, at least one ran its whole budget
-    assert all(r["metrics"]["env_steps"] < 64 * 16 * 6 for r in stopped)
+    assert all(r["metrics"]["env_steps"] < 64 * 16 * 4 for r in stopped)
 
 
 def test_a_sweep_time_budget_stops_the_trials_and_keeps_their_checkpoints(tmp_path):
     spec = tmp_path / "budget.yaml"
-    spec.write_text(SPEC.format(steps=64 * 16 * 100_000, count=1, max_time=5).split("  - kind: evaluate")[0]
+    spec.write_text(SPEC.format(steps=64 * 16 * 100_000, count=1, max_time=5, per_task=3).split("  - kind: evaluate")[0]
                     .replace("      metric: {name: eval_mean_gates_passed}",
-                             "      metric: {name: eval_mean_gates_passed}\n      budget: {time_s: 40}"))
+                             "      metric: {name: eval_mean_gates_passed}\n      budget: {time_s: 20}"))
     storage = tmp_path / "storage"
     started = time.monotonic()
     done = submit([str(spec), "--storage", str(storage)])

@@ -176,7 +176,7 @@ def fly_session(flight: dict[str, Any], root: Path, experiment_id: str, policies
     virtual = None
     driver = MavlinkDriver(drone.get("connection") or "udpin:127.0.0.1:0", autopilot=drone.get("autopilot", "px4"),
                            collective_max_mps2=math.nan, hover_thrust=drone.get("hover_thrust"),
-                           ack_timeout_s=drone.get("ack_timeout_s", 1.0))
+                           ack_timeout_s=drone.get("ack_timeout_s", 1.0), retries=drone.get("command_retries", 3))
     summary: dict[str, Any] = {"task_id": flight["task_id"], "job": flight["job"], "controller": flight["controller"]["name"],
                                "driver": drone.get("driver", "virtual"), "laps_s": [], "steps": 0, "deadline_misses": 0,
                                "failsafe": None, "logged": False, "node_id": node_id(), "started_unix_s": started_unix_s}
