@@ -20,6 +20,7 @@ period, fewer than 1 missed deadline per 1,000 cycles with nothing else running.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import sys
@@ -41,7 +42,7 @@ CONTROLLERS = {
 
 def controller(which: str, args: argparse.Namespace) -> dict:
     """The controller entry of ``which``; the MPC's horizon from ``--mpc-horizon``."""
-    entry = json.loads(json.dumps(CONTROLLERS[which]))
+    entry = copy.deepcopy(CONTROLLERS[which])
     if which == "mpc":
         nodes, node_dt_s = args.mpc_horizon
         entry["params"].update(horizon_nodes=int(nodes), node_dt_s=float(node_dt_s))

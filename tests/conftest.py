@@ -32,17 +32,16 @@ def pytest_collection_modifyitems(config, items):
     # then files with slow tests, then the rest, each tier in collection order. Files marked
     # ``realtime`` (deadlines of a real-time loop) go with the rest: beside a Ray experiment on the
     # other worker their loop starved (a stale state tripped before the delay spike that was to trip it).
+    def file_of(item) -> str:
+        return item.nodeid.split("::", 1)[0]
+
     tier: dict[str, int] = {}
-    realtime: set[str] = set()
     for item in items:
-        path = item.nodeid.split("::", 1)[0]
         rank = 0 if item.get_closest_marker("ray") else 1 if item.get_closest_marker("slow") else 2
-        tier[path] = min(tier.get(path, 2), rank)
-        if item.get_closest_marker("realtime"):
-            realtime.add(path)
-    tier.update(dict.fromkeys(realtime, 2))
-    order = {path: k for k, path in enumerate(dict.fromkeys(item.nodeid.split("::", 1)[0] for item in items))}
-    items.sort(key=lambda item: (tier[item.nodeid.split("::", 1)[0]], order[item.nodeid.split("::", 1)[0]]))
+        tier[file_of(item)] = min(tier.get(file_of(item), 2), rank)
+    tier.update({file_of(item): 2 for item in items if item.get_closest_marker("realtime")})
+    order = {path: k for k, path in enumerate(dict.fromkeys(map(file_of, items)))}
+    items.sort(key=lambda item: (tier[file_of(item)], order[file_of(item)]))
 
 
 @pytest.fixture(autouse=True)

@@ -174,9 +174,10 @@ def fly_session(flight: dict[str, Any], root: Path, experiment_id: str, policies
     run_dir = root / "logs" / experiment_id / flight["task_id"]
     started_unix_s = time.time()
     virtual = None
+    # the link's settings where the spec gives them (platform.spec.DroneDriver), else the driver's defaults
+    link = {arg: drone[key] for key, arg in (("ack_timeout_s", "ack_timeout_s"), ("command_retries", "retries")) if key in drone}
     driver = MavlinkDriver(drone.get("connection") or "udpin:127.0.0.1:0", autopilot=drone.get("autopilot", "px4"),
-                           collective_max_mps2=math.nan, hover_thrust=drone.get("hover_thrust"),
-                           ack_timeout_s=drone.get("ack_timeout_s", 1.0), retries=drone.get("command_retries", 3))
+                           collective_max_mps2=math.nan, hover_thrust=drone.get("hover_thrust"), **link)
     summary: dict[str, Any] = {"task_id": flight["task_id"], "job": flight["job"], "controller": flight["controller"]["name"],
                                "driver": drone.get("driver", "virtual"), "laps_s": [], "steps": 0, "deadline_misses": 0,
                                "failsafe": None, "logged": False, "node_id": node_id(), "started_unix_s": started_unix_s}
