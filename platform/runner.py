@@ -258,6 +258,7 @@ def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress:
                                       storage_filesystem=tune_filesystem, verbose=0, callbacks=[_progress_callback()],
                                       failure_config=tune.FailureConfig(max_failures=2)),
         )
+        fit_started = time.monotonic()
         try:
             grid = tuner.fit()
         except KeyboardInterrupt:
@@ -270,8 +271,15 @@ def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress:
         def checkpoint_of(trial_id: str) -> str:
             return store.uri_of(f"checkpoints/{plan.experiment_id}/{trial_id}/checkpoint.pt")
 
-        finished, failures = trial_outcomes([p["trial_id"] for p in todo], list(grid),
-                                            lambda trial_id: finished_result(by_id[trial_id]), checkpoint_of)
+        budget_s = sweep.budget.time_s if sweep else None
+        budget_spent = budget_s is not None and time.monotonic() - fit_started >= 0.95 * budget_s
+        finished, failures, unrun = trial_outcomes([p["trial_id"] for p in todo], list(grid),
+                                                   lambda trial_id: finished_result(by_id[trial_id]), checkpoint_of,
+                                                   budget_spent=budget_spent)
+        if unrun:
+            log.warning("training job %s: the time budget (%s s) ran out before %s reported", job.name, budget_s, unrun)
+            progress.on_job(job.name, f"the time budget ({budget_s:g} s) ran out before {', '.join(unrun)} reported "
+                                      f"a result: nothing of them is kept (--resume runs them)")
         for result in finished.values():  # a trial the scheduler stopped has no result file of its own
             result.setdefault("code_version", plan.code_version)
         results.update(finished)
@@ -287,22 +295,31 @@ def run_training_job(plan: Plan, job: TrainJob, settings: RunSettings, progress:
 
 
 def trial_outcomes(trial_ids: list[str], grid: list[Any], finished_result: Callable[[str], dict[str, Any] | None],
-                   checkpoint_of: Callable[[str], str]) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
-    """What Tune left of each trial: ``(results, failures)``. A trial is a result when its worker wrote
-    its result, or when the scheduler or the budget stopped it after it reported (its last
-    checkpoint counts); a trial that errored, or never reported, is a failure with the reason."""
+                   checkpoint_of: Callable[[str], str], *, budget_spent: bool = False,
+                   ) -> tuple[dict[str, dict[str, Any]], dict[str, str], list[str]]:
+    """What Tune left of each trial: ``(results, failures, unrun)``. A trial is a result when its
+    worker wrote its result, or when the scheduler or the budget stopped it after it reported (its
+    last checkpoint counts); a trial that errored is a failure with the reason; one that never
+    reported is a failure too, unless the job's time budget ran out (``budget_spent``): then it is
+    ``unrun`` (the user's budget stopped it, not a fault; nothing of it is kept, --resume runs it).
+    Tune gives a trial that never reported an error of its own, a FileNotFoundError "Could not fetch
+    metrics" (Ray 2.60)."""
     by_trial = {}
     for result in grid:
         metrics = result.metrics or {}
         trial_id = metrics.get("trial") or (result.config or {}).get("trial", {}).get("trial_id")
         if trial_id is not None:
             by_trial[trial_id] = result
-    results, failures = {}, {}
+    results, failures, unrun = {}, {}, []
     for trial_id in trial_ids:
         done = finished_result(trial_id)
         result = by_trial.get(trial_id)
+        never_reported = result is None or (result.error is None and not result.metrics) or (
+            isinstance(result.error, FileNotFoundError) and "Could not fetch metrics" in str(result.error))
         if done is not None:
             results[trial_id] = done
+        elif never_reported and budget_spent:
+            unrun.append(trial_id)
         elif result is not None and result.error is not None:
             log.warning("trial %s failed: %s", trial_id, result.error)
             lines = str(result.error).strip().splitlines()
@@ -312,7 +329,7 @@ def trial_outcomes(trial_ids: list[str], grid: list[Any], finished_result: Calla
                                  "metrics": {k: v for k, v in result.metrics.items() if isinstance(v, int | float)}}
         else:
             failures[trial_id] = "never reported a result (not started, or stopped before its first report)"
-    return results, failures
+    return results, failures, unrun
 
 
 _PROGRESS: dict[str, Progress] = {}  # the driver's progress display, out of what Tune pickles

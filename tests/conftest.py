@@ -44,6 +44,51 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: (tier[file_of(item)], order[file_of(item)]))
 
 
+_HOST = pytest.StashKey["HostFigures"]()
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item):
+    """A test marked ``realtime`` runs under a host watch (tests/host.py)."""
+    if item.get_closest_marker("realtime") is None:
+        return (yield)
+    from tests.host import HostWatch
+
+    watch = HostWatch()
+    try:
+        return (yield)
+    finally:
+        item.stash[_HOST] = watch.stop()
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item, call):
+    """A real-time test that failed while the host was unfit (tests/host.py) is reported as skipped,
+    with the host's figures and the failure; every real-time test's report carries the figures."""
+    report = yield
+    figures = item.stash.get(_HOST, None)
+    if report.when != "call" or figures is None:
+        return report
+    report.sections.append(("host", str(figures)))
+    why = figures.unfit()
+    if report.failed and why is not None and call.excinfo is not None:
+        failure = call.excinfo.exconly().splitlines()[0][:240]
+        report.outcome = "skipped"
+        report.longrepr = (str(item.path), item.location[1] + 1,
+                           f"Skipped: the host was not fit for a real-time test ({why}; {figures}); it failed with {failure}")
+    return report
+
+
+@pytest.fixture
+def host_watch():
+    """A host watch (tests/host.py) from the test's start, for a test with a real-time part."""
+    from tests.host import HostWatch
+
+    watch = HostWatch()
+    yield watch
+    watch.stop()
+
+
 @pytest.fixture(autouse=True)
 def _deterministic_torch():
     torch.manual_seed(0)

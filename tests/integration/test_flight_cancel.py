@@ -21,7 +21,7 @@ from tests.integration.test_flight_link import read_events
 from tests.integration.test_interrupt import Output, _alive, _wait_for
 from tests.processes import descendants, kill, like_a_terminal, sigint_disposition
 
-pytestmark = [pytest.mark.ray, pytest.mark.slow]
+pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.realtime]  # the kill must beat the flight's other triggers (tests/host.py)
 
 SPEC = """\
 experiment: cancel

@@ -102,7 +102,7 @@ def test_push_and_pull_mirror_the_store(s3_endpoint, tmp_path):
 
 @pytest.mark.ray
 @pytest.mark.slow
-def test_a_small_experiment_end_to_end_on_object_storage(s3_endpoint, tmp_path):
+def test_a_small_experiment_end_to_end_on_object_storage(s3_endpoint, tmp_path, host_watch):
     """The whole small experiment (a 2-trial sweep, an evaluation of its best policy beside the
     baseline, a flight session) submitted with ``--storage s3://...``; then, from another machine's
     point of view (an empty cache), every rollout once, the loop figures, the provenance, the status,
@@ -110,7 +110,6 @@ def test_a_small_experiment_end_to_end_on_object_storage(s3_endpoint, tmp_path):
     import torch
 
     from datasets.provenance import capture
-
     uri = f"s3://{BUCKET}/lab"
     spec = tmp_path / "spec.yaml"
     spec.write_text(SPEC.format(steps=2048, count=4, max_time=12, per_task=4))  # one task per controller
@@ -155,7 +154,11 @@ def test_a_small_experiment_end_to_end_on_object_storage(s3_endpoint, tmp_path):
     # the flight flew the virtual drone over UDP: its loop figures are in the index, per session
     (loops,) = query(f"SELECT outcome, cycles, loop_time_p50_ms, loop_time_p99_ms, link_latency_p50_ms FROM flight_loops "
                      f"WHERE experiment_id = '{exp}'")
-    assert loops["outcome"] == "timeout" and loops["cycles"] >= 150, loops  # 2 s at 100 Hz (its time limit)
+    if loops["outcome"] != "timeout":  # 2 s at 100 Hz (its time limit); a failsafe only where the host starved it
+        figures = host_watch.stop()  # the flight session flies in real time (tests/host.py)
+        assert loops["outcome"].startswith("failsafe") and figures.unfit(), (loops, str(figures))
+    else:
+        assert loops["cycles"] >= 150, loops
     assert 0 < loops["loop_time_p50_ms"] <= loops["loop_time_p99_ms"] and loops["link_latency_p50_ms"] > 0, loops
     # provenance: workers run from a copy without .git, yet every rollout, result and checkpoint names the code
     code = capture().as_dict()

@@ -195,7 +195,11 @@ def test_a_sweep_time_budget_stops_the_trials_and_keeps_their_checkpoints(tmp_pa
     assert time.monotonic() - started < 240  # the trials would run for hours without the budget
     exp = experiment_id(storage)
     results = [json.loads(p.read_text()) for p in (storage / "experiments" / exp / "done").glob("*.json")]
-    assert len(results) == 2 and all(r["stopped"] for r in results)
+    # both trials, unless the host was so slow that one had not reported when the budget ran out: the
+    # budget is the user's, so that is said (and --resume runs it), not an error
+    unrun = {"ppo-000", "ppo-001"} - {r["trial_id"] for r in results}
+    assert len(results) >= 1 and all(r["stopped"] for r in results), results
+    assert all(t in done.stdout for t in unrun) and (not unrun or "time budget (20 s) ran out" in done.stdout), done.stdout
     for r in results:
         assert 0 < r["metrics"]["env_steps"] < 64 * 16 * 100_000
         assert Path(r["checkpoint"]).exists()

@@ -193,10 +193,18 @@ def test_a_training_job_whose_trials_all_failed_is_a_failure(tmp_path, monkeypat
     settings = runner.RunSettings(root=tmp_path / "s")
     with pytest.raises(runner.JobFailedError, match=r"2 of 2 trial\(s\) did not finish: ppo-000 \(ValueError: the env"):
         runner.run_plan(plan, spec, settings, runner.Progress())
-    results, failures = runner.trial_outcomes(
-        ["a", "b", "c"], [types.SimpleNamespace(error=None, metrics={"trial": "a", "x": 1.0}, config={})],
-        lambda t: {"trial_id": t} if t == "c" else None, lambda t: f"ckpt/{t}")
-    assert results["a"]["stopped"] and results["c"] == {"trial_id": "c"} and set(failures) == {"b"}
+    grid = [types.SimpleNamespace(error=None, metrics={"trial": "a", "x": 1.0}, config={}),
+            types.SimpleNamespace(error=FileNotFoundError("Could not fetch metrics for d: both result.json and "
+                                                          "progress.csv were not found"), metrics={}, config={"trial": {"trial_id": "d"}}),
+            types.SimpleNamespace(error=RuntimeError("ValueError: the env diverged"), metrics={}, config={"trial": {"trial_id": "e"}})]
+    results, failures, unrun = runner.trial_outcomes(
+        ["a", "b", "c", "d", "e"], grid, lambda t: {"trial_id": t} if t == "c" else None, lambda t: f"ckpt/{t}")
+    assert results["a"]["stopped"] and results["c"] == {"trial_id": "c"} and set(failures) == {"b", "d", "e"} and not unrun
+    # the time budget ran out: trials that never reported are not failures, a trial that raised still is
+    results, failures, unrun = runner.trial_outcomes(
+        ["a", "b", "c", "d", "e"], grid, lambda t: {"trial_id": t} if t == "c" else None, lambda t: f"ckpt/{t}",
+        budget_spent=True)
+    assert set(results) == {"a", "c"} and set(failures) == {"e"} and unrun == ["b", "d"]
 
 
 def test_submit_exits_1_and_never_says_done_when_a_job_failed(tmp_path, capsys, monkeypatch):

@@ -52,6 +52,7 @@ def _sql(root, sql: str) -> list[dict]:
 
 
 @pytest.mark.slow  # the session is paced to the wall clock (a 7-s lap) over the virtual drone
+@pytest.mark.realtime
 def test_a_stick_session_lands_in_pilot_comparison_beside_a_policy_and_the_baseline(tmp_path, logged_storage):
     """Sticks operated by the autopilot (closed loop, a robot at the sticks) fly a lap over the link;
     the session is a flight rollout of pilot_kind human with the pilot's name, in pilot_comparison
