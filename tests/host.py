@@ -24,9 +24,12 @@ from pathlib import Path
 
 # limits of a fit host, for the 10-20 ms periods of the flight tests and their bounds (a kill within 5
 # cycles, stale_state_s 100 ms). Measured on the 2-vCPU AMD VM on 2026-12-21 (evening, MPC solves 4x
-# slower than that afternoon): idle, steal 7 %, wake-ups P99 3.9 ms, max 39 ms; during an MPC flight
-# that missed 43-69 % of its deadlines, steal 18 %, P99 11 ms, max 276 ms.
-MAX_STEAL_FRACTION = 0.06
+# slower than that afternoon): idle, steal 1-7 %, wake-ups P99 2-4 ms, max 10-39 ms; the kept
+# policy's 100 Hz lap passed at 14 % steal; the MPC's 50 Hz lap failed at 17-20 % (43-69 % of its
+# deadlines missed, wake-ups P99 11-19 ms, max 113-276 ms), the last CI's flight tests at 20-29 %,
+# and beside a second busy xdist worker steal reached 35-47 % (the hypervisor gives the two vCPUs
+# about one core then).
+MAX_STEAL_FRACTION = 0.10
 MAX_WAKE_P99_MS = 5.0
 MAX_WAKE_MS = 50.0
 

@@ -368,3 +368,49 @@ def test_the_setpoint_stream_goes_on_while_an_acknowledgement_is_awaited():
         driver.close()
     assert len(calls) >= 20, len(calls)  # 0.6 s of waiting
     assert max(np.diff(calls)) < 0.1, max(np.diff(calls))  # never a gap a vehicle would notice
+
+
+@pytest.mark.parametrize("observer", [False, True], ids=["policy", "mpc-observer"])
+def test_the_compiled_loop_step_compiles_in_the_warm_up_and_never_in_the_loop(observer):
+    """The loop's bookkeeping (session.loop_step: the motor observer and the race's step, one compiled
+    function) is compiled during warm_up, on inputs laid out as the loop's are; in the loop, a new
+    layout (strides, inference tensors) would be a recompile of ~30 s in the first cycles. Traced
+    with Dynamo's "eager" backend (its guards, no Inductor): a recompile after the warm-up raises."""
+    import functools
+
+    import torch
+    import torch._dynamo
+
+    from sim import task
+    from sim.config import RacingConfig
+    from sim.env import RacingEnv
+    from sim.quadrotor import clip_command
+    from workers.flight.driver import VehicleState
+    from workers.flight.observer import MotorObserver
+    from workers.flight.session import inference_copy, loop_step, measurement, newest_command, warm_up
+
+    env = RacingEnv(RacingConfig.model_validate({"track": "split_s", "physics": {"control_hz": 100}}), num_envs=1, seed=0)
+    env.reset(seed=0)
+    motors = MotorObserver.for_drone(env.drone, delay_s=0.06, period_s=0.01) if observer else None
+
+    class Still:
+        def act(self, inputs):
+            return torch.zeros(1, 4)
+
+    torch._dynamo.reset()
+    try:
+        step = torch.compile(functools.partial(loop_step, env.rules, motors), dynamic=False, backend="eager")
+        warm_up(step, Still(), env.params, env.state, env.race, 5)
+        with torch.inference_mode(), torch._dynamo.config.patch(error_on_recompile=True):
+            quad, race = inference_copy(env.state), inference_copy(env.race)  # as Loop.run begins
+            last_action, command = torch.zeros(1, 4), newest_command(quad)
+            start = [t[0].double().numpy() for t in env.state[:4]]
+            for k in range(6):  # the vehicle's state as the driver has it: numpy, moving 1 cm a cycle
+                state = VehicleState(start[0] + 0.01 * k, *start[1:])
+                out = step(env.params, quad, race, last_action, measurement(state, quad.p_world_m.dtype), command)
+                quad, race = out.quad, out.race
+                last_action = torch.full((1, 4), 0.1 * k).clamp(-1, 1)  # a controller's own command from here on
+                command = clip_command(env.params, task.action_to_command(env.params, last_action))
+        assert float(quad.p_world_m[0, 0]) == pytest.approx(float(env.state.p_world_m[0, 0]) + 0.05, abs=1e-5)
+    finally:
+        torch._dynamo.reset()

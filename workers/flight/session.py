@@ -82,27 +82,52 @@ def measured_telemetry(params: object, sample: Sample) -> dict[str, torch.Tensor
             "battery_current_a": torch.tensor([sample.battery_current_a])}
 
 
+def measurement(state: VehicleState, dtype: torch.dtype) -> torch.Tensor:
+    """[1, 13] the measured position, velocity, attitude (xyzw) and body rates, one tensor: one
+    conversion a cycle (each small torch call costs tens of microseconds after the loop's sleep)."""
+    packed = np.concatenate((state.p_world_m, state.v_world_mps, state.q_world_from_body_xyzw, state.omega_body_radps))
+    return torch.as_tensor(packed, dtype=dtype)[None]
+
+
+def quad_of(measured: torch.Tensor, previous: QuadState, command: torch.Tensor,
+            motors: MotorObserver | None = None) -> QuadState:
+    """The measured state ``measured`` [1, 13] (:func:`measurement`) as a QuadState, the command
+    history shifted by the command sent last cycle (model-based controllers read it); motor thrusts
+    (not measured) estimated by ``motors`` (workers.flight.observer) from the measured rates and the
+    command that acted, or kept from before without one. Tensors only: compiled with the loop step."""
+    history = torch.cat((command[:, None, :].to(measured.dtype), previous.command_history[:, :-1]), 1)
+    # copies, not views of the [1, 13]: a fresh [1, 3]'s strides whatever made the state (a compiled
+    # loop step guards on strides, and recompiled in the loop for a view's)
+    p, v, q, omega = (measured[:, a:b].clone(memory_format=torch.contiguous_format) for a, b in ((0, 3), (3, 6), (6, 10), (10, 13)))
+    thrust = previous.motor_thrust_n.clone() if motors is None else motors.update(previous.motor_thrust_n, omega, history)
+    return QuadState(p, v, q, omega, thrust, history)
+
+
 def measured_quad(state: VehicleState, previous: QuadState, command: torch.Tensor,
                   motors: MotorObserver | None = None) -> QuadState:
-    """The vehicle's state as a QuadState, the command history shifted by the command sent last
-    cycle (model-based controllers read it); motor thrusts (not measured) estimated by ``motors``
-    (workers.flight.observer) from the measured rates and the command that acted, or kept from
-    before without one."""
-    dtype = previous.p_world_m.dtype
+    """:func:`quad_of` of the vehicle's state."""
+    return quad_of(measurement(state, previous.p_world_m.dtype), previous, command, motors)
 
-    def t(x: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=dtype)[None]
 
-    history = torch.cat((command[:, None, :].to(dtype), previous.command_history[:, :-1]), 1)
-    omega = t(state.omega_body_radps)
-    thrust = previous.motor_thrust_n.clone() if motors is None else motors.update(previous.motor_thrust_n, omega, history)
-    return QuadState(t(state.p_world_m), t(state.v_world_mps), t(state.q_world_from_body_xyzw), omega, thrust, history)
+def newest_command(quad: QuadState) -> torch.Tensor:
+    """[1, 4] a copy of the delay line's newest command, with the strides of a fresh [1, 4] (a view's
+    row stride is the line's: a compiled loop step guards on it, and recompiled in the first cycle
+    that held a command of the controller's own)."""
+    return quad.command_history[:, 0].clone(memory_format=torch.contiguous_format)
 
 
 def measured_race_step(rules: object, params: object, quad: QuadState, race: object, action: torch.Tensor,
                        measured: QuadState) -> object:
     """The race's step with the vehicle as its physics: gates, laps and crashes from measured positions."""
     return race_step(rules, lambda _p, _q, _c: measured, params, quad, race, action)
+
+
+def loop_step(rules: object, motors: MotorObserver | None, params: object, quad: QuadState, race: object,
+              action: torch.Tensor, measured: torch.Tensor, command: torch.Tensor) -> object:
+    """A cycle's bookkeeping in one function (one compiled call where the flight compiles): the
+    measured state [1, 13] as a QuadState with the observer's thrusts, then the race's step on it.
+    Eager, the observer's ~100 small torch ops cost 0.65-0.9 ms a cycle on the 2-vCPU machine."""
+    return measured_race_step(rules, params, quad, race, action, quad_of(measured, quad, command, motors))
 
 
 class VirtualDroneProcess:
@@ -244,7 +269,11 @@ def _fly_with(controller: object, flight: dict[str, Any], env: RacingEnv, driver
     # warm-up on the simulated start while the link comes up, through the loop's own calls (so a
     # compiled policy or bookkeeping compiles here, for the inputs the loop gives it, not in the
     # first cycle); then once more on the measured state, timed for the pre-flight check
-    race_fn = functools.partial(measured_race_step, env.rules)
+    motors = MotorObserver.for_drone(env.drone, delay_s=env.config.physics.delay_s, period_s=period_s,
+                                     dtype=env.state.p_world_m.dtype) if getattr(controller, "uses_motor_state", False) else None
+    """The rotor thrusts' estimate, for a controller that reads them (controllers.base: the MPCs'
+    model has them as state); not measured, and left as they were for the others."""
+    race_fn = functools.partial(loop_step, env.rules, motors)
     if flight.get("compile"):
         race_fn = torch.compile(race_fn, dynamic=False)
     try:
@@ -311,12 +340,12 @@ def warm_up(race_fn: object, controller: object, params: object, quad0: QuadStat
     """The loop's sequence on a still vehicle: measured states as the loop builds them, the race
     step, the controller on its observation, its clipped action into the next step."""
     hold = VehicleState(*(t[0].double().numpy() for t in quad0[:4]))
-    command = quad0.command_history[:, 0]
+    command = newest_command(quad0)
     with torch.inference_mode():
         quad0, race, action = inference_copy(quad0), inference_copy(race), torch.zeros(1, 4)
         quad, command = measured_quad(hold, quad0, command), command.clone()
         for _ in range(max(calls, 3)):
-            out = race_fn(params, quad, race, action, measured_quad(hold, quad, command))
+            out = race_fn(params, quad, race, action, measurement(hold, quad.p_world_m.dtype), command)
             action = controller.act(ControllerInput(out.observation, out.quad, out.race.next_gate, out.race.t_s)).clamp(-1, 1)
             quad, race = out.quad, out.race
 
@@ -371,11 +400,6 @@ class Loop:
         self.supervisor, self.logger, self.config, self.period_s = supervisor, logger, config, period_s
         self.kill_path, self.summary = kill_path, summary
         self.params = env.params
-        self.motors = MotorObserver.for_drone(env.drone, delay_s=env.config.physics.delay_s, period_s=period_s,
-                                              dtype=env.state.p_world_m.dtype) \
-            if getattr(controller, "uses_motor_state", False) else None
-        """The rotor thrusts' estimate, for a controller that reads them (controllers.base: the MPCs'
-        model has them as state); not measured, and left as they were for the others."""
         self.busy_since: float | None = None
         self.started: float | None = None
         self.interrupted_s: float | None = None
@@ -433,7 +457,8 @@ class Loop:
         grad = torch.inference_mode()  # no autograd bookkeeping: a third of an eager step's overhead
         grad.__enter__()
         quad, race = inference_copy(quad), inference_copy(race)
-        last_action, command = torch.zeros(1, 4), quad.command_history[:, 0].clone()
+        last_action, command = torch.zeros(1, 4), newest_command(quad)
+        dtype = quad.p_world_m.dtype
         try:
             while outcome is None:
                 info = None
@@ -447,8 +472,7 @@ class Loop:
                     jitter_s = cycle_start - deadline
                     state = driver.poll()
                     polled = time.monotonic()
-                    sample_quad = measured_quad(state, quad, command, self.motors)
-                    out = self.race_fn(params, quad, race, last_action, sample_quad)
+                    out = self.race_fn(params, quad, race, last_action, measurement(state, dtype), command)
                     quad, race, obs, info = out.quad, out.race, out.observation, out.info
                     if bool(info.lap_completed[0] & info.lap_timed[0]):
                         self.laps.append(float(info.lap_time_s[0]))
