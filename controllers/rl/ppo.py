@@ -131,7 +131,8 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         loss_critic_type="l2",
         normalize_advantage=ppo.normalize_advantage,
     )
-    advantage = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=model.critic, average_gae=False)
+    # GAE on values we give it (state_value, next.state_value: bootstrap_values), not on a value network
+    advantage = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=None, average_gae=False)
     optimizer = torch.optim.Adam(model.parameters(), lr=ppo.learning_rate, eps=1e-5)
     actor_params, critic_params = list(model.actor_net.parameters()), list(model.critic_net.parameters())
     sample_generator = torch.Generator().manual_seed(config.seed + 1)
@@ -262,12 +263,16 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         collected = time.perf_counter()
 
         # 2. advantages (GAE over the time dimension; truncated episodes bootstrap from their last state)
+        with torch.no_grad(), autocast(ppo.precision):
+            value, next_value = bootstrap_values(model.critic, obs_buf, next_obs_buf, done_buf)
         batch = TensorDict(
             observation=obs_buf,
             action=action_buf,
             action_log_prob=logp_buf,
+            state_value=value,
             next=TensorDict(
                 observation=next_obs_buf,
+                state_value=next_value,
                 reward=reward_buf[..., None],
                 done=done_buf[..., None],
                 terminated=terminated_buf[..., None],
@@ -334,6 +339,28 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         if hooks.on_iteration is not None and hooks.on_iteration(report, snapshot):
             break
     return result
+
+
+def bootstrap_values(critic: Callable[[TensorDict], TensorDict], obs: Tensor, next_obs: Tensor,
+                     done: Tensor) -> tuple[Tensor, Tensor]:
+    """The critic's values [T, N, 1] of a batch's observations and of their next observations, with
+    the critic run on T x N + N + (the done steps) rows instead of 2 x T x N: a step's next
+    observation is the next step's observation, except where the env was done (it was reset: its
+    next observation is the terminal or truncated one) and after the last step. torchrl's GAE with a
+    value network runs the critic on both tensors whole (a sixth of a PPO update on 131k rows)."""
+    steps, n = done.shape
+
+    def values(x: Tensor) -> Tensor:
+        return critic(TensorDict(observation=x, batch_size=x.shape[:-1]))["state_value"]
+
+    value = values(obs.reshape(steps * n, -1)).reshape(steps, n, 1)
+    next_value = torch.empty_like(value)
+    next_value[:-1] = value[1:]
+    next_value[-1] = values(next_obs[-1])
+    t, env = torch.nonzero(done[:-1], as_tuple=True)
+    if len(t):
+        next_value[t, env] = values(next_obs[t, env]).to(value.dtype)
+    return value, next_value
 
 
 def _concat(finished: list[dict[str, Tensor]]) -> dict[str, Tensor]:

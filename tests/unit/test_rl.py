@@ -262,3 +262,54 @@ def test_a_policy_flies_envs_at_the_rate_and_observation_it_was_trained_with(tmp
     assert flown.observation.frame == "gate"
     _, evaluated = make_controller({"name": "p", "type": "rl"}, job_env, {"p": str(path)})
     assert evaluated == flown
+
+
+def test_bootstrapped_values_give_torchrls_advantages_with_half_the_critic_rows():
+    """controllers.rl.ppo.bootstrap_values runs the critic on T x N + N + (done steps) rows, reusing
+    each next step's value where the env was not reset; the advantages and value targets are those
+    of torchrl's GAE running the critic on the observations and next observations whole."""
+    from tensordict import TensorDict
+    from torchrl.objectives.value import GAE
+
+    from controllers.rl.ppo import bootstrap_values
+
+    env = RacingEnv(RacingConfig(track=str(TINY_TRACK), max_time_s=0.3), num_envs=8, seed=3)
+    model = ActorCritic(env.observation_dim, PolicyConfig())
+    with torch.no_grad():
+        model.norm.update(torch.randn(64, env.observation_dim) * 3)  # a normaliser that is not the identity
+        for p in model.critic_net.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    steps, n = 40, 8
+    obs_buf, next_buf = torch.empty(steps, n, env.observation_dim), torch.empty(steps, n, env.observation_dim)
+    reward, done, terminated = torch.empty(steps, n), torch.zeros(steps, n, dtype=torch.bool), torch.zeros(steps, n, dtype=torch.bool)
+    obs, generator = env.reset(), torch.Generator().manual_seed(0)
+    for t in range(steps):
+        step = env.step(torch.rand(n, 4, generator=generator) * 2 - 1)
+        d = step.terminated | step.truncated
+        obs_buf[t], next_buf[t], reward[t], done[t], terminated[t] = obs, step.observation, step.reward, d, step.terminated
+        obs = env.reset(d) if bool(d.any()) else step.observation
+        if t + 1 < steps:  # the env's contract the saving rests on: an env not reset observes what it stepped to
+            assert torch.equal(obs[~d], step.observation[~d])
+    assert 0 < int(done[:-1].sum()) < steps * n // 2  # resets in the middle (0.3 s episodes), not everywhere
+
+    rows = []
+    critic = model.critic
+
+    def counting(td):
+        rows.append(td.batch_size.numel())
+        return critic(td)
+
+    def batch(**values):
+        return TensorDict(observation=obs_buf, action=torch.zeros(steps, n, 4), **values.get("now", {}),
+                          next=TensorDict(observation=next_buf, reward=reward[..., None], done=done[..., None],
+                                          terminated=terminated[..., None], **values.get("next", {}), batch_size=[steps, n]),
+                          batch_size=[steps, n]).transpose(0, 1)
+
+    with torch.no_grad():
+        value, next_value = bootstrap_values(counting, obs_buf, next_buf, done)
+        ours = GAE(gamma=0.99, lmbda=0.95, value_network=None, average_gae=False)(
+            batch(now={"state_value": value}, next={"state_value": next_value}))
+        theirs = GAE(gamma=0.99, lmbda=0.95, value_network=model.critic, average_gae=False)(batch())
+    for key in ("advantage", "value_target", "state_value"):
+        torch.testing.assert_close(ours[key], theirs[key], rtol=1e-5, atol=1e-5)
+    assert sum(rows) == steps * n + n + int(done[:-1].sum()) < 2 * steps * n * 0.6
