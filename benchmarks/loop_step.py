@@ -54,8 +54,14 @@ def main(argv: list[str] | None = None) -> int:
     from sim.env import RacingEnv
     from workers.flight.driver import VehicleState
     from workers.flight.observer import MotorObserver
-    from workers.flight.session import (inference_copy, loop_step, measured_quad, measured_race_step, measurement,
-                                        newest_command)
+    from workers.flight.session import (
+        inference_copy,
+        loop_step,
+        measured_quad,
+        measured_race_step,
+        measurement,
+        newest_command,
+    )
 
     env = RacingEnv(RacingConfig.model_validate({"track": args.track, "physics": {"control_hz": args.rate_hz}}),
                     num_envs=1, seed=0)

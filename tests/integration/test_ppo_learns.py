@@ -14,14 +14,22 @@ from tests.unit.test_rl import tiny_config
 pytestmark = pytest.mark.slow  # one torch thread: two spin-wait against the other pytest worker (8x slower under load)
 
 
-def deterministic_return(model, config, n: int = 64) -> float:
+def sampled_return(model, config, n: int = 256) -> float:
+    """Mean return of ``n`` episodes flown with the policy's sampled actions (the policy PPO trains;
+    its own noise seeded). The deterministic (mean-action) policy of this 100-iteration toy run is no
+    measure of learning: over seeds 0-3 it went from ~0 to -0.40 ... 1.13 m with this code and 0.96 /
+    0.95 / -0.02 m with the code before its critic's batching changed (float noise from iteration 34
+    on), while the sampled policy gained 0.45-2.95 m in every seed."""
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
     env = RacingEnv(config.env, num_envs=n, seed=77)
     obs = env.reset()
     total, alive = torch.zeros(n), torch.ones(n, dtype=torch.bool)
-    policy = model.deterministic()
-    with torch.no_grad():
+    torch.manual_seed(5)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         for _ in range(int(config.env.max_time_s * config.env.physics.control_hz)):
-            step = env.step(policy(obs))
+            step = env.step(model.actor(TensorDict(observation=obs, batch_size=[n]))["action"])
             total += step.reward * alive
             alive &= ~(step.terminated | step.truncated)
             obs = step.observation
@@ -38,5 +46,5 @@ def test_a_short_training_run_improves_the_return():
     trained = train(config)
     per_step = [r.reward_per_step for r in trained.reports]
     assert statistics.mean(per_step[-6:]) > statistics.mean(per_step[:6])  # ~one episode length each
-    before, after = deterministic_return(untrained.model, config), deterministic_return(trained.model, config)
+    before, after = sampled_return(untrained.model, config), sampled_return(trained.model, config)
     assert after > before + 0.3, (before, after)  # metres of progress in the 1 s episode
