@@ -9,8 +9,10 @@ watch saw an unfit host is reported as skipped, with the figures (tests/conftest
 on a fit host fails. A test that passes passes whatever the host.
 
 The watch: ``/proc/stat``'s steal share of CPU time over the test, and a sleeper subprocess (stdlib
-only, normal priority, like the virtual drone) that waits 2 ms at a time and records how late each
-wake-up came.
+only) that waits 2 ms at a time and records how late each wake-up came. The sleeper runs SCHED_FIFO
+at priority 50 where allowed, above the flight's own real-time processes (priority 10: on a quiet
+host, beside a flight, a normal-priority sleeper's wake-ups were P99 4.9-5.4 ms late, our load and
+not the host's), so its lateness is the host's; elsewhere it runs at normal priority.
 """
 
 from __future__ import annotations
@@ -34,7 +36,12 @@ MAX_WAKE_P99_MS = 5.0
 MAX_WAKE_MS = 50.0
 
 _SLEEPER = r"""
-import json, select, sys, time
+import json, os, select, sys, time
+try:  # above the flight's own SCHED_FIFO processes (priority 10), so their load is not counted
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    fifo = True
+except (AttributeError, OSError):
+    fifo = False
 late = []
 while True:
     t = time.perf_counter()
@@ -44,7 +51,8 @@ while True:
     late.append((time.perf_counter() - t - 0.002) * 1e3)
 late.sort()
 n = len(late)
-print(json.dumps({"wakeups": n, "p99_ms": late[int(0.99 * (n - 1))] if n else 0.0, "max_ms": late[-1] if n else 0.0}), flush=True)
+print(json.dumps({"wakeups": n, "p99_ms": late[int(0.99 * (n - 1))] if n else 0.0, "max_ms": late[-1] if n else 0.0,
+                  "fifo": fifo}), flush=True)
 """
 
 
@@ -64,6 +72,7 @@ class HostFigures:
     wakeups: int
     wake_p99_ms: float
     wake_max_ms: float
+    sleeper_fifo: bool = False
 
     def unfit(self) -> str | None:
         """Why the host was not fit for a real-time loop during the test, or None."""
@@ -78,8 +87,8 @@ class HostFigures:
 
     def __str__(self) -> str:
         steal = "n/a" if self.steal_fraction is None else f"{100 * self.steal_fraction:.1f} %"
-        return (f"over {self.seconds:.1f} s: steal {steal}, {self.wakeups} wake-ups P99 {self.wake_p99_ms:.2f} ms "
-                f"late, max {self.wake_max_ms:.1f} ms")
+        return (f"over {self.seconds:.1f} s: steal {steal}, {self.wakeups} wake-ups"
+                f"{' (SCHED_FIFO 50)' if self.sleeper_fifo else ''} P99 {self.wake_p99_ms:.2f} ms late, max {self.wake_max_ms:.1f} ms")
 
 
 class HostWatch:
@@ -112,4 +121,4 @@ class HostWatch:
             self._proc.wait()
             sleeper = {"wakeups": 0, "p99_ms": float("inf"), "max_ms": float("inf")}
         return HostFigures(seconds=seconds, steal_fraction=steal, wakeups=sleeper["wakeups"],
-                           wake_p99_ms=sleeper["p99_ms"], wake_max_ms=sleeper["max_ms"])
+                           wake_p99_ms=sleeper["p99_ms"], wake_max_ms=sleeper["max_ms"], sleeper_fifo=sleeper.get("fifo", False))
