@@ -269,10 +269,10 @@ def _fly_with(controller: object, flight: dict[str, Any], env: RacingEnv, driver
     # warm-up on the simulated start while the link comes up, through the loop's own calls (so a
     # compiled policy or bookkeeping compiles here, for the inputs the loop gives it, not in the
     # first cycle); then once more on the measured state, timed for the pre-flight check
+    # the rotor thrusts' estimate, for a controller that reads them (controllers.base: the MPCs'
+    # model has them as state); not measured, and left as they were for the others
     motors = MotorObserver.for_drone(env.drone, delay_s=env.config.physics.delay_s, period_s=period_s,
                                      dtype=env.state.p_world_m.dtype) if getattr(controller, "uses_motor_state", False) else None
-    """The rotor thrusts' estimate, for a controller that reads them (controllers.base: the MPCs'
-    model has them as state); not measured, and left as they were for the others."""
     race_fn = functools.partial(loop_step, env.rules, motors)
     if flight.get("compile"):
         race_fn = torch.compile(race_fn, dynamic=False)
