@@ -95,3 +95,15 @@ def sigint_disposition(pid: int) -> str:
         if int(fields.get(key, "0"), 16) & bit:
             return name
     return "default"
+
+
+def settled_sigint_disposition(pid: int, timeout_s: float = 5.0) -> str:
+    """:func:`sigint_disposition` once it is not ``blocked``: a main thread blocks every signal for
+    a moment around starting a thread (one CI run read it in that moment), and a SIGINT sent then
+    is pending, taken when it unblocks; ``blocked`` for ``timeout_s`` is returned as it is."""
+    deadline = time.monotonic() + timeout_s
+    state = sigint_disposition(pid)
+    while state == "blocked" and time.monotonic() < deadline:
+        time.sleep(0.05)
+        state = sigint_disposition(pid)
+    return state

@@ -19,7 +19,7 @@ import pytest
 from tests.conftest import REPO_ROOT
 from tests.integration.test_flight_link import read_events
 from tests.integration.test_interrupt import Output, _alive, _wait_for
-from tests.processes import descendants, kill, like_a_terminal, sigint_disposition
+from tests.processes import descendants, kill, like_a_terminal, settled_sigint_disposition, sigint_disposition
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.realtime]  # the kill must beat the flight's other triggers (tests/host.py)
 
@@ -59,7 +59,7 @@ def test_ctrl_c_of_submit_cancels_the_flight_task_which_trips_the_kill_trigger_a
         assert proc.poll() is None, output.join()
         time.sleep(1.0)  # flying its laps (5 laps, 60 s: it would fly on long after the test)
         started = descendants(proc.pid)
-        assert sigint_disposition(proc.pid) == "caught", sigint_disposition(proc.pid)  # KeyboardInterrupt's handler
+        assert settled_sigint_disposition(proc.pid) == "caught", sigint_disposition(proc.pid)  # KeyboardInterrupt's handler
         sent = time.monotonic()
         os.kill(proc.pid, signal.SIGINT)  # submit's Ctrl-C: SIGINT to the driver, which cancels the task
         rc = proc.wait(timeout=90)

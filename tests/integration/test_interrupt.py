@@ -16,7 +16,7 @@ import pytest
 
 from tests.conftest import REPO_ROOT
 from tests.integration.test_embedded_ray import is_loopback
-from tests.processes import like_a_terminal, sigint_disposition
+from tests.processes import like_a_terminal, settled_sigint_disposition, sigint_disposition
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]  # one worker: run beside each other at the end of a loaded CI run, both Ctrl-C drivers once failed to exit in 180 s (not reproduced alone)
 
@@ -91,7 +91,7 @@ def test_ctrl_c_during_training_exits_130_with_a_resume_command_that_works(tmp_p
         # the CLI's own embedded Ray (ray is imported before start_ray runs) also listens on loopback only
         exposed = [(pid, c.laddr) for pid in {proc.pid, *ray_pids} for c in _listening(pid) if not is_loopback(c.laddr.ip)]
         assert exposed == [], exposed
-        assert sigint_disposition(proc.pid) == "caught", sigint_disposition(proc.pid)  # KeyboardInterrupt's handler
+        assert settled_sigint_disposition(proc.pid) == "caught", sigint_disposition(proc.pid)  # KeyboardInterrupt's handler
         if to_group:  # what a terminal does on Ctrl-C: the whole foreground process group
             os.killpg(proc.pid, signal.SIGINT)
         else:
