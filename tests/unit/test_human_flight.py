@@ -66,7 +66,8 @@ def test_a_stick_session_lands_in_pilot_comparison_beside_a_policy_and_the_basel
     _fly_policy(root)  # the policy's lap of split_s
     record = tmp_path / "flown.csv"
     summary = run_flight(_flight(None, f"jobs.session.controller.params.record={record}"), str(root), "human-session", {})
-    assert summary["outcome"] == "finished" and summary["failsafe"] is None, summary
+    assert summary["outcome"] == "finished" and summary["failsafe"] is None, (
+        summary["outcome"], summary.get("preflight"), summary.get("stop_reason"), summary.get("first_calls_ms"))
     assert len(summary["laps_s"]) == 1 and 6.0 < summary["laps_s"][0] < 9.0  # about the baseline's lap
     index(root)
 
