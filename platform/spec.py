@@ -385,8 +385,9 @@ class FlightJob(_Strict):
     compile: bool = False
     """Compile the loop's bookkeeping, the MPCs' motor observer and the race's step in one function
     (workers.flight.session.loop_step; torch.compile: about 30 s once, then cached): 0.3 ms a cycle
-    instead of about 1.8 ms on a quiet day; with the observer 0.9 ms instead of 2.5 ms eager and
-    1.35 ms for the compiled race step beside the eager observer on a slow one (BENCHMARKS.md)."""
+    instead of about 1.8 ms eager on a quiet day; with the observer 1.1 ms instead of 1.9 ms for the
+    compiled race step beside the eager observer on a slow one (BENCHMARKS.md "One compiled loop
+    step"; in a whole flight about 0.2 ms less at P50)."""
     link_delay_s: Annotated[float, Field(ge=0, le=0.5)] = 0.02
     """The link's share of the delay from a measured state to the command it causes acting: the
     state's age when it arrives plus the command's way to the vehicle. Model-based controllers (the

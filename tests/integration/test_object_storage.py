@@ -110,6 +110,7 @@ def test_a_small_experiment_end_to_end_on_object_storage(s3_endpoint, tmp_path, 
     import torch
 
     from datasets.provenance import capture
+
     uri = f"s3://{BUCKET}/lab"
     spec = tmp_path / "spec.yaml"
     spec.write_text(SPEC.format(steps=2048, count=4, max_time=12, per_task=4))  # one task per controller

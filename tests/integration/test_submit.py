@@ -199,7 +199,8 @@ def test_a_sweep_time_budget_stops_the_trials_and_keeps_their_checkpoints(tmp_pa
     # budget is the user's, so that is said (and --resume runs it), not an error
     unrun = {"ppo-000", "ppo-001"} - {r["trial_id"] for r in results}
     assert len(results) >= 1 and all(r["stopped"] for r in results), results
-    assert all(t in done.stdout for t in unrun) and (not unrun or "time budget (20 s) ran out" in done.stdout), done.stdout
+    said = next((line for line in done.stdout.splitlines() if "time budget (20 s) ran out before" in line), "")
+    assert all(t in said for t in unrun) and bool(said) == bool(unrun), done.stdout
     for r in results:
         assert 0 < r["metrics"]["env_steps"] < 64 * 16 * 100_000
         assert Path(r["checkpoint"]).exists()
