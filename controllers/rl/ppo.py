@@ -3,8 +3,10 @@
     report = train(TrainConfig(...), hooks=..., resume=checkpoint_path)
 
 Built on torchrl's primitives (``ProbabilisticActor`` + ``TanhNormal``, ``ValueOperator``, ``GAE``,
-``ClipPPOLoss``, a ``ReplayBuffer`` sampled without replacement) while the batched env is stepped
-directly: torchrl's collector costs ~3 ms per batched step on this CPU, more than the physics.
+``ClipPPOLoss``) while the batched env is stepped directly: torchrl's collector costs ~3 ms per
+batched step on this CPU, more than the physics. Minibatches are slices of the batch permuted once
+per epoch (``minibatches``), not a ``ReplayBuffer``'s samples: one gather an epoch instead of one a
+minibatch, and only the keys the loss reads.
 
 Plain Python, no Ray: a Tune trainable (workers.train) calls it with hooks that report metrics,
 log training batches and write checkpoints. Resuming from a checkpoint restores the networks,
@@ -23,8 +25,6 @@ from typing import Any, Protocol
 import torch
 from tensordict import TensorDict
 from torch import Tensor
-from torchrl.data import LazyTensorStorage, ReplayBuffer
-from torchrl.data.replay_buffers import SamplerWithoutReplacement
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
@@ -118,7 +118,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
     hover = hover_state(env.nominal_params, zeros, zeros[:, 0], history=1).command_history[:, 0]
     hover = task.command_to_action(env.nominal_params, hover)[0]  # the action that holds the drone
 
-    # -- networks, loss, advantage, optimiser, buffer ------------------------------------------------
+    # -- networks, loss, advantage, optimiser --------------------------------------------------------
     model = ActorCritic(env.observation_dim, config.policy, initial_action=hover)
     model.norm.update(obs)  # statistics from the first observations, not (0, 1)
     loss_module = ClipPPOLoss(
@@ -135,13 +135,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
     advantage = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=None, average_gae=False)
     optimizer = torch.optim.Adam(model.parameters(), lr=ppo.learning_rate, eps=1e-5)
     actor_params, critic_params = list(model.actor_net.parameters()), list(model.critic_net.parameters())
-    sample_generator = torch.Generator().manual_seed(config.seed + 1)
-    buffer = ReplayBuffer(
-        storage=LazyTensorStorage(n * horizon),
-        sampler=SamplerWithoutReplacement(),
-        batch_size=config.minibatch_size,
-        generator=sample_generator,
-    )
+    sample_generator = torch.Generator().manual_seed(config.seed + 1)  # the minibatches' permutations
 
     # -- per-env episode accumulators and counters ---------------------------------------------------
     episode_return = torch.zeros(n)
@@ -282,15 +276,13 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         ).transpose(0, 1)  # [N, T]: time last, as GAE expects
         with torch.no_grad(), autocast(ppo.precision):
             advantage(batch)
-        buffer.empty()
-        buffer.extend(batch.reshape(-1))
+        flat = batch.reshape(-1).select(*LOSS_KEYS)
 
         # 3. clipped-PPO epochs over minibatches drawn without replacement
         sums: dict[str, float] = {}
         updates = ppo.epochs * max(1, (n * horizon) // config.minibatch_size)
         done_updates = 0
-        for _ in range(updates):
-            minibatch = buffer.sample()
+        for minibatch in minibatches(flat, ppo.epochs, config.minibatch_size, sample_generator):
             with autocast(ppo.precision):
                 losses = loss_module(minibatch)
             loss = losses["loss_critic"]
@@ -339,6 +331,22 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         if hooks.on_iteration is not None and hooks.on_iteration(report, snapshot):
             break
     return result
+
+
+LOSS_KEYS = ("observation", "action", "action_log_prob", "advantage", "value_target")
+"""What ClipPPOLoss reads once the advantages are in the batch (it needs no next step then)."""
+
+
+def minibatches(flat: TensorDict, epochs: int, size: int, generator: torch.Generator):  # noqa: ANN201 - a generator
+    """``epochs`` passes over ``flat`` (rows) in minibatches of ``size`` rows drawn without
+    replacement: each epoch gathers one permutation of the batch, its minibatches are slices of it
+    (views, no copy). A remainder of fewer than ``size`` rows is left out of that epoch."""
+    rows = flat.shape[0]
+    count = max(1, rows // size)
+    for _ in range(epochs):
+        shuffled = flat[torch.randperm(rows, generator=generator)]
+        for i in range(count):
+            yield shuffled[i * size:(i + 1) * size]
 
 
 def bootstrap_values(critic: Callable[[TensorDict], TensorDict], obs: Tensor, next_obs: Tensor,

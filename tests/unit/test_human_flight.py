@@ -28,8 +28,10 @@ def _flight(sticks: str | None, *extra: str) -> dict:
     """The example's session with a stick file replayed, or (None) the autopilot at the sticks."""
     source = "{source: autopilot}" if sticks is None else f"{{source: scripted, path: {sticks}}}"
     # the test is about the pilot's path, not this shared machine's deadlines (benchmarks.flight_loop is)
+    # (so also the pre-flight limit on the first calls, half a 100 Hz period, which a busy worker can exceed)
     overrides = [f"jobs.session.controller.params.sticks={source}",
-                 "jobs.session.controller.params.view=null", "jobs.session.safety.max_consecutive_misses=100000", *extra]
+                 "jobs.session.controller.params.view=null", "jobs.session.safety.max_consecutive_misses=100000",
+                 "jobs.session.safety.max_first_call_s=0.05", *extra]
     spec, data = load_spec(SPEC, overrides=overrides)
     (flight,) = make_plan(spec, "human-session-test", data=data, source=str(SPEC)).flights
     return asdict(flight)

@@ -313,3 +313,21 @@ def test_bootstrapped_values_give_torchrls_advantages_with_half_the_critic_rows(
     for key in ("advantage", "value_target", "state_value"):
         torch.testing.assert_close(ours[key], theirs[key], rtol=1e-5, atol=1e-5)
     assert sum(rows) == steps * n + n + int(done[:-1].sum()) < 2 * steps * n * 0.6
+
+
+def test_minibatches_cover_the_batch_once_an_epoch_as_slices_of_one_permutation():
+    from tensordict import TensorDict
+
+    from controllers.rl.ppo import minibatches
+
+    rows = torch.arange(10)
+    flat = TensorDict(observation=rows[:, None].float(), row=rows, batch_size=[10])
+    seen = [mb["row"] for mb in minibatches(flat, 3, 4, torch.Generator().manual_seed(0))]
+    assert [len(mb) for mb in seen] == [4, 4] * 3  # 10 // 4 a pass; the 2 left over sit that epoch out
+    epochs = [torch.cat(seen[i:i + 2]) for i in (0, 2, 4)]
+    assert all(len(set(e.tolist())) == 8 for e in epochs)  # without replacement within an epoch
+    assert len({tuple(e.tolist()) for e in epochs}) == 3  # a fresh permutation each epoch
+    again = [mb["row"] for mb in minibatches(flat, 3, 4, torch.Generator().manual_seed(0))]
+    assert all(torch.equal(a, b) for a, b in zip(seen, again, strict=True))  # the generator decides
+    (whole,) = minibatches(flat, 1, 64, torch.Generator())  # a minibatch larger than the batch: all of it
+    assert sorted(whole["row"].tolist()) == list(range(10))
