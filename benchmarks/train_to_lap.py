@@ -2,7 +2,8 @@
 
 Trains from scratch on the nominal race_4s with 40 ms delay (the PPO defaults of
 controllers/rl) and evaluates the deterministic policy every few iterations from 50 noisy race
-starts. One JSON object per evaluation: ``elapsed_s`` (wall clock since the start of training,
+starts (the nominal parameters and delay: a run trained with domain randomisation is evaluated
+without it, ``eval.randomize``). One JSON object per evaluation: ``elapsed_s`` (wall clock since the start of training,
 evaluations included), ``env_steps``, ``success_rate``, ``mean_lap_time_s``, ``best_lap_time_s``,
 ``gates_passed``; then a final object with ``time_to_first_lap_s`` (first evaluation with a
 completed lap), ``time_to_95pct_s`` (first evaluation with >= 95 % success; null if never) and
@@ -18,7 +19,9 @@ about a minute for split_s; or ``--optimal-lap-s``), or the budget ends; the kep
 evaluation with the lowest mean lap among those with >= 95 % success. The summary adds
 ``optimal_lap_s``, ``time_to_lap_target_s``, ``kept_mean_lap_time_s`` and ``kept_lap_ratio``.
 ``--holdout-models realistic`` and ``--holdout-delays-s 0.02 0.06`` fly the kept policy again on
-another model and other actuation delays (``holdout_<model>_*``, ``holdout_delay_<ms>ms_*``).
+another model and other actuation delays (``holdout_<model>_*``, ``holdout_delay_<ms>ms_*``), each
+with the nominal parameters otherwise (before 2026-12-21 late evening they kept the training
+randomisation: a "realistic" holdout then also drew thrust, drag and delay from the training ranges).
 
 The trained policy is kept as a policy-only checkpoint that examples and evaluations can load:
 ``--out PATH``, by default ``<storage>/checkpoints/benchmarks/train_to_lap/<track>_<drone>-seed<seed>.pt``

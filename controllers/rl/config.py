@@ -12,7 +12,14 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from sim.config import InitialStateConfig, ObservationConfig, PhysicsConfig, RacingConfig, Range
+from sim.config import (
+    InitialStateConfig,
+    ObservationConfig,
+    PhysicsConfig,
+    RacingConfig,
+    RandomizationConfig,
+    Range,
+)
 
 
 class _Strict(BaseModel):
@@ -148,6 +155,12 @@ class EvalConfig(_Strict):
     (compiled for any number of envs) when laps and time limit are the training env's; otherwise
     it costs a compile of its own (~60 s once per machine)."""
     seed: int = 12345
+    randomize: bool = False
+    """Fly the evaluations with the training env's domain randomisation. Default: the nominal
+    parameters and delay (``env.physics``), so an evaluation measures the task itself (the lap, the
+    success rate) and robustness is measured apart, on the models and delays one names (a policy
+    trained with a randomised delay is then evaluated at the nominal one, whose shorter delay line
+    costs the evaluation env one compilation of its own)."""
 
 
 class BlockLogging(_Strict):
@@ -172,9 +185,11 @@ class TrainConfig(_Strict):
     """torch intra-op threads (0: leave torch's default)."""
 
     def evaluation_env(self) -> RacingConfig:
-        """The training env flown as the evaluations fly it: noisy race starts only, eval laps and limit."""
+        """The training env flown as the evaluations fly it: noisy race starts only, eval laps and
+        limit, the nominal parameters unless ``eval.randomize``."""
         return self.env.model_copy(
             update={
+                "randomize": self.env.randomize if self.eval.randomize else RandomizationConfig(),
                 "laps": self.eval.laps,
                 "max_time_s": self.eval.max_time_s,
                 "initial_state": self.env.initial_state.model_copy(

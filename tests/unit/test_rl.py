@@ -331,3 +331,17 @@ def test_minibatches_cover_the_batch_once_an_epoch_as_slices_of_one_permutation(
     assert all(torch.equal(a, b) for a, b in zip(seen, again, strict=True))  # the generator decides
     (whole,) = minibatches(flat, 1, 64, torch.Generator())  # a minibatch larger than the batch: all of it
     assert sorted(whole["row"].tolist()) == list(range(10))
+
+
+def test_evaluations_fly_the_nominal_parameters_unless_asked_for_the_randomisation():
+    from sim.config import Range
+
+    randomised = TrainConfig().env.model_copy(update={"randomize": TrainConfig().env.randomize.model_copy(update={
+        "thrust_scale": Range(low=0.8, high=1.1), "delay_s": Range(low=0.02, high=0.06)})})
+    config = TrainConfig(env=randomised)
+    nominal = config.evaluation_env()
+    assert nominal.randomize.thrust_scale is None and nominal.randomize.delay_s is None
+    assert nominal.physics.delay_s == 0.04 and nominal.max_delay_s == 0.04  # the nominal delay, not 20-60 ms
+    assert nominal.initial_state.race_start_weight == 1.0 and nominal.initial_state.segment_weight == 0.0
+    kept = config.model_copy(update={"eval": config.eval.model_copy(update={"randomize": True})}).evaluation_env()
+    assert kept.randomize == randomised.randomize
