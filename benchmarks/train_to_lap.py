@@ -154,6 +154,44 @@ def _holdout_fields(prefix: str, summary) -> dict:  # noqa: ANN001
             f"{prefix}_crash_rate": summary.crash_rate}
 
 
+def holdouts(policy: torch.nn.Module, config: TrainConfig, args: argparse.Namespace):  # noqa: ANN201
+    """The kept policy from ``args.holdout_starts`` fresh race starts: on the evaluation env, then
+    on each of ``args.holdout_models`` and at each of ``args.holdout_delays_s``; (summary, fields)."""
+    holdout = holdout_of(policy, config, config.evaluation_env(), args.holdout_starts)
+    more: dict = {}
+    for model in args.holdout_models:
+        more.update(_holdout_fields(f"holdout_{model}", holdout_of(
+            policy, config, config.evaluation_env().model_copy(update={"model": model}), args.holdout_starts)))
+    for delay in args.holdout_delays_s:
+        env_delay = config.evaluation_env()
+        env_delay = env_delay.model_copy(update={"physics": env_delay.physics.model_copy(update={"delay_s": delay}),
+                                                 "randomize": env_delay.randomize.model_copy(update={"delay_s": None})})
+        more.update(_holdout_fields(f"holdout_delay_{round(delay * 1000)}ms",
+                                    holdout_of(policy, config, env_delay, args.holdout_starts)))
+    return holdout, more
+
+
+def holdout_only(args: argparse.Namespace) -> int:
+    """``--holdout-of PATH...``: no training; each kept policy's holdouts under its own training config."""
+    for path in args.holdout_of:
+        try:
+            model, config = ckpt.load_policy(path)
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"error: {path}: {exc}", file=sys.stderr)
+            return 2
+        holdout, more = holdouts(model.deterministic(), config, args)
+        optimal = optimal_laps(args, config) if args.lap_target is not None else None
+        line = {"policy": str(path), "track": config.env.track, "drone": config.env.drone,
+                "delay_s": config.env.physics.delay_s, "holdout_starts": holdout.n,
+                "holdout_success_rate": holdout.success_rate, "holdout_mean_lap_time_s": _clean(holdout.mean_lap_time_s),
+                "holdout_crash_rate": holdout.crash_rate, **more}
+        if optimal is not None:
+            line.update(optimal_first_lap_s=optimal[0], optimal_lap_s=optimal[1],
+                        holdout_lap_ratio=_clean(lap_ratio(holdout.mean_lap_time_s, optimal, config.eval.laps)))
+        emit(line)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--track", default="split_s")
@@ -181,8 +219,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--holdout-models", nargs="*", default=[], help="more holdouts on these models (e.g. realistic)")
     parser.add_argument("--holdout-delays-s", nargs="*", type=float, default=[],
                         help="more holdouts at these actuation delays (e.g. 0.02 0.06)")
+    parser.add_argument("--holdout-of", nargs="+", type=Path, default=None, metavar="POLICY",
+                        help="train nothing: fly these kept policies' holdouts (with --holdout-models, "
+                             "--holdout-delays-s, --lap-target for the ratio) under each one's training config")
     parser.add_argument("--json", action="store_true", help="JSON lines (the default output)")
     args = parser.parse_args(argv)
+    if args.holdout_of:
+        logging.getLogger("torchrl").setLevel(logging.WARNING)
+        return holdout_only(args)
 
     env = RacingConfig.model_validate({**training_env().model_dump(), "track": args.track, "drone": args.drone})
     base = TrainConfig(env=env, ppo=PPOConfig(), eval=EvalConfig(every_iterations=args.eval_every),
@@ -247,17 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     holdout = None
     more: dict = {}
     if kept and args.holdout_starts > 0:
-        policy = ckpt.load_policy(keep)[0].deterministic()
-        holdout = holdout_of(policy, config, config.evaluation_env(), args.holdout_starts)
-        for model in args.holdout_models:
-            more.update(_holdout_fields(f"holdout_{model}", holdout_of(
-                policy, config, config.evaluation_env().model_copy(update={"model": model}), args.holdout_starts)))
-        for delay in args.holdout_delays_s:
-            env_delay = config.evaluation_env()
-            env_delay = env_delay.model_copy(update={"physics": env_delay.physics.model_copy(update={"delay_s": delay}),
-                                                     "randomize": env_delay.randomize.model_copy(update={"delay_s": None})})
-            more.update(_holdout_fields(f"holdout_delay_{round(delay * 1000)}ms",
-                                        holdout_of(policy, config, env_delay, args.holdout_starts)))
+        holdout, more = holdouts(ckpt.load_policy(keep)[0].deterministic(), config, args)
     summary = {
         "track": args.track, "drone": args.drone, "delay_s": config.env.physics.delay_s, "seed": args.seed,
         "overrides": args.overrides,

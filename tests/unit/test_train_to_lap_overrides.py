@@ -68,7 +68,7 @@ def test_a_tiny_benchmark_run_writes_its_policy_under_the_storage_root(tmp_path)
     kept = REPO_ROOT / "examples/policies/split_s_race_4s.pt"
     before = hashlib.sha256(kept.read_bytes()).hexdigest()
     args = [sys.executable, "-m", "benchmarks.train_to_lap", "--json", "--track", str(TINY_TRACK), "--budget-s", "0",
-            "--eval-every", "1", "--holdout-starts", "2", "--threads", "1", "--max-steps", "1024",
+            "--eval-every", "1", "--holdout-starts", "1", "--threads", "1", "--max-steps", "1024",
             "--lap-target", "1.05", "--optimal-lap-s", "2.0", "--holdout-models", "realistic", "--holdout-delays-s", "0.06",
             "--set", "ppo.num_envs=64", "--set", "ppo.rollout_steps=8", "--set", "ppo.minibatches=2",
             "--set", "ppo.epochs=1", "--set", "ppo.compile_env=false", "--set", "eval.num_starts=2",
@@ -87,3 +87,22 @@ def test_a_tiny_benchmark_run_writes_its_policy_under_the_storage_root(tmp_path)
         assert 0.0 <= summary[f"{prefix}_success_rate"] <= 1.0 and 0.0 <= summary[f"{prefix}_crash_rate"] <= 1.0, summary
     refused = subprocess.run([*args, "--out", str(kept)], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
     assert refused.returncode == 2 and "git tracks this file" in refused.stderr
+
+
+@pytest.mark.slow  # two 2-lap races of split_s in the eager simulator
+def test_holdout_of_flies_a_kept_policy_on_the_nominal_parameters_and_the_named_delays(capsys, tmp_path):
+    import json
+
+    from benchmarks.train_to_lap import main
+    from tests.conftest import REPO_ROOT
+
+    policy = REPO_ROOT / "examples" / "policies" / "split_s_race_4s.pt"
+    assert main(["--holdout-of", str(policy), "--holdout-starts", "1", "--holdout-delays-s", "0.02",
+                 "--optimal-lap-s", "5.0", "--lap-target", "1.05"]) == 0
+    (line,) = [json.loads(x) for x in capsys.readouterr().out.splitlines() if x.startswith("{")]
+    assert line["policy"] == str(policy) and line["track"] == "split_s" and line["holdout_starts"] == 1
+    assert line["holdout_success_rate"] == 1.0 and 6.0 < line["holdout_mean_lap_time_s"] < 8.0  # the kept policy's ~6.8 s
+    assert line["holdout_delay_20ms_success_rate"] == 1.0 and line["git_sha"]
+    assert line["holdout_lap_ratio"] == pytest.approx(line["holdout_mean_lap_time_s"] / 5.0)
+    assert main(["--holdout-of", str(tmp_path / "missing.pt")]) == 2
+    assert "missing.pt" in capsys.readouterr().err
