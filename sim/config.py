@@ -74,6 +74,10 @@ class PhysicsConfig(_Strict):
     """Semi-implicit Euler with exact first-order motors, or classic RK4."""
     delay_s: Annotated[float, Field(ge=0, le=0.5)] = 0.04
     """Actuation delay of every command (per-env when randomised)."""
+    delay_line_s: Annotated[float, Field(ge=0, le=0.5)] | None = None
+    """The delay line's length (None: the largest delay the env may draw). A longer line changes no
+    flight, only the state's shapes: an evaluation env keeps its randomised training env's line,
+    so the training's compiled step serves it (controllers.rl.config.TrainConfig.evaluation_env)."""
 
     @property
     def control_dt_s(self) -> float:
@@ -272,5 +276,5 @@ class RacingConfig(_Strict):
 
     @property
     def max_delay_s(self) -> float:
-        delay = self.physics.delay_s
+        delay = max(self.physics.delay_s, self.physics.delay_line_s or 0.0)
         return max(delay, self.randomize.delay_s.high) if self.randomize.delay_s else delay

@@ -159,8 +159,8 @@ class EvalConfig(_Strict):
     """Fly the evaluations with the training env's domain randomisation. Default: the nominal
     parameters and delay (``env.physics``), so an evaluation measures the task itself (the lap, the
     success rate) and robustness is measured apart, on the models and delays one names (a policy
-    trained with a randomised delay is then evaluated at the nominal one, whose shorter delay line
-    costs the evaluation env one compilation of its own)."""
+    trained with a randomised delay is then evaluated at the nominal one, on the training env's
+    delay line, so the training's compiled step serves the evaluations)."""
 
 
 class BlockLogging(_Strict):
@@ -187,9 +187,11 @@ class TrainConfig(_Strict):
     def evaluation_env(self) -> RacingConfig:
         """The training env flown as the evaluations fly it: noisy race starts only, eval laps and
         limit, the nominal parameters unless ``eval.randomize``."""
+        nominal = {"randomize": RandomizationConfig(),  # the training's delay line: its compiled step serves
+                   "physics": self.env.physics.model_copy(update={"delay_line_s": self.env.max_delay_s})}
         return self.env.model_copy(
             update={
-                "randomize": self.env.randomize if self.eval.randomize else RandomizationConfig(),
+                **({} if self.eval.randomize else nominal),
                 "laps": self.eval.laps,
                 "max_time_s": self.eval.max_time_s,
                 "initial_state": self.env.initial_state.model_copy(

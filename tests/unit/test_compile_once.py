@@ -50,8 +50,11 @@ def test_step_compiles_once_across_steps_and_partial_resets(traced, config: Raci
         env.step(torch.zeros(16, 4))
 
 
-def test_an_evaluation_env_of_another_size_reuses_the_training_compilation(traced) -> None:
-    config = TrainConfig()
+@pytest.mark.parametrize("randomize", [RandomizationConfig(), RandomizationConfig(
+    thrust_scale=Range(low=0.9, high=1.1), delay_s=Range(low=0.02, high=0.06))], ids=["nominal", "randomised"])
+def test_an_evaluation_env_of_another_size_reuses_the_training_compilation(traced, randomize) -> None:
+    # a randomised training env is evaluated on the nominal parameters, on its own delay line
+    config = TrainConfig(env=training_env().model_copy(update={"randomize": randomize}))
     generator = torch.Generator().manual_seed(0)
     train_env = RacingEnv(config.env, num_envs=64, seed=0, compile=True)
     train_env.reset()

@@ -341,7 +341,23 @@ def test_evaluations_fly_the_nominal_parameters_unless_asked_for_the_randomisati
     config = TrainConfig(env=randomised)
     nominal = config.evaluation_env()
     assert nominal.randomize.thrust_scale is None and nominal.randomize.delay_s is None
-    assert nominal.physics.delay_s == 0.04 and nominal.max_delay_s == 0.04  # the nominal delay, not 20-60 ms
+    assert nominal.physics.delay_s == 0.04  # the nominal delay, not 20-60 ms ...
+    assert nominal.max_delay_s == config.env.max_delay_s == 0.06  # ... on the training's delay line (its compiled step)
     assert nominal.initial_state.race_start_weight == 1.0 and nominal.initial_state.segment_weight == 0.0
     kept = config.model_copy(update={"eval": config.eval.model_copy(update={"randomize": True})}).evaluation_env()
     assert kept.randomize == randomised.randomize
+
+
+def test_a_longer_delay_line_flies_the_same_flight():
+    short = RacingConfig(track=str(TINY_TRACK), physics={"control_hz": 50.0, "delay_s": 0.04})
+    long = short.model_copy(update={"physics": short.physics.model_copy(update={"delay_line_s": 0.1})})
+    envs = [RacingEnv(config, num_envs=3, seed=0) for config in (short, long)]
+    assert envs[1].history > envs[0].history
+    obs = [env.reset(seed=0) for env in envs]
+    actions = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        action = torch.rand(3, 4, generator=actions) * 2 - 1
+        steps = [env.step(action) for env in envs]
+        assert torch.equal(steps[0].observation, steps[1].observation) and torch.equal(steps[0].reward, steps[1].reward)
+        assert torch.equal(envs[0].state.p_world_m, envs[1].state.p_world_m)
+    assert not torch.equal(obs[0], steps[0].observation)
