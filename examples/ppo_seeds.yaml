@@ -1,6 +1,8 @@
 # The seeds table of issue 20 through the platform: PPO trained from scratch on split_s with five
-# seeds (the set-up of `python -m benchmarks.train_to_lap`: race_4s, nominal model, 40 ms delay,
-# the defaults of controllers/rl/config.py), then each seed's best-evaluated policy flown from the
+# seeds (the recipe of BENCHMARKS.md's seeds table: the defaults of controllers/rl/config.py, race_4s,
+# nominal model, 40 ms delay, with domain randomisation of thrust +-10 %, drag 0.5-1.5x and the delay
+# over 20-60 ms, and a body-rate penalty of 0.001 instead of the study's 0.01; evaluated during
+# training on the nominal parameters), then each seed's best-evaluated policy flown from the
 # same 200 noisy race starts on the nominal and the realistic model at 20, 40 and 60 ms of delay,
 # and the time-optimal reference planned once (the tracking MPC from one start) so that every lap
 # can be set against the limit. One trial at a time on 2 cores (cpus: 2 each): about 5 x 20
@@ -28,6 +30,10 @@ jobs:
     name: ppo
     total_steps: 40_000_000         # the benchmark's default budget of env steps
     seeds: [0, 1, 2, 3, 4]
+    config:                         # = train_to_lap --set env.randomize.thrust_scale=[0.9, 1.1] ...
+      env:
+        reward: {bodyrate_coef: 0.001}
+        randomize: {thrust_scale: [0.9, 1.1], drag_scale: [0.5, 1.5], delay_s: [0.02, 0.06]}
     resources: {cpus: 2}
   - kind: evaluate
     name: seeds
