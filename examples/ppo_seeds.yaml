@@ -1,6 +1,6 @@
 # The seeds table of issue 20 through the platform: PPO trained from scratch on split_s with five
 # seeds (the recipe of BENCHMARKS.md's seeds table: the defaults of controllers/rl/config.py, race_4s,
-# nominal model, 40 ms delay, with domain randomisation of thrust +-10 %, drag 0.5-1.5x and the delay
+# nominal model, 40 ms delay, with domain randomisation of thrust -20..+10 %, drag 0.5-1.5x and the delay
 # over 20-60 ms, and a body-rate penalty of 0.001 instead of the study's 0.01; evaluated during
 # training on the nominal parameters), then each seed's best-evaluated policy flown from the
 # same 200 noisy race starts on the nominal and the realistic model at 20, 40 and 60 ms of delay,
@@ -30,10 +30,10 @@ jobs:
     name: ppo
     total_steps: 40_000_000         # the benchmark's default budget of env steps
     seeds: [0, 1, 2, 3, 4]
-    config:                         # = train_to_lap --set env.randomize.thrust_scale=[0.9, 1.1] ...
+    config:                         # = train_to_lap --set env.randomize.thrust_scale=[0.8, 1.1] ...
       env:
         reward: {bodyrate_coef: 0.001}
-        randomize: {thrust_scale: [0.9, 1.1], drag_scale: [0.5, 1.5], delay_s: [0.02, 0.06]}
+        randomize: {thrust_scale: [0.8, 1.1], drag_scale: [0.5, 1.5], delay_s: [0.02, 0.06]}
     resources: {cpus: 2}
   - kind: evaluate
     name: seeds

@@ -385,7 +385,7 @@ def test_the_kept_policy_completes_a_lap_in_a_100_hz_loop_at_its_own_50_hz_with_
     assert summary["outcome"] == "finished", (tripped, summary)
     assert summary["scheduling"] == "SCHED_FIFO 10" or summary["scheduling"].startswith("refused: "), summary
     assert (summary["rate_hz"], summary["controller_rate_hz"], summary["controller_every"]) == (100, 50, 2), summary
-    assert len(summary["laps_s"]) == 1 and 5.5 < summary["laps_s"][0] < 9.0, summary  # 6.8 s in simulation
+    assert len(summary["laps_s"]) == 1 and 5.5 < summary["laps_s"][0] < 9.0, summary  # ~6.0 s in simulation
     assert summary["controller_calls"] == pytest.approx(summary["steps"] / 2, abs=1)  # the last cycle finishes
     index_run(root, "exp", summary["task_id"])
     row = duckdb.sql(f"SELECT kind, outcome, laps_completed, cycles, loop_time_p50_ms, loop_time_p99_ms, "
