@@ -266,9 +266,6 @@ def _fly_with(controller: object, flight: dict[str, Any], env: RacingEnv, driver
     params, quad0, race = env.params, env.state, env.race
     driver.collective_max_mps2 = float(params.collective_max_mps2[0])
     supervisor = Supervisor(config, env.track.arena_min_m.double().numpy(), env.track.arena_max_m.double().numpy())
-    # warm-up on the simulated start while the link comes up, through the loop's own calls (so a
-    # compiled policy or bookkeeping compiles here, for the inputs the loop gives it, not in the
-    # first cycle); then once more on the measured state, timed for the pre-flight check
     # the rotor thrusts' estimate, for a controller that reads them (controllers.base: the MPCs'
     # model has them as state); not measured, and left as they were for the others
     motors = MotorObserver.for_drone(env.drone, delay_s=env.config.physics.delay_s, period_s=period_s,
@@ -276,6 +273,9 @@ def _fly_with(controller: object, flight: dict[str, Any], env: RacingEnv, driver
     race_fn = functools.partial(loop_step, env.rules, motors)
     if flight.get("compile"):
         race_fn = torch.compile(race_fn, dynamic=False)
+    # warm-up on the simulated start while the link comes up, through the loop's own calls (so a
+    # compiled policy or bookkeeping compiles here, for the inputs the loop gives it, not in the
+    # first cycle); then once more on the measured state, timed for the pre-flight check
     try:
         warm_up(race_fn, controller, params, quad0, race, int(flight.get("warmup_calls", 5)))
     except StickLostError as lost:
