@@ -8,8 +8,9 @@ the scripted baseline, and with the tracking MPC (controllers/oc, rti, jit; its 
 under ``--cache-dir``, 1-2 minutes the first time), and prints one JSON line per controller (with
 the code version, the machine and its load, benchmarks.context):
 
-``cycles``, ``controller_calls``, ``loop_ms_p50`` / ``loop_ms_p99`` / ``loop_ms_max`` (a cycle's work: read the state,
-race bookkeeping, compute, send, log), ``jitter_ms_p50`` / ``jitter_ms_p99`` (how late cycles
+``cycles``, ``controller_calls``, ``loop_ms_p50`` / ``loop_ms_p99`` / ``loop_ms_max`` (the signal ``loop_time_ms``:
+read the state, race bookkeeping, compute, send), ``log_ms_p99`` (logging the cycle's row, after its loop time
+was taken) and ``work_ms_p99`` (the two together, the whole cycle's work), ``jitter_ms_p50`` / ``jitter_ms_p99`` (how late cycles
 began), ``missed_per_1000`` (cycles that overran their period), ``link_latency_ms_p50`` (half the
 TIMESYNC round trip), ``outcome``, ``laps_s``, ``scheduling`` (SCHED_FIFO or why not,
 workers.flight.realtime), ``load_avg_before`` (the machine's 1-minute load
@@ -85,7 +86,12 @@ def session(which: str, args: argparse.Namespace, root: Path) -> dict:
         missed = tel["deadline_missed"][flying]
         latency = tel["link_latency_ms"][flying]
         latency = latency[np.isfinite(latency)]
+        # a row's log_time_ms is the previous row's logging: the cycle's whole work is its loop time
+        # plus the next row's log time
+        logged = np.append(tel["log_time_ms"][1:], np.nan)[flying]
+        work = loop + logged
         line.update(cycles=int(flying.sum()), loop_ms_p50=_q(loop, 50), loop_ms_p99=_q(loop, 99),
+                    log_ms_p99=_q(logged[np.isfinite(logged)], 99), work_ms_p99=_q(work[np.isfinite(work)], 99),
                     loop_ms_max=round(float(loop.max()), 3), jitter_ms_p50=_q(jitter, 50), jitter_ms_p99=_q(jitter, 99),
                     missed=int(missed.sum()), missed_per_1000=round(1000 * float(missed.sum()) / max(int(flying.sum()), 1), 2),
                     link_latency_ms_p50=_q(latency, 50) if latency.size else None,

@@ -6,7 +6,10 @@ delay) and prints one JSON line for it and one for the planner's time-optimal pl
 track and drone (controllers.oc.planner, cached under ``--cache-dir``): ``laps_s``, mean / max
 collective thrust (m/s^2, and as a fraction of the drone's maximum), mean / max speed, the largest
 body-rate commands, and for the policy ``saturated_fraction`` (per action component, the share of
-steps at >= 0.98 of its bound). It answers "is the policy held back by its action range or by what
+steps at >= 0.98 of its bound), and ``gate_times_s`` (the time of each gate passage, both laps) with
+``splits_s`` (the time from the passage before, the race start for the first) for both, and for the
+policy its ``pass_margins_m`` (how far inside the opening's edge it crossed) and ``split_ratios`` (its
+split over the plan's, gate by gate). It answers "is the policy held back by its action range or by what
 it was trained to want" (BENCHMARKS.md, PPO: at the limit?).
 """
 
@@ -36,7 +39,7 @@ def fly_policy(path: str, track: str, laps: int, max_time_s: float) -> tuple[dic
     config = controller.fly_config(RacingConfig(track=track, laps=laps, max_time_s=max_time_s))
     env = RacingEnv(config, num_envs=1, seed=0)
     obs = env.reset(seed=0)
-    commands, actions, speeds, lap_times = [], [], [], []
+    commands, actions, speeds, lap_times, passes, margins = [], [], [], [], [], []
     outcome = "time_limit"
     with torch.no_grad():
         for _ in range(int(max_time_s * config.physics.control_hz) + 1):
@@ -46,6 +49,9 @@ def fly_policy(path: str, track: str, laps: int, max_time_s: float) -> tuple[dic
             step = env.step(action)
             speeds.append(float(env.state.v_world_mps[0].norm()))
             obs = step.observation
+            if bool(step.info.gate_passed[0]):
+                passes.append(float(step.info.pass_time_s[0]))
+                margins.append(round(float(step.info.pass_margin_m[0]), 3))
             if bool(step.info.lap_completed[0]):
                 lap_times.append(round(float(step.info.lap_time_s[0]), 3))
             if bool(step.terminated[0] | step.truncated[0]):
@@ -55,7 +61,8 @@ def fly_policy(path: str, track: str, laps: int, max_time_s: float) -> tuple[dic
     line = {"benchmark": "policy_vs_plan", "who": "policy", "policy": path, "track": track, "outcome": outcome,
             "laps_s": lap_times, "control_hz": config.physics.control_hz,
             **_figures(c, np.array(speeds), float(env.params.collective_max_mps2[0])),
-            "saturated_fraction": [round(float(v), 4) for v in (np.abs(a) >= 0.98).mean(0)]}
+            "saturated_fraction": [round(float(v), 4) for v in (np.abs(a) >= 0.98).mean(0)],
+            **_gate_times(np.array(passes)), "pass_margins_m": margins}
     return line, config
 
 
@@ -68,7 +75,14 @@ def plan_line(config: object, cache_dir: Path) -> dict:
     collective_max = float(command_model(load_drone(config.drone)).collective_max_mps2)
     return {"benchmark": "policy_vs_plan", "who": "plan", "track": config.track if isinstance(config.track, str) else str(config.track),
             "laps_s": [round(ref.first_lap_time_s, 3), round(ref.lap_time_s, 3)], "cache_key": ref.meta.get("cache_key"),
-            **_figures(ref.command, np.linalg.norm(ref.v_world_mps, axis=1), collective_max)}
+            **_figures(ref.command, np.linalg.norm(ref.v_world_mps, axis=1), collective_max),
+            **_gate_times(ref.t_s[ref.gate_node])}
+
+
+def _gate_times(times_s: np.ndarray) -> dict:
+    """Each gate passage's time and its split (from the passage before; the first from the start)."""
+    return {"gate_times_s": [round(float(t), 3) for t in times_s],
+            "splits_s": [round(float(t), 3) for t in np.diff(times_s, prepend=0.0)]}
 
 
 def _figures(command: np.ndarray, speed: np.ndarray, collective_max: float) -> dict:
@@ -90,8 +104,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     line, config = fly_policy(args.policy, args.track, args.laps, args.max_time_s)
+    plan = plan_line(config, args.cache_dir)
+    k = min(len(line["splits_s"]), len(plan["splits_s"]))
+    line["split_ratios"] = [round(a / b, 3) for a, b in zip(line["splits_s"][:k], plan["splits_s"][:k], strict=True)]
     emit(line)
-    emit(plan_line(config, args.cache_dir))
+    emit(plan)
     return 0
 
 

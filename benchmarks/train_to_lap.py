@@ -48,6 +48,7 @@ from controllers.rl.config import EvalConfig, PPOConfig, TrainConfig, training_e
 from controllers.rl.evaluate import evaluate, summarize
 from controllers.rl.export import to_torchscript
 from controllers.rl.ppo import Hooks, IterationReport, train
+from controllers.rl.starts import planned_starts
 from sim.config import RacingConfig
 
 
@@ -125,14 +126,19 @@ def optimal_laps(args: argparse.Namespace, config: TrainConfig) -> tuple[float, 
     """(first lap from the hover start, flying lap) of the time-optimal plan for the track and drone."""
     if args.optimal_lap_s is not None:
         return args.optimal_lap_s, args.optimal_lap_s
+    from controllers.oc.planner import plan_for_env
+
+    ref = plan_for_env(config.env, references_dir(args))
+    return float(ref.first_lap_time_s), float(ref.lap_time_s)
+
+
+def references_dir(args: argparse.Namespace) -> Path:
+    """The storage root's references/ (planned references, cached)."""
     import os
 
-    from controllers.oc.planner import plan_for_env
     from datasets.storage import Storage
 
-    root = Storage.open(args.storage or os.environ.get("RACING_STORAGE") or "runs").local
-    ref = plan_for_env(config.env, root / "references")
-    return float(ref.first_lap_time_s), float(ref.lap_time_s)
+    return Storage.open(args.storage or os.environ.get("RACING_STORAGE") or "runs").local / "references"
 
 
 def lap_ratio(mean_lap_s: float, optimal: tuple[float, float] | None, laps: int) -> float:
@@ -238,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines go to stdout, among the JSON
+    config = planned_starts(config, references_dir(args))  # reference starts (--set env.initial_state.reference=planned)
     optimal = optimal_laps(args, config) if args.lap_target is not None else None
     first_lap_s: float | None = None
     first_95_s: float | None = None

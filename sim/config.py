@@ -192,6 +192,18 @@ class InitialStateConfig(_Strict):
     """Hover near the middle of a random path segment (start -> g1, g1 -> g2, ..., last -> g1)."""
     buffer_weight: NonNegative = 0.0
     """A state recorded at a successful gate passage (the initial-state buffer)."""
+    reference_weight: NonNegative = 0.0
+    """A state of a planned reference (``reference``: the time-optimal plan's position, velocity,
+    attitude, body rates, rotor thrusts and command at one of its nodes, drawn uniformly), with the
+    gate it flies to next: the episode starts on the optimal line, anywhere along the lap."""
+    reference: str | None = None
+    """The planned reference of reference starts: a file in controllers/oc/reference.py's layout
+    (.npz), or ``planned``: the env's time-optimal plan, which the trainer (controllers.rl.starts)
+    plans once, caches and puts in its place before the env is built."""
+    reference_noise_m: NonNegative = 0.2
+    """Half-width of the uniform position noise of reference starts, per axis."""
+    reference_velocity_noise_mps: NonNegative = 0.5
+    """Half-width of the uniform velocity noise of reference starts, per axis."""
     race_start_noise_m: NonNegative = 0.0
     """Standard deviation of the race-start position, per axis (Monte-Carlo starts)."""
     segment_noise_m: NonNegative = 0.5
@@ -221,10 +233,12 @@ class InitialStateConfig(_Strict):
 
     @model_validator(mode="after")
     def _some_weight(self) -> InitialStateConfig:
-        if self.race_start_weight + self.segment_weight + self.buffer_weight <= 0:
+        if self.race_start_weight + self.segment_weight + self.buffer_weight + self.reference_weight <= 0:
             raise ValueError("at least one initial-state weight must be positive")
-        if self.buffer_weight > 0 and self.race_start_weight + self.segment_weight <= 0:
-            raise ValueError("buffer starts need race-start or segment starts until the buffer fills")
+        if self.reference_weight > 0 and not self.reference:
+            raise ValueError("reference starts (reference_weight > 0) need a reference: a planned .npz file or 'planned'")
+        if self.buffer_weight > 0 and self.race_start_weight + self.segment_weight + self.reference_weight <= 0:
+            raise ValueError("buffer starts need race-start, segment or reference starts until the buffer fills")
         return self
 
 

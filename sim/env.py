@@ -16,8 +16,8 @@ from sim import task
 from sim.compiled import compile_step, jit
 from sim.config import RacingConfig
 from sim.drone import DroneSpec, load_drone
-from sim.errors import InvalidActionError
-from sim.initial_states import GatePassBuffer, sample_starts
+from sim.errors import BadInputError, InvalidActionError
+from sim.initial_states import GatePassBuffer, ReferenceStarts, sample_starts
 from sim.models import MODELS
 from sim.quadrotor import QuadParams, QuadState, history_length, hover_state
 from sim.race import RaceRules, RaceState, StepInfo, observe, race_step
@@ -110,6 +110,15 @@ class RacingEnv:
         self.buffer = (
             GatePassBuffer(init.buffer_capacity, dtype=dtype, device=self.device) if init.buffer_weight > 0 else None
         )
+        self.reference_starts = None
+        if init.reference_weight > 0:
+            if init.reference == "planned":
+                raise BadInputError("initial_state.reference 'planned' is resolved to the plan's file by the trainer "
+                                    "(controllers.rl.starts.planned_starts) before the env is built; give an .npz file here",
+                                    where="initial_state.reference")
+            self.reference_starts = ReferenceStarts.from_file(
+                init.reference, self.track, dtype=dtype, device=self.device, noise_m=init.reference_noise_m,
+                velocity_noise_mps=init.reference_velocity_noise_mps)
         self.observation_dim = task.observation_dim(self.config.observation.extras)
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(0 if seed is None else seed)
@@ -145,7 +154,7 @@ class RacingEnv:
         new_params = randomize(self.nominal_params, self.config.randomize, self.generator)
         starts = sample_starts(
             self.config.initial_state, self.track, new_params, self.buffer, history=self.history, generator=self.generator,
-            extend_state=self.model.extend_state,
+            extend_state=self.model.extend_state, reference=self.reference_starts,
         )
         n, zero = self.num_envs, torch.zeros(self.num_envs, dtype=self.dtype, device=self.device)
         fresh = RaceState(

@@ -1,14 +1,18 @@
-"""Initial states of episodes: race start, hover near path-segment midpoints, gate-pass buffer."""
+"""Initial states of episodes: race start, hover near path-segment midpoints, gate-pass buffer,
+states of a planned reference."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from sim.config import InitialStateConfig, Range
+from sim.errors import BadInputError
 from sim.quadrotor import QuadParams, QuadState, hover_state
 from sim.randomization import uniform
 from sim.track import TrackGeometry
@@ -117,6 +121,69 @@ class GatePassBuffer:
         return StartStates(state, self.next_gate[index], torch.zeros(n, dtype=torch.bool, device=x.device))
 
 
+class ReferenceStarts:
+    """States of a planned reference (controllers/oc/reference.py's file), each with the gate it flies to next."""
+
+    ARRAYS = ("p_world_m", "v_world_mps", "q_world_from_body_xyzw", "omega_body_radps", "motor_thrust_n", "command",
+              "gate_node")
+
+    def __init__(self, states: Tensor, commands: Tensor, next_gate: Tensor, *, noise_m: float = 0.0,
+                 velocity_noise_mps: float = 0.0) -> None:
+        self.states, self.commands, self.next_gate = states, commands, next_gate  # [M, 17], [M, 4], [M]
+        self.noise_m, self.velocity_noise_mps = noise_m, velocity_noise_mps
+
+    @classmethod
+    def from_file(cls, path: str | Path, track: TrackGeometry, *, dtype: torch.dtype, device: torch.device | str,
+                  noise_m: float = 0.0, velocity_noise_mps: float = 0.0) -> ReferenceStarts:
+        """The nodes of the reference at ``path`` before its last gate passage; the file must fly ``track``'s gates."""
+        path = Path(path)
+        if not path.is_file():
+            raise BadInputError(f"reference of the reference starts not found: {path}", where="initial_state.reference")
+        try:
+            with np.load(path) as data:
+                missing = [name for name in cls.ARRAYS if name not in data]
+                arrays = {name: np.asarray(data[name]) for name in cls.ARRAYS if name in data}
+        except (OSError, ValueError) as exc:
+            raise BadInputError(f"reference of the reference starts is not an .npz file: {exc}", where=str(path)) from exc
+        if missing:
+            raise BadInputError(f"reference of the reference starts lacks arrays {missing}", where=str(path))
+        gate_node, g = arrays["gate_node"].astype(np.int64), track.num_gates
+        centers = track.center_world_m.double().cpu().numpy()
+        if gate_node.size < g:
+            raise BadInputError(f"reference passes {gate_node.size} gates, the track has {g}", where=str(path))
+        # each gate passage of the plan must lie inside that gate's opening (the plan of this track)
+        off_m = np.linalg.norm(arrays["p_world_m"][gate_node] - centers[np.arange(gate_node.size) % g], axis=1)
+        worst = int(np.argmax(off_m))
+        if off_m[worst] > 1.5:
+            raise BadInputError(f"reference does not fly this track: its passage of gate {worst % g + 1} is "
+                                f"{off_m[worst]:.2f} m from the gate's centre", where=str(path))
+        nodes = np.arange(int(gate_node[-1]))  # past the last passage the plan flies to no gate of its own
+        # the gate each node flies to: the first passage after it
+        after = np.searchsorted(gate_node, nodes, side="right")
+        states = np.concatenate([arrays[name][nodes] for name in cls.ARRAYS[:5]], 1)
+
+        def t(values: np.ndarray, kind: torch.dtype = dtype) -> Tensor:
+            return torch.as_tensor(values, dtype=kind, device=device)
+
+        return cls(t(states), t(arrays["command"][nodes]), t(after % g, torch.long), noise_m=noise_m,
+                   velocity_noise_mps=velocity_noise_mps)
+
+    def sample(self, params: QuadParams, *, history: int, generator: torch.Generator) -> StartStates:
+        """One node per env, drawn uniformly, with uniform position and velocity noise; the delay line
+        holds the plan's command at the node (its collective as the env's thrust scale needs it)."""
+        n, device = params.num_envs, self.states.device
+        index = torch.randint(0, self.states.shape[0], (n,), generator=generator, device=device)
+        x, command = self.states[index], self.commands[index].clone()
+
+        def noise(half_width: float) -> Tensor:
+            return half_width * (2 * torch.rand(n, 3, generator=generator, dtype=x.dtype, device=device) - 1)
+
+        command[:, 0] = command[:, 0] / params.thrust_scale
+        state = QuadState(x[:, 0:3] + noise(self.noise_m), x[:, 3:6] + noise(self.velocity_noise_mps), x[:, 6:10],
+                          x[:, 10:13], x[:, 13:17].clone(), command[:, None, :].expand(n, history, 4).clone())
+        return StartStates(state, self.next_gate[index], torch.zeros(n, dtype=torch.bool, device=device))
+
+
 def sample_starts(
     config: InitialStateConfig,
     track: TrackGeometry,
@@ -126,13 +193,14 @@ def sample_starts(
     history: int,
     generator: torch.Generator,
     extend_state: Callable[[QuadState, object], object] | None = None,
+    reference: ReferenceStarts | None = None,
 ) -> StartStates:
     """A start for every env, drawn from the configured mix of start kinds.
 
     ``extend_state(quad_state, params)`` (a model's, :attr:`sim.models.DynamicsModel.extend_state`)
     turns the starts, drawn as QuadStates, into the model's states.
     """
-    starts = _sample_quad_starts(config, track, params, buffer, history=history, generator=generator)
+    starts = _sample_quad_starts(config, track, params, buffer, history=history, generator=generator, reference=reference)
     if extend_state is None:
         return starts
     return starts._replace(state=extend_state(starts.state, params))
@@ -146,9 +214,11 @@ def _sample_quad_starts(
     *,
     history: int,
     generator: torch.Generator,
+    reference: ReferenceStarts | None = None,
 ) -> StartStates:
     use_buffer = buffer is not None and buffer.size >= config.buffer_min_size and config.buffer_weight > 0
-    weights = [config.race_start_weight, config.segment_weight, config.buffer_weight if use_buffer else 0.0]
+    weights = [config.race_start_weight, config.segment_weight, config.buffer_weight if use_buffer else 0.0,
+               config.reference_weight if reference is not None else 0.0]
     kinds = [w > 0 for w in weights]
     starts = race_start(track, params, noise_m=config.race_start_noise_m, history=history, generator=generator)
     if sum(kinds) == 1 and kinds[0]:
@@ -156,7 +226,7 @@ def _sample_quad_starts(
     n = params.num_envs
     total = sum(weights)
     u = torch.rand(n, generator=generator, dtype=torch.float64, device=params.mass_kg.device) * total
-    choice = (u >= weights[0]).long() + (u >= weights[0] + weights[1]).long()
+    choice = sum((u >= sum(weights[: k + 1])).long() for k in range(len(weights) - 1))
     if kinds[1]:
         seg = segment_hover(track, params, noise_m=config.segment_noise_m, history=history, generator=generator,
                             fraction=config.segment_fraction, speed_mps=config.segment_speed_mps)
@@ -164,6 +234,8 @@ def _sample_quad_starts(
     if kinds[2] and buffer is not None:
         buf = buffer.sample(params, history=history, generator=generator)
         starts = _select(starts, buf, choice == 2)
+    if kinds[3] and reference is not None:
+        starts = _select(starts, reference.sample(params, history=history, generator=generator), choice == 3)
     return starts
 
 

@@ -182,6 +182,9 @@ TELEMETRY = SignalSet([
     Signal("controller_evaluated", ("controller_evaluated",), "", dtype="int64",
            description="flight: 1 if the controller was called in the cycle (a policy slower than the loop: every k-th, "
                        "its command held in between)"),
+    Signal("log_time_ms", ("log_time_ms",), "ms",
+           description="flight: wall time of logging the previous cycle's row (after its loop time; the cycle's whole work "
+                       "is its loop_time_ms plus the next row's log_time_ms)"),
     # a human pilot's sticks (controllers/human), normalised after the profile's calibration and deadband
     Signal("stick_roll", ("stick_roll",), "", description="roll stick in [-1, 1] (+1: roll right)"),
     Signal("stick_pitch", ("stick_pitch",), "", description="pitch stick in [-1, 1] (+1: forward, nose down)"),

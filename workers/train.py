@@ -26,6 +26,7 @@ from torch import Tensor
 from controllers.rl import checkpoint as ckpt
 from controllers.rl.config import TrainConfig
 from controllers.rl.ppo import Hooks, IterationReport, TrainResult, train
+from controllers.rl.starts import planned_starts
 from datasets.provenance import CodeVersion, code_version
 from datasets.training_log import TrainingLogger, TrainingLogPolicy
 from datasets.writer import RolloutInfo, rollout_path
@@ -94,6 +95,7 @@ def run_training(
     ``resume``: a checkpoint to continue from; by default the run's own latest checkpoint, if any.
     """
     resume = resume if resume is not None else latest_checkpoint(outputs)
+    config = planned_starts(config, Path(outputs.storage_root) / "references")  # reference starts: the plan's file
     logger = None
     if log:
         policy = TrainingLogPolicy(blocks=config.logging.blocks, every_k=config.logging.every_k,

@@ -195,7 +195,7 @@ class TrainConfig(_Strict):
                 "laps": self.eval.laps,
                 "max_time_s": self.eval.max_time_s,
                 "initial_state": self.env.initial_state.model_copy(
-                    update={"race_start_weight": 1.0, "segment_weight": 0.0, "buffer_weight": 0.0,
+                    update={"race_start_weight": 1.0, "segment_weight": 0.0, "buffer_weight": 0.0, "reference_weight": 0.0,
                             "race_start_noise_m": self.eval.start_noise_m}
                 ),
             }

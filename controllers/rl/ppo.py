@@ -34,6 +34,7 @@ from controllers.rl.config import TrainConfig
 from controllers.rl.evaluate import EvalSummary, evaluate, summarize
 from controllers.rl.policy import ActorCritic, autocast
 from controllers.rl.rewards import make_reward
+from controllers.rl.starts import planned_starts
 from sim import task
 from sim.env import RacingEnv
 from sim.quadrotor import hover_state
@@ -103,6 +104,7 @@ class TrainResult:
 def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path | dict | None = None) -> TrainResult:
     """Train a PPO policy; returns the model and every iteration's report."""
     hooks = hooks or Hooks()
+    config = planned_starts(config)  # reference starts on the plan: its file (callers with a storage root resolve first)
     if config.threads:
         torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
@@ -280,7 +282,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
 
         # 3. clipped-PPO epochs over minibatches drawn without replacement
         sums: dict[str, float] = {}
-        updates = ppo.epochs * max(1, (n * horizon) // config.minibatch_size)
+        updates = ppo.epochs * minibatch_count(n * horizon, config.minibatch_size)
         done_updates = 0
         for minibatch in minibatches(flat, ppo.epochs, config.minibatch_size, sample_generator):
             with autocast(ppo.precision):
@@ -337,12 +339,17 @@ LOSS_KEYS = ("observation", "action", "action_log_prob", "advantage", "value_tar
 """What ClipPPOLoss reads once the advantages are in the batch (it needs no next step then)."""
 
 
+def minibatch_count(rows: int, size: int) -> int:
+    """Minibatches of ``size`` rows in an epoch over ``rows`` (a remainder is left out, one at least)."""
+    return max(1, rows // size)
+
+
 def minibatches(flat: TensorDict, epochs: int, size: int, generator: torch.Generator):  # noqa: ANN201 - a generator
     """``epochs`` passes over ``flat`` (rows) in minibatches of ``size`` rows drawn without
     replacement: each epoch gathers one permutation of the batch, its minibatches are slices of it
     (views, no copy). A remainder of fewer than ``size`` rows is left out of that epoch."""
     rows = flat.shape[0]
-    count = max(1, rows // size)
+    count = minibatch_count(rows, size)
     for _ in range(epochs):
         shuffled = flat[torch.randperm(rows, generator=generator)]
         for i in range(count):

@@ -403,6 +403,11 @@ def test_the_kept_policy_completes_a_lap_in_a_100_hz_loop_at_its_own_50_hz_with_
         f"FROM read_parquet('{root}/index/telemetry/*/*.parquet') WHERE loop_time_ms IS NOT NULL").fetchall()[0]
     assert rows == cycles and 95.0 < (rows - 1) / (span_ns * 1e-9) < 101.0, (rows, span_ns)
     assert evaluated == summary["controller_calls"] and sorted((first, second))[0] == 0, (first, second)
+    # each loop row after the first carries the previous row's logging time (the cycle's whole work: loop + log)
+    logged, first_row, log_p50 = duckdb.sql(
+        f"SELECT count(log_time_ms), count(log_time_ms) FILTER (WHERE step = 0), median(log_time_ms) "
+        f"FROM read_parquet('{root}/index/telemetry/*/*.parquet') WHERE loop_time_ms IS NOT NULL").fetchall()[0]
+    assert (logged, first_row) == (cycles - 1, 0) and 0 < log_p50 < 10.0, (logged, first_row, log_p50)
 
 
 def test_the_live_view_serves_the_files_channels_to_a_foxglove_client(tmp_path):

@@ -63,7 +63,7 @@ MEASURED_SIGNALS = ("position_m", "velocity_mps", "orientation_xyzw", "body_rate
 LINK_DELAY_S = 0.02
 """The link's delay a flight's controllers predict through by default (platform.spec.FlightJob.link_delay_s)."""
 LOOP_SIGNALS = ("loop_time_ms", "loop_jitter_ms", "link_latency_ms", "state_age_ms", "deadline_missed",
-                "controller_evaluated")
+                "controller_evaluated", "log_time_ms")
 
 
 @dataclass
@@ -450,6 +450,7 @@ class Loop:
         deadline = started
         max_time_s = float(self.flight["max_time_s"])
         misses = consecutive = cycles = calls = 0
+        log_s = math.nan  # the previous cycle's logging (after its loop time was taken), logged in this row
         every = self.every
         outcome = None
         supervisor.start_watchdog(lambda: self.busy_since, self._respond_now)
@@ -531,8 +532,9 @@ class Loop:
                 if info is not None:
                     loop = {"loop_time_ms": (done - cycle_start) * 1e3, "loop_jitter_ms": jitter_s * 1e3,
                             "link_latency_ms": driver.latency_s * 1e3, "state_age_ms": (polled - state.state_time_s) * 1e3,
-                            "deadline_missed": missed, "controller_evaluated": evaluated}
+                            "deadline_missed": missed, "controller_evaluated": evaluated, "log_time_ms": log_s * 1e3}
                     self._log(quad, command, out.reward, info, loop, cycle_start)
+                    log_s = time.monotonic() - done
                 if trigger is not None:
                     outcome = f"failsafe: {trigger.reason}"
                 elif bool(info.success[0]):
@@ -640,5 +642,5 @@ class Loop:
         info = StepInfo(nan, n - 1, n, n, false, n - 1, nan, nan, nan, false, nan, false, n, false)
         loop = {"loop_time_ms": math.nan, "loop_jitter_ms": math.nan, "link_latency_ms": self.driver.latency_s * 1e3,
                 "state_age_ms": (now - self.driver.state.state_time_s) * 1e3, "deadline_missed": 0,
-                "controller_evaluated": 0}
+                "controller_evaluated": 0, "log_time_ms": math.nan}
         self._log(quad, command, torch.zeros(1), info, loop, now)
