@@ -85,7 +85,8 @@ class PhysicsConfig(_Strict):
 
 
 class RewardConfig(_Strict):
-    """Gate progress ``|g - p_prev| - |g - p|`` minus ``bodyrate_coef * |omega|``, plus events."""
+    """Gate progress ``|g - p_prev| - |g - p|`` minus ``bodyrate_coef * |omega|``, plus events (and,
+    with ``passage_refund``, a correction at each passage)."""
 
     progress_coef: float = 1.0
     bodyrate_coef: float = 0.01
@@ -93,6 +94,12 @@ class RewardConfig(_Strict):
     finish_reward: float = 10.0
     gate_reward: float = 0.0
     """Added at every gate passed (0 in the study)."""
+    passage_refund: bool = False
+    """At each gate passage, add back what measuring progress to the gate's centre forgoes there:
+    ``|c_k - p| + |c_k+1 - c_k| - |c_k+1 - p|`` (p the position after the passing step, between 0 and
+    twice p's distance to the centre). A lap's progress then sums to the centre-to-centre path's length
+    wherever the gates are crossed (a potential-based correction), instead of paying most for central
+    passages. False: the study's reward."""
 
 
 SCALED_PARAMS: dict[str, tuple[str, ...]] = {

@@ -153,6 +153,12 @@ def race_step(
     )
 
     r = rules.reward
+    if r.passage_refund:  # static (the config's): compiled steps keep one graph
+        following = (target + 1) % track.num_gates
+        centres = track.center_world_m
+        refund = ((centre - p1).norm(dim=-1) + (centres[following] - centre).norm(dim=-1)
+                  - (centres[following] - p1).norm(dim=-1))
+        progress = progress + torch.where(passed, refund, torch.zeros_like(refund))
     reward = (
         r.progress_coef * progress
         - r.bodyrate_coef * quad.omega_body_radps.norm(dim=-1)

@@ -132,6 +132,30 @@ def test_progress_reward_and_bodyrate_penalty():
     assert float(r2.reward) == pytest.approx(-0.5 * float(env2.state.omega_body_radps.norm()), rel=1e-6)
 
 
+@pytest.mark.parametrize("offset_m", [(0.0, 0.0), (0.4, 0.0), (-0.3, -0.45)])
+def test_the_passage_refund_makes_progress_independent_of_where_the_gate_is_crossed(offset_m):
+    """Through g1 at 10 m/s, centrally or off-centre: with the refund the progress sums to
+    |p_start - c1| + |c2 - c1| - |p_end - c2| wherever the drone crosses; without it an off-centre
+    crossing earns less, by what the refund gives back."""
+    totals = {}
+    for refund in (False, True):
+        env = _env(reward={"bodyrate_coef": 0.0, "passage_refund": refund})
+        c1, c2 = env.track.center_world_m[0], env.track.center_world_m[1]
+        start = c1 + torch.tensor([-3.0, *offset_m], dtype=torch.float64)
+        _place(env, start, [10.0, 0.0, 0.0])
+        rewards = [r for r in _fly(env, 60)]
+        assert not any(bool(r.info.crash_reason) for r in rewards) and int(env.gates_passed) == 1
+        totals[refund] = sum(float(r.reward) for r in rewards)
+        end = env.state.p_world_m[0]
+        path_m = float((start - c1).norm() + (c2 - c1).norm() - (end - c2).norm())
+    assert totals[True] == pytest.approx(path_m, abs=1e-9)
+    # the refund: twice the distance to the centre at most, taken a step (10 cm here) past the plane
+    off, refunded = math.hypot(*offset_m), totals[True] - totals[False]
+    assert 0 <= refunded <= 2 * (off + 0.1)
+    if off > 0:
+        assert refunded > 0.3 * off
+
+
 def test_observation_layout():
     env = _env(observation={"extras": ["body_rates", "last_action"]})
     obs = env.observe()
