@@ -18,10 +18,10 @@ DEFAULT_REFERENCES_DIR = Path("runs") / "references"
 
 def planned_starts(config: TrainConfig, references_dir: str | Path | None = None) -> TrainConfig:
     """``config`` with ``env.initial_state.reference: planned`` replaced by the file of the env's
-    time-optimal plan (planned now if it is not cached under ``references_dir``, ~1-2 minutes once);
-    any other config unchanged."""
+    time-optimal plan (planned now if it is not cached under ``references_dir``, ~1-2 minutes once)
+    when reference starts are drawn (``reference_weight > 0``); any other config unchanged."""
     init = config.env.initial_state
-    if init.reference != "planned":
+    if init.reference != "planned" or init.reference_weight <= 0:  # nothing to plan for
         return config
     from controllers.oc.planner import plan_for_env
 

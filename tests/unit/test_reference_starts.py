@@ -132,6 +132,8 @@ def test_the_trainer_resolves_planned_to_the_cached_plan_and_evaluations_fly_rac
     resolved = planned_starts(config, tmp_path)
     assert resolved.env.initial_state.reference == str(path.resolve())
     assert planned_starts(resolved, tmp_path) == resolved  # a file stays as it is
+    unused = TrainConfig(env={"track": "split_s", "initial_state": {"reference": "planned"}})  # weight 0: no plan
+    assert planned_starts(unused, tmp_path / "empty") == unused and not (tmp_path / "empty").exists()
     RacingEnv(resolved.env, num_envs=4, seed=0).reset()
     evaluation = resolved.evaluation_env().initial_state
     assert evaluation.reference_weight == 0.0 and evaluation.race_start_weight == 1.0
