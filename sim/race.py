@@ -114,7 +114,8 @@ def race_step(
 
     # progress towards the gate that was the target when the step began
     centre = track.center_world_m[target]
-    progress = (centre - p0).norm(dim=-1) - (centre - p1).norm(dim=-1)
+    to_target_m = (centre - p1).norm(dim=-1)
+    progress = (centre - p0).norm(dim=-1) - to_target_m
 
     # gates and collisions
     cross = task.gate_crossings(track, p0, p1, rules.collision_radius_m)
@@ -156,8 +157,7 @@ def race_step(
     if r.passage_refund:  # static (the config's): compiled steps keep one graph
         following = (target + 1) % track.num_gates
         centres = track.center_world_m
-        refund = ((centre - p1).norm(dim=-1) + (centres[following] - centre).norm(dim=-1)
-                  - (centres[following] - p1).norm(dim=-1))
+        refund = to_target_m + (centres[following] - centre).norm(dim=-1) - (centres[following] - p1).norm(dim=-1)
         progress = progress + torch.where(passed, refund, torch.zeros_like(refund))
     reward = (
         r.progress_coef * progress

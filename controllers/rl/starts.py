@@ -12,18 +12,16 @@ from pathlib import Path
 
 from controllers.rl.config import TrainConfig
 
-DEFAULT_REFERENCES_DIR = Path("runs") / "references"
-"""Where a plan is cached when the caller names no storage root (as controllers.oc.registration)."""
-
 
 def planned_starts(config: TrainConfig, references_dir: str | Path | None = None) -> TrainConfig:
     """``config`` with ``env.initial_state.reference: planned`` replaced by the file of the env's
-    time-optimal plan (planned now if it is not cached under ``references_dir``, ~1-2 minutes once)
-    when reference starts are drawn (``reference_weight > 0``); any other config unchanged."""
+    time-optimal plan (planned now if it is not cached under ``references_dir``, by default the MPCs'
+    ``runs/references``; ~1-2 minutes once) when reference starts are drawn (``reference_weight > 0``); any other config unchanged."""
     init = config.env.initial_state
     if init.reference != "planned" or init.reference_weight <= 0:  # nothing to plan for
         return config
     from controllers.oc.planner import plan_for_env
+    from controllers.oc.registration import DEFAULT_REFERENCES_DIR
 
     cache = Path(references_dir) if references_dir is not None else DEFAULT_REFERENCES_DIR
     path = Path(plan_for_env(config.env, cache).meta["cache_path"])
