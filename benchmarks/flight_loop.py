@@ -13,7 +13,7 @@ read the state, race bookkeeping, compute, send), ``log_ms_p99`` (logging the cy
 was taken) and ``work_ms_p99`` (the two together, the whole cycle's work), ``jitter_ms_p50`` / ``jitter_ms_p99`` (how late cycles
 began), ``missed_per_1000`` (cycles that overran their period), ``link_latency_ms_p50`` (half the
 TIMESYNC round trip), ``outcome``, ``laps_s``, ``scheduling`` (SCHED_FIFO or why not,
-workers.flight.realtime), ``load_avg_before`` (the machine's 1-minute load
+workers.flight.realtime), ``cpu_latency`` (the wake-up latency bound held, or why not), ``load_avg_before`` (the machine's 1-minute load
 when the session began: the figures mean little without it). Targets: P99 loop time under half the
 period, fewer than 1 missed deadline per 1,000 cycles with nothing else running.
 """
@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.context import load_average, with_context
+from platform.spec import FlightJob
 
 POLICY = "examples/policies/split_s_race_4s.pt"
 CONTROLLERS = {
@@ -57,7 +58,7 @@ def session(which: str, args: argparse.Namespace, root: Path) -> dict:
     rate = args.rate_hz
     flight = {"task_id": f"{which}-000", "job": which, "seed": 0, "rate_hz": rate, "max_speed_mps": 30,
               "max_time_s": args.cycles / rate, "compile": args.compile, "controller": controller(which, args),
-              "realtime_priority": args.realtime_priority,
+              "realtime_priority": args.realtime_priority, "cpu_latency_us": args.cpu_latency_us,
               "env": {"track": args.track, "laps": args.laps, "max_time_s": 600, "physics": {"control_hz": rate}},
               "drone": {"driver": "virtual", "virtual": {"compile": "aot"}},
               "safety": {"land_timeout_s": 1.0, "hover_s": 0.2, "on_end": "land", "max_consecutive_misses": 10_000,
@@ -74,7 +75,8 @@ def session(which: str, args: argparse.Namespace, root: Path) -> dict:
             "controller_rate_hz": summary.get("controller_rate_hz"), "controller_calls": summary.get("controller_calls"),
             "outcome": summary.get("outcome"),
             "laps_s": summary.get("laps_s"), "first_call_ms": summary.get("first_call_ms"), "load_avg_before": before,
-            "compiled_bookkeeping": args.compile, "scheduling": summary.get("scheduling"), "failsafe": (summary.get("failsafe") or {}).get("reason"),
+            "compiled_bookkeeping": args.compile, "scheduling": summary.get("scheduling"),
+            "cpu_latency": summary.get("cpu_latency"), "failsafe": (summary.get("failsafe") or {}).get("reason"),
             "failsafe_detail": (summary.get("failsafe") or {}).get("detail"),
             "controller_params": {k: v for k, v in flight["controller"].get("params", {}).items() if k != "planner"},
             "preflight_would_pass": summary.get("first_call_ms", 1e9) <= 500.0 / summary.get("rate_hz", rate)}
@@ -115,11 +117,15 @@ def main(argv: list[str] | None = None) -> int:
                         help="compile the race bookkeeping (torch.compile, ~30 s once, cached)")
     parser.add_argument("--realtime-priority", type=int, default=10,
                         help="SCHED_FIFO priority of the loop and the virtual drone, as a flight job's default (0: normal scheduler)")
+    parser.add_argument("--cpu-latency-us", type=int, default=FlightJob.model_fields["cpu_latency_us"].default,
+                        help="the cores' wake-up latency bound while flying (PM QoS, /dev/cpu_dma_latency), as a "
+                             "flight job's default; -1: none (the machine's own idle states)")
     parser.add_argument("--mpc-horizon", nargs=2, type=float, default=(20, 0.05), metavar=("NODES", "NODE_DT_S"),
                         help="the tracking MPC's horizon: nodes and node duration")
     parser.add_argument("--cache-dir", type=Path, default=Path(os.environ.get("RACING_STORAGE", "runs")) / "references",
                         help="planned MPC references (shared with benchmarks.optimal_control)")
     args = parser.parse_args(argv)
+    args.cpu_latency_us = None if args.cpu_latency_us < 0 else args.cpu_latency_us
     with tempfile.TemporaryDirectory(prefix="flight-bench-") as tmp:
         for which in args.controllers:
             print(json.dumps(with_context(session(which, args, Path(tmp)))), file=sys.stdout, flush=True)

@@ -398,6 +398,11 @@ class FlightJob(_Strict):
     """SCHED_FIFO priority of the loop (and of the virtual drone the job starts) on Linux while the
     session flies; 0: the normal scheduler. Needs CAP_SYS_NICE or an rtprio limit (ulimit -r);
     refused, the session flies on the normal scheduler and its summary says so (workers.flight.realtime)."""
+    cpu_latency_us: Annotated[int, Field(ge=0, le=1_000_000)] | None = 0
+    """A bound on the cores' wake-up latency while the session flies (the kernel's PM QoS,
+    ``/dev/cpu_dma_latency``; 0: idle cores poll instead of halting, as ``cyclictest`` asks); None:
+    the machine's own idle states. It binds the whole machine, for the session only, and needs root;
+    refused, the session flies without it and its summary says so (workers.flight.realtime)."""
     seed: int = 0
 
 

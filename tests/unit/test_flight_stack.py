@@ -204,6 +204,31 @@ def test_realtime_scheduling_is_taken_and_given_back_or_says_why_not():
     assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
 
 
+def test_the_wake_up_latency_bound_is_held_while_inside_and_given_back_or_says_why_not(tmp_path):
+    import os
+    import struct
+
+    from workers.flight.realtime import CPU_DMA_LATENCY, cpu_latency
+
+    with cpu_latency(None) as got:
+        assert got == "off"
+    with cpu_latency(0, tmp_path / "absent") as got:
+        assert got.startswith("refused: ") and str(tmp_path / "absent") in got
+    stand_in = tmp_path / "qos"  # a plain file takes the write as the kernel's device does
+    stand_in.write_bytes(b"")
+    with cpu_latency(25, stand_in) as got:
+        assert got == "25 us" and struct.unpack("i", stand_in.read_bytes()) == (25,)
+    with cpu_latency(0) as got:  # the machine's own device
+        if got == "0 us":  # root here: while held, the machine-wide bound the kernel reports is 0
+            fd = os.open(CPU_DMA_LATENCY, os.O_RDONLY)
+            try:
+                assert struct.unpack("i", os.read(fd, 4)) == (0,)
+            finally:
+                os.close(fd)
+        else:
+            assert got.startswith("refused: ") and len(got) > len("refused: (/dev/cpu_dma_latency)")
+
+
 def test_the_realtime_priority_of_a_flight_job_is_validated_and_planned(tmp_path):
     from platform.plan import FlightPlan
     from platform.spec import load_spec
@@ -218,6 +243,11 @@ def test_the_realtime_priority_of_a_flight_job_is_validated_and_planned(tmp_path
     old = {"task_id": "s-000", "job": "s", "controller": {}, "env": {}, "rate_hz": 100.0, "max_speed_mps": 30.0,
            "max_time_s": 10.0, "seed": 0}
     assert FlightPlan(**old).realtime_priority == 0  # a plan written before the option flew without it
+    assert FlightPlan(**old).cpu_latency_us is None
+    assert load_spec(tmp_path / "ok.yaml")[0].jobs[0].cpu_latency_us == 0
+    (tmp_path / "bad.yaml").write_text(text + "    cpu_latency_us: -1\n")
+    with pytest.raises(BadInputError, match=r"bad\.yaml:6: jobs\.0\.cpu_latency_us"):
+        load_spec(tmp_path / "bad.yaml")
 
 
 def test_the_vehicle_clock_sees_a_delay_that_arrival_times_hide():

@@ -10,13 +10,24 @@ normal scheduler, so logging never preempts a cycle. The kernel's real-time thro
 
 SCHED_FIFO needs CAP_SYS_NICE or an rtprio limit (``ulimit -r``; ``/etc/security/limits.conf``:
 ``@arena - rtprio 20``); refused, the loop flies on the normal scheduler and says so.
+
+:func:`cpu_latency` asks the kernel's PM QoS for a bound on how long an idle core may take to wake
+(``/dev/cpu_dma_latency``, what ``cyclictest`` holds while it measures): at 0 an idle core polls
+instead of halting. On a virtual machine a halted vCPU is the host's to deschedule, and the loop's
+every sleep between cycles lets it halt (BENCHMARKS.md, flight loop: the loop was slower idle than
+with training on both cores). The bound holds while the file is open, for the whole machine, and
+ends with the process however it ends; it needs root (the file is ``crw------- root``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import struct
 from collections.abc import Iterator
+from pathlib import Path
+
+CPU_DMA_LATENCY = Path("/dev/cpu_dma_latency")
 
 
 @contextlib.contextmanager
@@ -50,3 +61,26 @@ def set_realtime(priority: int) -> str:
     except (OSError, AttributeError) as exc:
         return f"refused: {getattr(exc, 'strerror', None) or exc}"
     return f"SCHED_FIFO {priority}"
+
+
+@contextlib.contextmanager
+def cpu_latency(limit_us: int | None, device: Path = CPU_DMA_LATENCY) -> Iterator[str]:
+    """Hold a PM QoS bound of ``limit_us`` on the cores' wake-up latency while inside; yields what
+    was got: ``"<limit> us"``, ``"off"`` (None) or ``"refused: <why>"`` (no such file, not root)."""
+    if limit_us is None:
+        yield "off"
+        return
+    try:
+        fd = os.open(device, os.O_WRONLY)
+    except OSError as exc:
+        yield f"refused: {exc.strerror or exc} ({device})"
+        return
+    try:
+        try:
+            os.write(fd, struct.pack("i", int(limit_us)))  # the binary form; the kernel also takes hex text
+            got = f"{int(limit_us)} us"
+        except OSError as exc:
+            got = f"refused: {exc.strerror or exc} ({device})"
+        yield got
+    finally:
+        os.close(fd)  # the request ends here

@@ -52,7 +52,7 @@ from workers.flight.driver import CommandFailed, MavlinkDriver, VehicleState
 from workers.flight.mavlink_io import bound_port
 from workers.flight.observer import MotorObserver
 from workers.flight.rates import loop_config
-from workers.flight.realtime import realtime
+from workers.flight.realtime import cpu_latency, realtime
 from workers.flight.supervisor import SafetyConfig, Supervisor, Trigger
 
 log = logging.getLogger(__name__)
@@ -319,8 +319,9 @@ def _fly_with(controller: object, flight: dict[str, Any], env: RacingEnv, driver
         hover = float(quad0.command_history[0, 0, 0])
         driver.start_offboard(hover, stream_s=drone.get("setpoint_stream_s", 0.5),
                               timeout_s=drone.get("offboard_timeout_s", 5.0))
-        with realtime(int(flight.get("realtime_priority", 0))) as scheduling:  # the loop and its watchdog
-            summary["scheduling"] = scheduling
+        with cpu_latency(flight.get("cpu_latency_us")) as latency, \
+                realtime(int(flight.get("realtime_priority", 0))) as scheduling:  # the loop and its watchdog
+            summary["scheduling"], summary["cpu_latency"] = scheduling, latency
             loop.run(quad, race, obs)
     finally:
         logger.close()
