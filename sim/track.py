@@ -74,6 +74,27 @@ class TrackSpec(_Strict):
         return self
 
 
+    def approach_angles_deg(self) -> list[float]:
+        """Per gate, the angle between its passing direction and the straight line that reaches its
+        centre from the gate before it (g1's from the last gate: the lap's closing leg).
+
+        Above 90 degrees the line arrives from behind the gate: the study's gate-progress reward
+        (progress towards the centre) then leads a policy to the back of the gate, and the way in
+        is a detour that loses progress first. A policy trained on marv_like's first layout (g7 -> g1
+        at 121 degrees) learnt to hover in front of g7 rather than pass it (BENCHMARKS.md). Stacked
+        gates (a split-S, a power loop) sit at 90 degrees: the line is vertical.
+        """
+        angles = []
+        for index, gate in enumerate(self.gates):
+            before = self.gates[index - 1].center_m
+            line = [c - b for c, b in zip(gate.center_m, before, strict=True)]
+            norm = math.sqrt(sum(v * v for v in line))
+            yaw = math.radians(gate.heading_deg)
+            cos = (line[0] * math.cos(yaw) + line[1] * math.sin(yaw)) / norm if norm > 0 else 1.0
+            angles.append(math.degrees(math.acos(max(-1.0, min(1.0, cos)))))
+        return angles
+
+
 TRACKS: FileRegistry[TrackSpec] = FileRegistry("track", Path(__file__).parent / "tracks", TrackSpec)
 
 
