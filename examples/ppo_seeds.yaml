@@ -8,6 +8,7 @@
 # can be set against the limit. One trial at a time on 2 cores (cpus: 2 each): about 5 x 20
 # minutes of training on the 2-core machine, then a few minutes of evaluation.
 #   python -m platform.submit examples/ppo_seeds.yaml
+#   python -m platform.submit examples/ppo_seeds.yaml --set track=marv_like   # the same on marv_like
 #
 # Success of each seed's policy per model and delay (2-lap races; the delay is in the task's run id):
 #   python -m platform.query "SELECT controller, model, regexp_extract(run_id, '-d([0-9]+)-', 1)::INT AS delay_ms,
