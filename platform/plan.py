@@ -74,8 +74,8 @@ class FlightPlan:
     live: dict[str, Any] = field(default_factory=dict)
     compile: bool = False
     realtime_priority: int = 0  # plans written before it existed flew on the normal scheduler
-    cpu_latency_us: int | None = None  # ... and without a wake-up latency bound
     link_delay_s: float = FlightJob.model_fields["link_delay_s"].default
+    cpu_latency_us: int | None = None  # plans written before it existed flew without a wake-up latency bound
 
 
 @dataclass
@@ -305,8 +305,8 @@ def make_plan(spec: Spec, experiment_id: str, *, data: Any = None, source: str =
                                            env.model_dump(mode="json"), job.rate_hz, job.safety.max_speed_mps,
                                            job.safety.max_time_s, job.seed, job.drone.model_dump(mode="json"),
                                            job.safety.model_dump(mode="json"), job.live.model_dump(mode="json"),
-                                           job.compile, job.realtime_priority, job.link_delay_s,
-                                           job.cpu_latency_us))
+                                           job.compile, realtime_priority=job.realtime_priority,
+                                           link_delay_s=job.link_delay_s, cpu_latency_us=job.cpu_latency_us))
     return plan
 
 

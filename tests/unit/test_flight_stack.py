@@ -245,6 +245,11 @@ def test_the_realtime_priority_of_a_flight_job_is_validated_and_planned(tmp_path
     assert FlightPlan(**old).realtime_priority == 0  # a plan written before the option flew without it
     assert FlightPlan(**old).cpu_latency_us is None
     assert load_spec(tmp_path / "ok.yaml")[0].jobs[0].cpu_latency_us == 0
+    from platform.plan import make_plan
+
+    (tmp_path / "set.yaml").write_text(text + "    cpu_latency_us: 20\n    link_delay_s: 0.03\n")
+    (flight,) = make_plan(load_spec(tmp_path / "set.yaml")[0], "f-1").flights  # each value in its own field
+    assert (flight.cpu_latency_us, flight.link_delay_s, flight.realtime_priority) == (20, 0.03, 10)
     (tmp_path / "bad.yaml").write_text(text + "    cpu_latency_us: -1\n")
     with pytest.raises(BadInputError, match=r"bad\.yaml:6: jobs\.0\.cpu_latency_us"):
         load_spec(tmp_path / "bad.yaml")
