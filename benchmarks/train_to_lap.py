@@ -22,6 +22,8 @@ evaluation with the lowest mean lap among those with >= 95 % success. The summar
 another model and other actuation delays (``holdout_<model>_*``, ``holdout_delay_<ms>ms_*``), each
 with the nominal parameters otherwise (before 2026-12-21 late evening they kept the training
 randomisation: a "realistic" holdout then also drew thrust, drag and delay from the training ranges).
+Each holdout's ``*_ends`` counts its unfinished races by the gate they were flying to and why
+(``{"g2 gate_frame": 34}``).
 
 The trained policy is kept as a policy-only checkpoint that examples and evaluations can load:
 ``--out PATH``, by default ``<storage>/checkpoints/benchmarks/train_to_lap/<track>_<drone>-seed<seed>.pt``
@@ -38,6 +40,7 @@ import math
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import torch
@@ -50,6 +53,7 @@ from controllers.rl.export import to_torchscript
 from controllers.rl.ppo import Hooks, IterationReport, train
 from controllers.rl.starts import planned_starts
 from sim.config import RacingConfig
+from sim.track import load_track
 
 
 def _clean(value: object) -> object:
@@ -151,20 +155,26 @@ def lap_ratio(mean_lap_s: float, optimal: tuple[float, float] | None, laps: int)
 
 
 def holdout_of(policy: torch.nn.Module, config: TrainConfig, env: RacingConfig, starts: int):  # noqa: ANN201
-    return summarize(evaluate(policy, env, num_starts=starts, seed=config.eval.seed + 1,
-                              stall_timeout_s=config.eval.stall_timeout_s))
+    """(summary, ends): ends counts the races that did not finish by the gate they were flying to
+    and why ("g2 gate_frame": 34), so a failed holdout says where it fails."""
+    results = evaluate(policy, env, num_starts=starts, seed=config.eval.seed + 1,
+                       stall_timeout_s=config.eval.stall_timeout_s)
+    gates = [gate.name for gate in load_track(env.track).gates]
+    ends = Counter(f"{gates[r.gates_passed % len(gates)]} {r.crash_reason}" for r in results if not r.success)
+    return summarize(results), dict(ends.most_common())
 
 
-def _holdout_fields(prefix: str, summary) -> dict:  # noqa: ANN001
+def _holdout_fields(prefix: str, holdout) -> dict:  # noqa: ANN001
+    summary, ends = holdout
     return {f"{prefix}_success_rate": summary.success_rate, f"{prefix}_mean_lap_time_s": _clean(summary.mean_lap_time_s),
-            f"{prefix}_crash_rate": summary.crash_rate}
+            f"{prefix}_crash_rate": summary.crash_rate, f"{prefix}_ends": ends}
 
 
 def holdouts(policy: torch.nn.Module, config: TrainConfig, args: argparse.Namespace):  # noqa: ANN201
     """The kept policy from ``args.holdout_starts`` fresh race starts: on the evaluation env, then
     on each of ``args.holdout_models`` and at each of ``args.holdout_delays_s``; (summary, fields)."""
-    holdout = holdout_of(policy, config, config.evaluation_env(), args.holdout_starts)
-    more: dict = {}
+    holdout, ends = holdout_of(policy, config, config.evaluation_env(), args.holdout_starts)
+    more: dict = {"holdout_ends": ends}
     for model in args.holdout_models:
         more.update(_holdout_fields(f"holdout_{model}", holdout_of(
             policy, config, config.evaluation_env().model_copy(update={"model": model}), args.holdout_starts)))

@@ -73,7 +73,6 @@ class TrackSpec(_Strict):
             raise ValueError("gate names must be unique")
         return self
 
-
     def approach_angles_deg(self) -> list[float]:
         """Per gate, the angle between its passing direction and the straight line that reaches its
         centre from the gate before it (g1's from the last gate: the lap's closing leg).
@@ -84,15 +83,20 @@ class TrackSpec(_Strict):
         at 121 degrees) learnt to hover in front of g7 rather than pass it (BENCHMARKS.md). Stacked
         gates (a split-S, a power loop) sit at 90 degrees: the line is vertical.
         """
-        angles = []
-        for index, gate in enumerate(self.gates):
-            before = self.gates[index - 1].center_m
-            line = [c - b for c, b in zip(gate.center_m, before, strict=True)]
-            norm = math.sqrt(sum(v * v for v in line))
-            yaw = math.radians(gate.heading_deg)
-            cos = (line[0] * math.cos(yaw) + line[1] * math.sin(yaw)) / norm if norm > 0 else 1.0
-            angles.append(math.degrees(math.acos(max(-1.0, min(1.0, cos)))))
-        return angles
+        return [approach_angle_deg(self.gates[index - 1].center_m, gate) for index, gate in enumerate(self.gates)]
+
+    def start_approach_angle_deg(self) -> float:
+        """The same angle for the race's first leg, from the start to g1."""
+        return approach_angle_deg(self.start.position_m, self.gates[0])
+
+
+def approach_angle_deg(from_m: Vec3, gate: GateSpec) -> float:
+    """Angle between ``gate``'s passing direction and the straight line from ``from_m`` to its centre."""
+    line = [c - f for c, f in zip(gate.center_m, from_m, strict=True)]
+    norm = math.sqrt(sum(v * v for v in line))
+    yaw = math.radians(gate.heading_deg)
+    cos = (line[0] * math.cos(yaw) + line[1] * math.sin(yaw)) / norm if norm > 0 else 1.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, cos))))
 
 
 TRACKS: FileRegistry[TrackSpec] = FileRegistry("track", Path(__file__).parent / "tracks", TrackSpec)

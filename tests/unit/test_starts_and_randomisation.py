@@ -113,22 +113,19 @@ def test_every_registered_track_is_approached_from_the_front(tmp_path):
     """The straight line from each gate to the next (and from the start to g1) must not reach the
     gate from behind: on such a leg the study's gate-progress reward leads to the gate's back (a
     policy hovered before marv_like's g7 while its closing leg reached g1 at 121 degrees)."""
-    import math
-
     from sim.track import TRACKS
 
     for name in TRACKS.names():
         track = load_track(name)
         angles = track.approach_angles_deg()
         assert len(angles) == len(track.gates) and max(angles) <= 90.0 + 1e-6, (name, angles)
-        g1 = track.gates[0]
-        line = [c - s for c, s in zip(g1.center_m, track.start.position_m, strict=True)]
-        yaw = math.radians(g1.heading_deg)
-        assert line[0] * math.cos(yaw) + line[1] * math.sin(yaw) > 0, name  # the start lies before g1
+        assert track.start_approach_angle_deg() < 90.0, name  # the start lies before g1
     # the helper itself: a gate reached from behind reads above 90 degrees, a straight one 0
     text = (Path(__file__).parents[2] / "sim" / "tracks" / "split_s.yaml").read_text()
     behind = tmp_path / "behind.yaml"
     behind.write_text(text.replace("{name: g1, center_m: [-0.90, -1.27, 3.48], heading_deg: 0}",
                                    "{name: g1, center_m: [-0.90, -1.27, 3.48], heading_deg: 180}"))
-    angles = load_track(behind).approach_angles_deg()
+    turned = load_track(behind)
+    angles = turned.approach_angles_deg()
     assert angles[0] > 90 and angles[1:] == pytest.approx(load_track("split_s").approach_angles_deg()[1:])
+    assert turned.start_approach_angle_deg() > 90  # the start now lies behind g1 too

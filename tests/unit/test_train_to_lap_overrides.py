@@ -62,6 +62,7 @@ def test_a_tiny_benchmark_run_writes_its_policy_under_the_storage_root(tmp_path)
     import subprocess
     import sys
 
+    from sim.track import load_track
     from tests.conftest import REPO_ROOT
     from tests.logged import TINY_TRACK
 
@@ -85,6 +86,11 @@ def test_a_tiny_benchmark_run_writes_its_policy_under_the_storage_root(tmp_path)
     assert summary["time_to_95pct_s"] is None and summary["kept_mean_lap_time_s"] is None
     for prefix in ("holdout", "holdout_realistic", "holdout_delay_60ms"):
         assert 0.0 <= summary[f"{prefix}_success_rate"] <= 1.0 and 0.0 <= summary[f"{prefix}_crash_rate"] <= 1.0, summary
+        # where the unfinished races ended: "<gate flown to> <reason>", one count per race
+        gates = {gate.name for gate in load_track(TINY_TRACK).gates}
+        ends = summary[f"{prefix}_ends"]
+        assert sum(ends.values()) == round((1 - summary[f"{prefix}_success_rate"]) * 1), ends
+        assert all(key.split(" ")[0] in gates and len(key.split(" ")) == 2 for key in ends), ends
     refused = subprocess.run([*args, "--out", str(kept)], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
     assert refused.returncode == 2 and "git tracks this file" in refused.stderr
 
@@ -103,6 +109,7 @@ def test_holdout_of_flies_a_kept_policy_on_the_nominal_parameters_and_the_named_
     assert line["policy"] == str(policy) and line["track"] == "split_s" and line["holdout_starts"] == 1
     assert line["holdout_success_rate"] == 1.0 and 5.5 < line["holdout_mean_lap_time_s"] < 8.0  # the kept policy: ~6.0 s
     assert line["holdout_delay_20ms_success_rate"] == 1.0 and line["git_sha"]
+    assert line["holdout_ends"] == {} and line["holdout_delay_20ms_ends"] == {}  # every race finished
     assert line["holdout_lap_ratio"] == pytest.approx(line["holdout_mean_lap_time_s"] / 5.0)
     assert main(["--holdout-of", str(tmp_path / "missing.pt")]) == 2
     assert "missing.pt" in capsys.readouterr().err
