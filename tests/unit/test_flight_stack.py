@@ -127,6 +127,7 @@ def test_supervisor_triggers_and_their_responses():
         (dict(v_world_mps=np.array([31.0, 0.0, 0.0])), "speed_limit"),
         (dict(last_rx_s=9.7, state_rx_s=9.7, state_time_s=9.7), "link_loss"),
         (dict(state_rx_s=9.85, state_time_s=9.85), "stale_state"),  # other messages still arrive
+        (dict(state_rx_s=9.85, state_time_s=9.85, last_rx_s=9.95), "stale_state"),  # 0.1 s after the last state
         (dict(state_time_s=9.8), "stale_state"),  # a state that arrived just now, measured 0.2 s before
         (dict(consecutive_misses=25), "deadline_misses"),
     ]
@@ -134,6 +135,11 @@ def test_supervisor_triggers_and_their_responses():
         assert supervisor().check(10.0, **nominal(10.0, **over)).reason == reason, reason
     # nothing at all for less than the link timeout: not yet a trigger (a short gap of a lossy link)
     assert supervisor().check(10.0, **nominal(10.0, last_rx_s=9.85, state_rx_s=9.85, state_time_s=9.84)) is None
+    # a link that went quiet just after a state: a message sent before it, read one poll (20 ms) after
+    # the state, is no sign that the link talks without states: link_loss at its timeout, not stale_state
+    quiet = dict(state_rx_s=9.88, state_time_s=9.88, last_rx_s=9.9)
+    assert supervisor().check(10.0, **nominal(10.0, **quiet)) is None
+    assert supervisor().check(10.16, **nominal(10.16, **quiet)).reason == "link_loss"
     assert supervisor(responses={"link_loss": "disarm"}).check(10.0, **nominal(10.0, last_rx_s=9.0)).response == "disarm"
     nan = supervisor().check_command(np.array([0.0, math.nan, 0.0, 0.0]), 1.0)
     assert nan.reason == "controller_nan" and nan.response == "hover_land"
@@ -283,6 +289,10 @@ def test_preflight_checks():
                               "first_call_s": 0.009})
     assert [p.split(":")[0].split(" ")[0] for p in problems] == ["link", "battery", "position", "controller"]
     assert s.preflight(**{**ok, "battery_v": math.nan})  # no battery reading is no battery
+    # stale_state_s (0.1 s) under two loop periods: a state read a period late would read as stale
+    (slow,) = s.preflight(**{**ok, "period_s": 0.06})
+    assert slow.startswith("safety.stale_state_s: 100 ms is under two loop periods (120 ms)"), slow
+    assert s.preflight(**{**ok, "period_s": 0.05}) == []
 
 
 def test_the_watchdog_trips_a_stalled_call_from_its_own_thread():

@@ -13,9 +13,10 @@ tests check them):
 
     geofence         outside the arena box less margin_m                 1 cycle after the state shows it
     speed_limit      |v| above max_speed_mps                              1 cycle
-    stale_state      no new state for stale_state_s, other messages       stale_state_s + 1 cycle
-                     flowing; or a state that arrived more than           a delay spike of d: d + 1 cycle
-                     stale_state_s after the vehicle measured it
+    stale_state      no new state for stale_state_s, other messages       stale_state_s + 1 cycle (other
+                     flowing; or a state that arrived more than           messages at least every
+                     stale_state_s after the vehicle measured it          stale_state_s / 2);
+                                                                          a delay spike of d: d + 1 cycle
     link_loss        nothing received for link_timeout_s                  link_timeout_s + 1 cycle
     deadline_misses  max_consecutive_misses deadlines missed in a row     that many cycles
     loss_of_control  a body rate off its command by max_rate_error_radps  rate_error_s + 1 cycle after the
@@ -32,10 +33,13 @@ A state's delay comes from the vehicle's own timestamps (workers.flight.driver.V
 from when it arrived: a link that delays every message (a radio's buffer, a congested Wi-Fi; the
 virtual drone's delay_spike) delivers states regularly that are old, which arrival times hide. The
 delay is measured when the loop reads the state, so it includes up to one loop period spent in the
-socket: keep stale_state_s above a period. While everything is silent the trigger is link_loss, at
-link_timeout_s: a delay spike of d between stale_state_s and link_timeout_s is first d of silence,
-then states d old, stale_state when the first late one is read (d + 1 cycle); a longer one is
-link_loss.
+socket: keep stale_state_s above two periods. "Other messages flowing" means one read more than
+stale_state_s / 2 after the last state: a message sent just before the link went quiet (a drop, a
+spike) is read in the poll after the last state's, a period later, and is no sign of a link that
+talks without states (pre-flight refuses a stale_state_s under two periods). While everything is
+silent the trigger is link_loss, at link_timeout_s: a delay spike of d between stale_state_s and
+link_timeout_s is first d of silence, then states d old, stale_state when the first late one is
+read (d + 1 cycle); a longer one is link_loss.
 
 loss_of_control is the racing form of PX4's failure detector: an attitude limit (FD_FAIL_R/P) or
 an altitude-loss limit would trip on every split-S, so the supervisor asks whether the vehicle
@@ -145,6 +149,9 @@ class Supervisor:
         if not first_call_s <= limit_s:
             problems.append(f"controller: its calls after warm-up take {first_call_s * 1e3:.1f} ms, "
                             f"more than {limit_s * 1e3:.1f} ms (half the period unless safety.max_first_call_s)")
+        if not self.config.stale_state_s >= 2 * period_s:
+            problems.append(f"safety.stale_state_s: {self.config.stale_state_s * 1e3:.0f} ms is under two loop periods "
+                            f"({2 * period_s * 1e3:.0f} ms): a state read a period late would read as stale")
         return problems
 
     def inside(self, p_world_m: np.ndarray) -> bool:
@@ -171,7 +178,9 @@ class Supervisor:
         silent_s = now_s - last_rx_s
         if silent_s > c.link_timeout_s:
             return self.trip("link_loss", f"nothing received for {silent_s * 1e3:.0f} ms", now_s)
-        if now_s - state_rx_s > c.stale_state_s and silent_s <= c.stale_state_s:  # the link talks, no new state
+        # the link talks, no new state: a message read over stale_state_s / 2 after the last state (not
+        # one sent just before the link went quiet and read in the next poll: that is link_loss)
+        if now_s - state_rx_s > c.stale_state_s and last_rx_s - state_rx_s > c.stale_state_s / 2:
             return self.trip("stale_state", f"no new state for {(now_s - state_rx_s) * 1e3:.0f} ms", now_s)
         if state_rx_s - state_time_s > c.stale_state_s:  # a new state, but an old one: the link delays
             return self.trip("stale_state", f"the state arrived {(state_rx_s - state_time_s) * 1e3:.0f} ms old", now_s)
