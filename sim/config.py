@@ -121,7 +121,7 @@ SCALED_PARAMS: dict[str, tuple[str, ...]] = {
 }
 """Randomisation keys that multiply model parameters (one factor per env for all the fields named),
 after thrust_scale, drag_scale, mass_scale and delay_s, in this order."""
-VALUE_PARAMS: dict[str, str] = {"battery_initial_soc": "battery_initial_soc"}
+VALUE_PARAMS: dict[str, str] = {"battery_initial_soc": "battery_initial_soc", "translational_lift_s2pm2": "lift_coef_s2pm2"}
 """Randomisation keys whose sample replaces a model parameter."""
 
 
@@ -167,6 +167,11 @@ class RandomizationConfig(_Strict):
     """realistic: multiplier of the RC branch's time constant."""
     battery_initial_soc: Range | None = None
     """realistic: state of charge at reset, in [0, 1] (0.5: a half-empty pack)."""
+    translational_lift_s2pm2: Range | None = None
+    """nominal: c in s^2/m^2 of a collective thrust x (1 + c |v_body_xy|^2), the extra thrust rotors
+    give in edgewise flow (0 in the nominal model). The realistic model's BEM rotors, level at 50 %
+    collective, give 1.04 / 1.13 / 1.26 / 1.40 x the nominal thrust at 5 / 10 / 15 / 20 m/s,
+    c = 1.0-1.3e-3 (sim.realistic; benchmarks.lift_probe)."""
 
     @field_validator("battery_initial_soc")
     @classmethod
@@ -180,6 +185,13 @@ class RandomizationConfig(_Strict):
     def _positive(cls, value: Range | None) -> Range | None:
         if value is not None and value.low <= 0:
             raise ValueError("scales must be positive")
+        return value
+
+    @field_validator("translational_lift_s2pm2")
+    @classmethod
+    def _lift(cls, value: Range | None) -> Range | None:
+        if value is not None and (value.low < 0 or value.high > 0.01):
+            raise ValueError("translational lift coefficients must lie in [0, 0.01] s^2/m^2")
         return value
 
     @field_validator("delay_s")

@@ -43,6 +43,7 @@ class QuadParams(NamedTuple):
     rate_gain_per_s: Tensor  # [N, 3]
     rate_limit_radps: Tensor  # [N, 3]
     delay_s: Tensor  # [N] actuation delay
+    lift_coef_s2pm2: Tensor  # [N] translational lift: collective thrust x (1 + c |v_body_xy|^2); 0 nominally
 
     @property
     def num_envs(self) -> int:
@@ -114,6 +115,7 @@ def make_params(
         rate_gain_per_s=rep(spec.rate_controller_gain_per_s),
         rate_limit_radps=rep(spec.body_rate_limit_radps),
         delay_s=rep(delay_s),
+        lift_coef_s2pm2=rep(0.0),
     )
 
 
@@ -191,6 +193,7 @@ class _Consts(NamedTuple):
     drag: V3
     scale: Tensor
     gain: V3
+    lift: Tensor
 
 
 def _consts(params: QuadParams) -> _Consts:
@@ -205,6 +208,7 @@ def _consts(params: QuadParams) -> _Consts:
         drag=params.drag_coef_nspm.unbind(-1),
         scale=params.thrust_scale,
         gain=params.rate_gain_per_s.unbind(-1),
+        lift=params.lift_coef_s2pm2,
     )
 
 
@@ -241,7 +245,8 @@ def _accelerations(k: _Consts, v: V3, q: tuple[Tensor, ...], w: V3, f: tuple[Ten
     r = _rotation(*q)
     wrench = [k.alloc[row][0] * f[0] + k.alloc[row][1] * f[1] + k.alloc[row][2] * f[2] + k.alloc[row][3] * f[3] for row in range(4)]
     v_body = (r[0] * v[0] + r[3] * v[1] + r[6] * v[2], r[1] * v[0] + r[4] * v[1] + r[7] * v[2], r[2] * v[0] + r[5] * v[1] + r[8] * v[2])
-    fb = (-k.drag[0] * v_body[0], -k.drag[1] * v_body[1], -k.drag[2] * v_body[2] + wrench[0])
+    collective = wrench[0] * (1 + k.lift * (v_body[0] * v_body[0] + v_body[1] * v_body[1]))  # translational lift
+    fb = (-k.drag[0] * v_body[0], -k.drag[1] * v_body[1], -k.drag[2] * v_body[2] + collective)
     accel = (
         (r[0] * fb[0] + r[1] * fb[1] + r[2] * fb[2]) / k.mass,
         (r[3] * fb[0] + r[4] * fb[1] + r[5] * fb[2]) / k.mass,

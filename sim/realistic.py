@@ -69,7 +69,8 @@ _EPS_MPS2 = 1e-4  # keeps sqrt(V_xy^2 + (V_z + v_i)^2) away from zero
 
 
 class RealisticParams(NamedTuple):
-    """Per-env parameters: QuadParams' fields (same meaning), then the realistic model's."""
+    """Per-env parameters: QuadParams' fields (same meaning) but its last (lift_coef_s2pm2: the BEM
+    rotors have their own translational lift), then the realistic model's."""
 
     mass_kg: Tensor
     model_mass_kg: Tensor
@@ -180,7 +181,7 @@ def make_params(
 
     rotor, battery, motor = real.rotor, real.battery, real.motor
     params = RealisticParams(
-        *base._replace(drag_coef_nspm=rep(real.body_drag.linear_coef_nspm)),
+        *base._replace(drag_coef_nspm=rep(real.body_drag.linear_coef_nspm))[:-1],  # all but lift_coef_s2pm2
         rotor_yaw_sign=rep([r.yaw_sign for r in spec.rotors]),
         air_density_kgpm3=rep(rotor.air_density_kgpm3),
         rotor_radius_m=rep(rotor.radius_m),
@@ -419,7 +420,7 @@ def step(
     history = torch.cat((command[:, None, :], state.command_history[:, :-1]), 1)
     index = delay_indices(params, control_dt_s=control_dt_s, substeps=substeps, history=history.shape[1])
     h = control_dt_s / substeps
-    k, c = _consts(params), _real_consts(params)
+    k, c = _consts(as_quad_params(params)), _real_consts(params)
     decay_motor = torch.exp(-h / params.motor_time_constant_s)
     decay_rc = torch.exp(-h / params.battery_rc_time_constant_s)
     x = (state.p_world_m.unbind(-1), state.v_world_mps.unbind(-1), state.q_world_from_body_xyzw.unbind(-1),
@@ -465,5 +466,6 @@ def telemetry(params: RealisticParams, state: RealisticState) -> dict[str, Tenso
 
 
 def as_quad_params(params: RealisticParams) -> QuadParams:
-    """The rigid-body and controller part (QuadParams' fields), e.g. for planners of the nominal model."""
-    return QuadParams(*params[: len(QuadParams._fields)])
+    """The rigid-body and controller part (QuadParams' fields), e.g. for planners of the nominal model;
+    no translational-lift term (lift_coef_s2pm2 0): these rotors' BEM has its own."""
+    return QuadParams(*params[: len(QuadParams._fields) - 1], lift_coef_s2pm2=torch.zeros_like(params.mass_kg))

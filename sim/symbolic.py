@@ -33,7 +33,8 @@ def _rigid_body(values: dict, x13: ca.SX, thrust: ca.SX) -> ca.SX:
     wrench = ca.DM(values["allocation"]) @ thrust
     drag = ca.DM(values["drag_coef_nspm"])
     v_body = rot.T @ v
-    force_body = ca.vertcat(-drag[0] * v_body[0], -drag[1] * v_body[1], -drag[2] * v_body[2] + wrench[0])
+    collective = wrench[0] * (1 + float(values["lift_coef_s2pm2"]) * (v_body[0] ** 2 + v_body[1] ** 2))
+    force_body = ca.vertcat(-drag[0] * v_body[0], -drag[1] * v_body[1], -drag[2] * v_body[2] + collective)
     accel = rot @ force_body / float(values["mass_kg"]) - ca.DM([0.0, 0.0, GRAVITY_MPS2])
     inertia = ca.DM(values["inertia_kgm2"])
     alpha = (wrench[1:4] - ca.cross(w, inertia * w)) / inertia

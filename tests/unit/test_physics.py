@@ -45,6 +45,26 @@ def test_linear_drag_gives_the_analytic_terminal_fall():
     assert float(state.v_world_mps[0, 2]) == pytest.approx(expected_v, rel=1e-4)
 
 
+def test_translational_lift_adds_thrust_with_the_square_of_the_edgewise_speed():
+    """Level, the velocity put back every step: body-z force = T (1 + c |v_xy|^2) - d_z v_z, none of it
+    from a velocity along the thrust axis; c = 0 is the nominal model exactly."""
+    def settled_az(c: float, v: list[float]) -> float:
+        params, state = hover(1, z_m=50.0)
+        params = params._replace(lift_coef_s2pm2=torch.full((1,), c, dtype=torch.float64))
+        command = hover_command(params, state)
+        for _ in range(50):
+            state = state._replace(v_world_mps=torch.tensor([v], dtype=torch.float64))
+            before = state.v_world_mps
+            state = step(params, state, command, integrator="rk4")
+        return float((state.v_world_mps - before)[0, 2] / 0.01)
+
+    assert settled_az(0.0, [15.0, 0.0, 0.0]) == pytest.approx(0.0, abs=1e-6)  # no lift in the nominal model
+    # hover thrust is m g: the extra is g c v^2 (within an Euler-free RK4 step's change of velocity)
+    assert settled_az(1e-3, [15.0, 0.0, 0.0]) == pytest.approx(GRAVITY_MPS2 * 1e-3 * 15.0**2, rel=0.02)
+    assert settled_az(1e-3, [0.0, -9.0, 0.0]) == pytest.approx(GRAVITY_MPS2 * 1e-3 * 81.0, rel=0.02)
+    assert settled_az(1e-3, [0.0, 0.0, 0.0]) == pytest.approx(0.0, abs=1e-6)
+
+
 def _roll_rate_response(delay_s: float, motor_tau_s: float | None, steps: int = 40):
     overrides = {} if motor_tau_s is None else {"motor_time_constant_s": motor_tau_s}
     params, state = hover(1, delay_s=delay_s, **overrides)

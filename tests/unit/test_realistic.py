@@ -218,6 +218,11 @@ def test_config_rejects_keys_and_integrators_the_model_lacks():
     with pytest.raises((BadInputError, ValueError), match="charge"):
         RacingConfig(model="realistic", randomize={"battery_initial_soc": [0.5, 1.2]})
     RacingConfig(model="nominal", randomize={"motor_time_constant_scale": [0.8, 1.2]})
+    # translational lift is the nominal model's stand-in for what the BEM rotors compute
+    with pytest.raises((BadInputError, ValueError), match="translational_lift_s2pm2"):
+        RacingConfig(model="realistic", randomize={"translational_lift_s2pm2": [0.0, 1e-3]})
+    with pytest.raises((BadInputError, ValueError), match="lift coefficients"):
+        RacingConfig(model="nominal", randomize={"translational_lift_s2pm2": [-1e-3, 1e-3]})
 
 
 @pytest.mark.slow

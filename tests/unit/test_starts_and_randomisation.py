@@ -63,7 +63,8 @@ def test_gate_pass_buffer_fills_and_feeds_resets():
 
 
 def test_randomisation_is_per_env_within_ranges_and_leaves_nominal_alone():
-    ranges = {"thrust_scale": [0.8, 1.2], "drag_scale": [0.5, 1.5], "mass_scale": [0.9, 1.1], "delay_s": [0.0, 0.06]}
+    ranges = {"thrust_scale": [0.8, 1.2], "drag_scale": [0.5, 1.5], "mass_scale": [0.9, 1.1], "delay_s": [0.0, 0.06],
+              "translational_lift_s2pm2": [0.0, 1.5e-3]}
     env = RacingEnv(RacingConfig(randomize=ranges), num_envs=512, seed=0)
     env.reset()
     p, nominal = env.params, env.nominal_params
@@ -73,7 +74,8 @@ def test_randomisation_is_per_env_within_ranges_and_leaves_nominal_alone():
     assert p.mass_kg.min() >= 0.752 * 0.9 - 1e-6 and p.mass_kg.max() <= 0.752 * 1.1 + 1e-6
     assert torch.equal(p.model_mass_kg, nominal.model_mass_kg)  # the controller keeps the nominal mass
     assert p.delay_s.min() >= 0 and p.delay_s.max() <= 0.06
-    assert (nominal.thrust_scale == 1).all() and (nominal.delay_s == 0.04).all()
+    assert p.lift_coef_s2pm2.min() >= 0 and p.lift_coef_s2pm2.max() <= 1.5e-3 and p.lift_coef_s2pm2.std() > 2e-4
+    assert (nominal.thrust_scale == 1).all() and (nominal.delay_s == 0.04).all() and (nominal.lift_coef_s2pm2 == 0).all()
     assert env.history == history_length(0.06, 0.01) == 7
     # hover states account for each env's thrust scale and mass
     expected = p.mass_kg * GRAVITY_MPS2 / (p.thrust_scale * p.model_mass_kg)

@@ -28,7 +28,8 @@ def test_xdot_matches_on_random_states_and_inputs(drone):
     gen = torch.Generator().manual_seed(3)
     n = 64
     params = make_params(load_drone(drone), n, dtype=torch.float64)
-    params = params._replace(thrust_scale=torch.rand(n, generator=gen, dtype=torch.float64) * 0.4 + 0.8)
+    params = params._replace(thrust_scale=torch.rand(n, generator=gen, dtype=torch.float64) * 0.4 + 0.8,
+                             lift_coef_s2pm2=torch.rand(n, generator=gen, dtype=torch.float64) * 2e-3)
     x = _random_states(n, gen)
     u = torch.rand(n, 4, generator=gen, dtype=torch.float64) * params.thrust_max_n[:, None]
     expected = state_derivative(params, x, u).numpy()
