@@ -9,7 +9,9 @@ body-rate commands, and for the policy ``saturated_fraction`` (per action compon
 steps at >= 0.98 of its bound), and ``gate_times_s`` (the time of each gate passage, both laps) with
 ``splits_s`` (the time from the passage before, the race start for the first) for both, and for the
 policy its ``pass_margins_m`` (how far inside the opening's edge it crossed) and ``split_ratios`` (its
-split over the plan's, gate by gate). It answers "is the policy held back by its action range or by what
+split over the plan's, gate by gate); a race that crashed says where (``crash``, ``crash_gate``,
+``crash_offset_gate_m``: along, left, up of the gate's centre). ``--model`` and ``--delay-s`` fly
+the policy on another model or delay than the nominal 40 ms (the plan stays the nominal model's). It answers "is the policy held back by its action range or by what
 it was trained to want" (BENCHMARKS.md, PPO: at the limit?).
 """
 
@@ -28,7 +30,8 @@ from benchmarks.context import emit
 POLICY = "examples/policies/split_s_race_4s.pt"
 
 
-def fly_policy(path: str, track: str, laps: int, max_time_s: float) -> tuple[dict, object]:
+def fly_policy(path: str, track: str, laps: int, max_time_s: float, *, model: str = "nominal",
+               delay_s: float | None = None) -> tuple[dict, object]:
     from controllers.base import ControllerInput
     from controllers.rl.controller import RLController
     from sim import task
@@ -36,11 +39,12 @@ def fly_policy(path: str, track: str, laps: int, max_time_s: float) -> tuple[dic
     from sim.env import RacingEnv
 
     controller = RLController.from_checkpoint(path)
-    config = controller.fly_config(RacingConfig(track=track, laps=laps, max_time_s=max_time_s))
+    physics = {} if delay_s is None else {"delay_s": delay_s}
+    config = controller.fly_config(RacingConfig(track=track, laps=laps, max_time_s=max_time_s, model=model, physics=physics))
     env = RacingEnv(config, num_envs=1, seed=0)
     obs = env.reset(seed=0)
     commands, actions, speeds, lap_times, passes, margins = [], [], [], [], [], []
-    outcome = "time_limit"
+    outcome, crash = "time_limit", {}
     with torch.no_grad():
         for _ in range(int(max_time_s * config.physics.control_hz) + 1):
             action = controller.act(ControllerInput(obs, env.state, env.race.next_gate, env.race.t_s)).clamp(-1, 1)
@@ -56,14 +60,27 @@ def fly_policy(path: str, track: str, laps: int, max_time_s: float) -> tuple[dic
                 lap_times.append(round(float(step.info.lap_time_s[0]), 3))
             if bool(step.terminated[0] | step.truncated[0]):
                 outcome = "finished" if bool(step.info.success[0]) else f"crash {int(step.info.crash_reason[0])}"
+                if not bool(step.info.success[0]):
+                    crash = _crash_point(env, step.info)
                 break
     c, a = np.array(commands), np.array(actions)
     line = {"benchmark": "policy_vs_plan", "who": "policy", "policy": path, "track": track, "outcome": outcome,
             "laps_s": lap_times, "control_hz": config.physics.control_hz,
             **_figures(c, np.array(speeds), float(env.params.collective_max_mps2[0])),
             "saturated_fraction": [round(float(v), 4) for v in (np.abs(a) >= 0.98).mean(0)],
-            **_gate_times(np.array(passes)), "pass_margins_m": margins}
+            **_gate_times(np.array(passes)), "pass_margins_m": margins, **crash}
     return line, config
+
+
+def _crash_point(env: object, info: object) -> dict:
+    """Where a race ended against its next gate: the crash reason's label, the gate, and the drone's
+    position in that gate's frame (m: along its passing direction, to its left, up from its centre)."""
+    from sim.task import CrashReason
+
+    gate = int(env.race.next_gate[0])
+    offset = env.track.world_from_gate[gate].T @ (env.state.p_world_m[0] - env.track.center_world_m[gate])
+    return {"crash": CrashReason(int(info.crash_reason[0])).label, "crash_gate": f"g{gate + 1}",
+            "crash_offset_gate_m": [round(float(v), 3) for v in offset]}
 
 
 def plan_line(config: object, cache_dir: Path) -> dict:
@@ -99,12 +116,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--track", default="split_s")
     parser.add_argument("--laps", type=int, default=2)
     parser.add_argument("--max-time-s", type=float, default=30.0)
+    parser.add_argument("--model", default="nominal", help="the model the policy flies (the plan is the nominal model's)")
+    parser.add_argument("--delay-s", type=float, default=None, help="the actuation delay (default: the env's, 40 ms)")
     parser.add_argument("--cache-dir", type=Path, default=Path(os.environ.get("RACING_STORAGE", "runs")) / "references",
                         help="planned references (shared with benchmarks.optimal_control)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    line, config = fly_policy(args.policy, args.track, args.laps, args.max_time_s)
-    plan = plan_line(config, args.cache_dir)
+    line, config = fly_policy(args.policy, args.track, args.laps, args.max_time_s, model=args.model, delay_s=args.delay_s)
+    line.update(model=args.model, delay_s=config.physics.delay_s)
+    plan = plan_line(config.model_copy(update={"model": "nominal"}), args.cache_dir)
     k = min(len(line["splits_s"]), len(plan["splits_s"]))
     line["split_ratios"] = [round(a / b, 3) for a, b in zip(line["splits_s"][:k], plan["splits_s"][:k], strict=True)]
     emit(line)
