@@ -23,7 +23,10 @@ another model and other actuation delays (``holdout_<model>_*``, ``holdout_delay
 with the nominal parameters otherwise (before 2026-12-21 late evening they kept the training
 randomisation: a "realistic" holdout then also drew thrust, drag and delay from the training ranges).
 Each holdout's ``*_ends`` counts its unfinished races by the gate they were flying to and why
-(``{"g2 gate_frame": 34}``).
+(``{"g2 gate_frame": 34}``). ``--kept-delays-s 0.02 0.06`` keeps a faster policy only if it also
+passes 95 % from the evaluation's starts at each of those delays (a line ``candidate_success_by_delay``
+for each candidate; the summary's ``kept_candidates_rejected``), and the lap target counts only for
+such a policy: the kept policy is then the fastest robust one, not the fastest at 40 ms.
 
 The trained policy is kept as a policy-only checkpoint that examples and evaluations can load:
 ``--out PATH``, by default ``<storage>/checkpoints/benchmarks/train_to_lap/<track>_<drone>-seed<seed>.pt``
@@ -170,6 +173,27 @@ def _holdout_fields(prefix: str, holdout) -> dict:  # noqa: ANN001
             f"{prefix}_crash_rate": summary.crash_rate, f"{prefix}_ends": ends}
 
 
+def delay_env(config: TrainConfig, delay_s: float) -> RacingConfig:
+    """The evaluation env at a fixed actuation delay (the training's delay line, nominal parameters)."""
+    env = config.evaluation_env()
+    return env.model_copy(update={"physics": env.physics.model_copy(update={"delay_s": delay_s}),
+                                  "randomize": env.randomize.model_copy(update={"delay_s": None})})
+
+
+def robust_at(state: dict, config: TrainConfig, delays_s: list[float]) -> dict[str, float]:
+    """A candidate policy (``policy_only`` of a training checkpoint) flown from the evaluation's 50
+    starts at each delay: success rate by delay (``"20ms"``)."""
+    from controllers.rl.policy import ActorCritic
+
+    model = ActorCritic(int(state["model"]["norm.mean"].shape[0]), config.policy)
+    model.load_state_dict(state["model"])
+    policy = model.eval().deterministic()
+    compile_ = config.ppo.compile_env if config.eval.compile is None else config.eval.compile
+    return {f"{round(d * 1000)}ms": summarize(evaluate(policy, delay_env(config, d), num_starts=config.eval.num_starts,
+                                                       seed=config.eval.seed, stall_timeout_s=config.eval.stall_timeout_s,
+                                                       compile=compile_)).success_rate for d in delays_s}
+
+
 def holdouts(policy: torch.nn.Module, config: TrainConfig, args: argparse.Namespace):  # noqa: ANN201
     """The kept policy from ``args.holdout_starts`` fresh race starts: on the evaluation env, then
     on each of ``args.holdout_models`` and at each of ``args.holdout_delays_s``; (summary, fields)."""
@@ -179,11 +203,8 @@ def holdouts(policy: torch.nn.Module, config: TrainConfig, args: argparse.Namesp
         more.update(_holdout_fields(f"holdout_{model}", holdout_of(
             policy, config, config.evaluation_env().model_copy(update={"model": model}), args.holdout_starts)))
     for delay in args.holdout_delays_s:
-        env_delay = config.evaluation_env()
-        env_delay = env_delay.model_copy(update={"physics": env_delay.physics.model_copy(update={"delay_s": delay}),
-                                                 "randomize": env_delay.randomize.model_copy(update={"delay_s": None})})
         more.update(_holdout_fields(f"holdout_delay_{round(delay * 1000)}ms",
-                                    holdout_of(policy, config, env_delay, args.holdout_starts)))
+                                    holdout_of(policy, config, delay_env(config, delay), args.holdout_starts)))
     return holdout, more
 
 
@@ -235,6 +256,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--holdout-models", nargs="*", default=[], help="more holdouts on these models (e.g. realistic)")
     parser.add_argument("--holdout-delays-s", nargs="*", type=float, default=[],
                         help="more holdouts at these actuation delays (e.g. 0.02 0.06)")
+    parser.add_argument("--kept-delays-s", nargs="*", type=float, default=[],
+                        help="a faster policy is kept only if it also passes 95 %% at each of these delays "
+                             "(the evaluation's starts; e.g. 0.02 0.06, the training range's ends)")
     parser.add_argument("--holdout-of", nargs="+", type=Path, default=None, metavar="POLICY",
                         help="train nothing: fly these kept policies' holdouts (with --holdout-models, "
                              "--holdout-delays-s, --lap-target for the ratio) under each one's training config")
@@ -261,6 +285,7 @@ def main(argv: list[str] | None = None) -> int:
     first_target_s: float | None = None
     kept: dict = {}
     kept_lap_s = math.inf
+    rejected = [0]  # candidates that failed --kept-delays-s
 
     def on_iteration(report: IterationReport, state) -> bool:  # noqa: ANN001 - the hook's signature
         nonlocal first_lap_s, first_95_s, first_target_s, kept_lap_s
@@ -281,11 +306,20 @@ def main(argv: list[str] | None = None) -> int:
             passed = e.success_rate >= 0.95
             if first_95_s is None and passed:
                 first_95_s = report.elapsed_s
+            candidate = None
+            if passed and not e.mean_lap_time_s >= kept_lap_s and args.kept_delays_s:
+                # a faster candidate must pass 95 % at the other delays too (--kept-delays-s)
+                candidate = copy.deepcopy(ckpt.policy_only(state()))
+                at = robust_at(candidate, config, args.kept_delays_s)
+                passed = min(at.values()) >= 0.95
+                line = {"env_steps": report.env_steps, "candidate_success_by_delay": at, "kept": passed}
+                rejected[0] += not passed
+                emit(line)
             # the policy as it is now (training changes the weights in place afterwards): the latest
             # until one passes 95 %, then the fastest of those that pass
             if (passed and not e.mean_lap_time_s >= kept_lap_s) or (not passed and math.isinf(kept_lap_s)):
                 kept.clear()
-                kept.update(copy.deepcopy(ckpt.policy_only(state())))
+                kept.update(candidate or copy.deepcopy(ckpt.policy_only(state())))
                 if passed:
                     kept_lap_s = e.mean_lap_time_s
             if optimal is None and passed:
@@ -324,6 +358,8 @@ def main(argv: list[str] | None = None) -> int:
         "holdout_crash_rate": holdout.crash_rate if holdout else None,
         **more,
     }
+    if args.kept_delays_s:
+        summary.update(kept_delays_s=args.kept_delays_s, kept_candidates_rejected=rejected[0])
     if optimal is not None:
         summary.update(optimal_first_lap_s=optimal[0], optimal_lap_s=optimal[1], lap_target=args.lap_target,
                        time_to_lap_target_s=first_target_s, kept_mean_lap_time_s=_clean(kept_lap_s),

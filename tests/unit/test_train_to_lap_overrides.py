@@ -113,3 +113,21 @@ def test_holdout_of_flies_a_kept_policy_on_the_nominal_parameters_and_the_named_
     assert line["holdout_lap_ratio"] == pytest.approx(line["holdout_mean_lap_time_s"] / 5.0)
     assert main(["--holdout-of", str(tmp_path / "missing.pt")]) == 2
     assert "missing.pt" in capsys.readouterr().err
+
+
+def test_a_candidate_for_the_kept_policy_is_flown_at_each_delay():
+    from benchmarks.train_to_lap import robust_at
+    from controllers.rl.config import EvalConfig, PPOConfig, TrainConfig, training_env
+    from controllers.rl.policy import ActorCritic
+    from sim.config import RacingConfig
+    from sim.env import RacingEnv
+    from tests.logged import TINY_TRACK
+
+    env = RacingConfig.model_validate({**training_env().model_dump(), "track": str(TINY_TRACK), "max_time_s": 1.0,
+                                       "randomize": {"delay_s": [0.02, 0.06]}})
+    config = TrainConfig(env=env, ppo=PPOConfig(num_envs=8, compile_env=False),
+                         eval=EvalConfig(num_starts=2, max_time_s=0.3))
+    obs_dim = RacingEnv(config.env, num_envs=1, seed=0).reset().shape[-1]
+    state = {"model": ActorCritic(obs_dim, config.policy).state_dict()}
+    at = robust_at(state, config, [0.02, 0.06])
+    assert list(at) == ["20ms", "60ms"] and all(rate == 0.0 for rate in at.values()), at  # untrained: no race finished
