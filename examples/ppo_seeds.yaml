@@ -1,12 +1,16 @@
 # The seeds table of issue 20 through the platform: PPO trained from scratch on split_s with five
-# seeds (the recipe of BENCHMARKS.md's seeds table: the defaults of controllers/rl/config.py, race_4s,
-# nominal model, 40 ms delay, with domain randomisation of thrust -20..+10 %, drag 0.5-1.5x and the delay
-# over 20-60 ms, and a body-rate penalty of 0.001 instead of the study's 0.01; evaluated during
-# training on the nominal parameters), then each seed's best-evaluated policy flown from the
-# same 200 noisy race starts on the nominal and the realistic model at 20, 40 and 60 ms of delay,
-# and the time-optimal reference planned once (the tracking MPC from one start) so that every lap
-# can be set against the limit. One trial at a time on 2 cores (cpus: 2 each): about 5 x 20
-# minutes of training on the 2-core machine, then a few minutes of evaluation.
+# seeds (the recipe of the kept policy, BENCHMARKS.md "Translational lift in the randomisation": the
+# defaults of controllers/rl/config.py, race_4s, nominal model, 40 ms delay, with domain
+# randomisation of thrust -20..+10 %, drag 0.5-2.0x, the delay over 20-60 ms and a translational
+# lift of 0-1.5e-3 s^2/m^2, a body-rate penalty of 0.001 instead of the study's 0.01 and the passage
+# refund; evaluated during training on the nominal parameters), then each seed's best-evaluated
+# policy flown from the same 200 noisy race starts on the nominal and the realistic model at 20, 40
+# and 60 ms of delay, and the time-optimal reference planned once (the tracking MPC from one start)
+# so that every lap can be set against the limit. One trial at a time on 2 cores (cpus: 2 each):
+# about 5 x 10 minutes of training on the 2-core machine, then a few minutes of evaluation.
+# With train_to_lap the same recipe gave 95 % in 137-197 s, 1.16-1.20 x laps at 40 M steps and
+# 100 % on the realistic model for all five seeds; the best-evaluated policy is the fastest at 40 ms,
+# which for two seeds crashed at 20 ms (BENCHMARKS.md).
 #   python -m platform.submit examples/ppo_seeds.yaml
 #   python -m platform.submit examples/ppo_seeds.yaml --set track=marv_like   # the same on marv_like
 #
@@ -33,8 +37,9 @@ jobs:
     seeds: [0, 1, 2, 3, 4]
     config:                         # = train_to_lap --set env.randomize.thrust_scale=[0.8, 1.1] ...
       env:
-        reward: {bodyrate_coef: 0.001}
-        randomize: {thrust_scale: [0.8, 1.1], drag_scale: [0.5, 1.5], delay_s: [0.02, 0.06]}
+        reward: {bodyrate_coef: 0.001, passage_refund: true}
+        randomize: {thrust_scale: [0.8, 1.1], drag_scale: [0.5, 2.0], delay_s: [0.02, 0.06],
+                    translational_lift_s2pm2: [0.0, 0.0015]}
     resources: {cpus: 2}
   - kind: evaluate
     name: seeds
