@@ -59,8 +59,9 @@ def fly_policy(path: str, track: str, laps: int, max_time_s: float, *, model: st
             if bool(step.info.lap_completed[0]):
                 lap_times.append(round(float(step.info.lap_time_s[0]), 3))
             if bool(step.terminated[0] | step.truncated[0]):
-                outcome = "finished" if bool(step.info.success[0]) else f"crash {int(step.info.crash_reason[0])}"
-                if not bool(step.info.success[0]):
+                reason = int(step.info.crash_reason[0])
+                outcome = "finished" if bool(step.info.success[0]) else f"crash {reason}" if reason else "truncated"
+                if reason:
                     crash = _crash_point(env, step.info)
                 break
     c, a = np.array(commands), np.array(actions)

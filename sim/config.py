@@ -171,7 +171,7 @@ class RandomizationConfig(_Strict):
     """nominal: c in s^2/m^2 of a collective thrust x (1 + c |v_body_xy|^2), the extra thrust rotors
     give in edgewise flow (0 in the nominal model). The realistic model's BEM rotors, level at 50 %
     collective, give 1.04 / 1.13 / 1.26 / 1.40 x the nominal thrust at 5 / 10 / 15 / 20 m/s,
-    c = 1.0-1.3e-3 (sim.realistic; benchmarks.lift_probe)."""
+    c = 1.0-1.4e-3 (sim.realistic; benchmarks.lift_probe)."""
 
     @field_validator("battery_initial_soc")
     @classmethod

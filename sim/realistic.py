@@ -29,7 +29,8 @@ and the RC branch by their exact exponential step. Simplifications: the hub's ai
 body's (no omega x r), no blade flapping, no rotor inertia torque, no vortex-ring fit (the Newton
 step is kept bounded there), no regeneration (negative shaft power draws nothing).
 
-Parameters (:class:`RealisticParams`) begin with :class:`~sim.quadrotor.QuadParams`' fields, so
+Parameters (:class:`RealisticParams`) begin with :class:`~sim.quadrotor.QuadParams`' fields (all but
+the last, the nominal model's translational-lift term: these rotors have their own), so
 the command clipping, the action mapping and the common randomisations apply unchanged; the state
 (:class:`RealisticState`) begins with :class:`~sim.quadrotor.QuadState`'s fields, so the race step,
 the observation and the gate-pass buffer keep working. :func:`extend_state` turns any QuadState

@@ -97,7 +97,11 @@ def env_state(env: RacingEnv, observation: Tensor) -> dict[str, Any]:
 
 
 def restore_env(env: RacingEnv, state: dict[str, Any]) -> Tensor:
-    env.params = env.model.params_type(*state["params"])
+    params = list(state["params"])
+    fields = env.model.params_type._fields
+    if len(params) == len(fields) - 1 and fields[-1] == "lift_coef_s2pm2":  # written before 2026-12-24: no lift
+        params.append(torch.zeros_like(params[0]))
+    env.params = env.model.params_type(*params)
     env.state = env.model.state_type(*state["quad"])
     env.race = RaceState(*state["race"])
     env.generator.set_state(state["generator"])

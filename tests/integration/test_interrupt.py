@@ -101,8 +101,11 @@ def test_ctrl_c_during_training_exits_130_with_a_resume_command_that_works(tmp_p
             rc = proc.wait(timeout=180)
         except subprocess.TimeoutExpired:
             spy = Path(sys.executable).with_name("py-spy")  # Ray's dependency: where the driver hangs, if it does
-            stacks = subprocess.run([str(spy), "dump", "--pid", str(proc.pid)], capture_output=True, text=True,
-                                    timeout=60) if spy.exists() else None
+            try:
+                stacks = subprocess.run([str(spy), "dump", "--pid", str(proc.pid)], capture_output=True, text=True,
+                                        timeout=60) if spy.exists() else None
+            except subprocess.TimeoutExpired:
+                stacks = None
             pytest.fail(f"the driver did not exit within 180 s of SIGINT; its output:\n{output.join()[-4000:]}"
                         + (f"\nits threads:\n{stacks.stdout[-6000:]}{stacks.stderr[-1000:]}" if stacks else ""))
     finally:

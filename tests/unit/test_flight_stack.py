@@ -289,10 +289,11 @@ def test_preflight_checks():
                               "first_call_s": 0.009})
     assert [p.split(":")[0].split(" ")[0] for p in problems] == ["link", "battery", "position", "controller"]
     assert s.preflight(**{**ok, "battery_v": math.nan})  # no battery reading is no battery
-    # stale_state_s (0.1 s) under two loop periods: a state read a period late would read as stale
-    (slow,) = s.preflight(**{**ok, "period_s": 0.06})
-    assert slow.startswith("safety.stale_state_s: 100 ms is under two loop periods (120 ms)"), slow
-    assert s.preflight(**{**ok, "period_s": 0.05}) == []
+    # stale_state_s (0.1 s) under three loop periods: a message read a poll late would look like a
+    # link that talks without states
+    (slow,) = s.preflight(**{**ok, "period_s": 0.04})
+    assert slow.startswith("safety.stale_state_s: 100 ms is under three loop periods (120 ms)"), slow
+    assert s.preflight(**{**ok, "period_s": 0.033}) == []
 
 
 def test_the_watchdog_trips_a_stalled_call_from_its_own_thread():

@@ -238,3 +238,24 @@ def test_the_step_traces_whole_for_torch_compile():
     out, ref = compiled(params, state, command), step(params, state, command)
     for a, b in zip(out, ref, strict=True):
         assert torch.allclose(a, b)
+
+
+def test_realistic_params_begin_with_the_nominal_fields_but_the_lift():
+    from sim.quadrotor import QuadParams
+
+    assert QuadParams._fields[-1] == "lift_coef_s2pm2" and "lift_coef_s2pm2" not in realistic.RealisticParams._fields
+    assert realistic.RealisticParams._fields[: len(QuadParams._fields) - 1] == QuadParams._fields[:-1]
+
+
+def test_a_training_checkpoint_from_before_the_lift_term_resumes_without_it():
+    from controllers.rl import checkpoint as ckpt
+    from sim.env import RacingEnv
+
+    env = RacingEnv(RacingConfig(), num_envs=2, seed=0)
+    obs = env.reset()
+    saved = ckpt.env_state(env, obs)
+    saved["params"] = saved["params"][:-1]  # as written before 2026-12-24
+    again = RacingEnv(RacingConfig(), num_envs=2, seed=1)
+    again.reset()
+    ckpt.restore_env(again, saved)
+    assert (again.params.lift_coef_s2pm2 == 0).all() and torch.equal(again.params.mass_kg, env.params.mass_kg)

@@ -33,10 +33,14 @@ A state's delay comes from the vehicle's own timestamps (workers.flight.driver.V
 from when it arrived: a link that delays every message (a radio's buffer, a congested Wi-Fi; the
 virtual drone's delay_spike) delivers states regularly that are old, which arrival times hide. The
 delay is measured when the loop reads the state, so it includes up to one loop period spent in the
-socket: keep stale_state_s above two periods. "Other messages flowing" means one read more than
+socket: keep stale_state_s above three periods. "Other messages flowing" means one read more than
 stale_state_s / 2 after the last state: a message sent just before the link went quiet (a drop, a
 spike) is read in the poll after the last state's, a period later, and is no sign of a link that
-talks without states (pre-flight refuses a stale_state_s under two periods). While everything is
+talks without states (pre-flight refuses a stale_state_s under three periods, so that half of it
+is a period and a half: the next poll and its jitter). With the other streams slower than
+stale_state_s / 2 (a 1 Hz heartbeat alone) missing states trip link_loss instead, at
+link_timeout_s after the last message, and a link that goes quiet 50-100 ms after a state reads as
+stale_state. While everything is
 silent the trigger is link_loss, at link_timeout_s: a delay spike of d between stale_state_s and
 link_timeout_s is first d of silence, then states d old, stale_state when the first late one is
 read (d + 1 cycle); a longer one is link_loss.
@@ -149,9 +153,9 @@ class Supervisor:
         if not first_call_s <= limit_s:
             problems.append(f"controller: its calls after warm-up take {first_call_s * 1e3:.1f} ms, "
                             f"more than {limit_s * 1e3:.1f} ms (half the period unless safety.max_first_call_s)")
-        if not self.config.stale_state_s >= 2 * period_s:
-            problems.append(f"safety.stale_state_s: {self.config.stale_state_s * 1e3:.0f} ms is under two loop periods "
-                            f"({2 * period_s * 1e3:.0f} ms): a state read a period late would read as stale")
+        if not self.config.stale_state_s >= 3 * period_s:
+            problems.append(f"safety.stale_state_s: {self.config.stale_state_s * 1e3:.0f} ms is under three loop periods "
+                            f"({3 * period_s * 1e3:.0f} ms): a message read a poll late would read as a link without states")
         return problems
 
     def inside(self, p_world_m: np.ndarray) -> bool:
