@@ -183,11 +183,7 @@ def delay_env(config: TrainConfig, delay_s: float) -> RacingConfig:
 def robust_at(state: dict, config: TrainConfig, delays_s: list[float]) -> dict[str, float]:
     """A candidate policy (``policy_only`` of a training checkpoint) flown from the evaluation's 50
     starts at each delay: success rate by delay (``"20ms"``)."""
-    from controllers.rl.policy import ActorCritic
-
-    model = ActorCritic(int(state["model"]["norm.mean"].shape[0]), config.policy)
-    model.load_state_dict(state["model"])
-    policy = model.eval().deterministic()
+    policy = ckpt.policy_of(state, config).deterministic()
     compile_ = config.ppo.compile_env if config.eval.compile is None else config.eval.compile
     return {f"{round(d * 1000)}ms": summarize(evaluate(policy, delay_env(config, d), num_starts=config.eval.num_starts,
                                                        seed=config.eval.seed, stall_timeout_s=config.eval.stall_timeout_s,

@@ -176,9 +176,7 @@ class RandomizationConfig(_Strict):
     @field_validator("battery_initial_soc")
     @classmethod
     def _soc(cls, value: Range | None) -> Range | None:
-        if value is not None and (value.low < 0 or value.high > 1):
-            raise ValueError("states of charge must lie in [0, 1]")
-        return value
+        return _within(value, 0.0, 1.0, "states of charge must lie in [0, 1]")
 
     @field_validator("thrust_scale", "drag_scale", "mass_scale", *SCALED_PARAMS)
     @classmethod
@@ -190,16 +188,19 @@ class RandomizationConfig(_Strict):
     @field_validator("translational_lift_s2pm2")
     @classmethod
     def _lift(cls, value: Range | None) -> Range | None:
-        if value is not None and (value.low < 0 or value.high > 0.01):
-            raise ValueError("translational lift coefficients must lie in [0, 0.01] s^2/m^2")
-        return value
+        return _within(value, 0.0, 0.01, "translational lift coefficients must lie in [0, 0.01] s^2/m^2")
 
     @field_validator("delay_s")
     @classmethod
     def _delay(cls, value: Range | None) -> Range | None:
-        if value is not None and (value.low < 0 or value.high > 0.5):
-            raise ValueError("delays must lie in [0, 0.5] s")
-        return value
+        return _within(value, 0.0, 0.5, "delays must lie in [0, 0.5] s")
+
+
+def _within(value: Range | None, low: float, high: float, message: str) -> Range | None:
+    """``value`` if it lies in [low, high] (or is None), else ValueError(message)."""
+    if value is not None and (value.low < low or value.high > high):
+        raise ValueError(message)
+    return value
 
 
 class InitialStateConfig(_Strict):

@@ -79,10 +79,14 @@ def load_policy(path: str | Path) -> tuple[ActorCritic, TrainConfig]:
     """The trained actor-critic (normaliser included) and its config, in eval mode."""
     state = load(path)
     config = config_of(state)
-    obs_dim = int(state["model"]["norm.mean"].shape[0])
-    model = ActorCritic(obs_dim, config.policy)
+    return policy_of(state, config), config
+
+
+def policy_of(state: dict[str, Any], config: TrainConfig) -> ActorCritic:
+    """The actor-critic of a (policy-only or full) checkpoint's state, in eval mode."""
+    model = ActorCritic(int(state["model"]["norm.mean"].shape[0]), config.policy)
     model.load_state_dict(state["model"])
-    return model.eval(), config
+    return model.eval()
 
 
 def env_state(env: RacingEnv, observation: Tensor) -> dict[str, Any]:
