@@ -22,7 +22,9 @@ evaluation with the lowest mean lap among those with >= 95 % success. The summar
 another model and other actuation delays (``holdout_<model>_*``, ``holdout_delay_<ms>ms_*``), each
 with the nominal parameters otherwise (before 2026-12-21 late evening they kept the training
 randomisation: a "realistic" holdout then also drew thrust, drag and delay from the training ranges).
-Each holdout's ``*_ends`` counts its unfinished races by the gate they were flying to and why
+With ``--set eval.randomize=true`` a holdout on another model keeps the randomisation that model
+accepts (``RacingConfig.on_model``: the nominal model's translational lift is dropped on the realistic
+one, whose rotors have their own). Each holdout's ``*_ends`` counts its unfinished races by the gate they were flying to and why
 (``{"g2 gate_frame": 34}``). ``--kept-delays-s 0.02 0.06`` keeps a faster policy only if it also
 passes 95 % from the evaluation's starts at each of those delays (a line ``candidate_success_by_delay``
 for each candidate; the summary's ``kept_candidates_rejected``), and the lap target counts only for
@@ -51,7 +53,7 @@ import torch
 from benchmarks.context import emit
 from controllers.rl import checkpoint as ckpt
 from controllers.rl.config import EvalConfig, PPOConfig, TrainConfig, training_env
-from controllers.rl.evaluate import evaluate, summarize
+from controllers.rl.evaluate import evaluate, robust, success_by_delay, summarize
 from controllers.rl.export import to_torchscript
 from controllers.rl.ppo import Hooks, IterationReport, train
 from controllers.rl.starts import planned_starts
@@ -173,23 +175,6 @@ def _holdout_fields(prefix: str, holdout) -> dict:  # noqa: ANN001
             f"{prefix}_crash_rate": summary.crash_rate, f"{prefix}_ends": ends}
 
 
-def delay_env(config: TrainConfig, delay_s: float) -> RacingConfig:
-    """The evaluation env at a fixed actuation delay (the training's delay line, nominal parameters)."""
-    env = config.evaluation_env()
-    return env.model_copy(update={"physics": env.physics.model_copy(update={"delay_s": delay_s}),
-                                  "randomize": env.randomize.model_copy(update={"delay_s": None})})
-
-
-def robust_at(state: dict, config: TrainConfig, delays_s: list[float]) -> dict[str, float]:
-    """A candidate policy (``policy_only`` of a training checkpoint) flown from the evaluation's 50
-    starts at each delay: success rate by delay (``"20ms"``)."""
-    policy = ckpt.policy_of(state, config).deterministic()
-    compile_ = config.ppo.compile_env if config.eval.compile is None else config.eval.compile
-    return {f"{round(d * 1000)}ms": summarize(evaluate(policy, delay_env(config, d), num_starts=config.eval.num_starts,
-                                                       seed=config.eval.seed, stall_timeout_s=config.eval.stall_timeout_s,
-                                                       compile=compile_)).success_rate for d in delays_s}
-
-
 def holdouts(policy: torch.nn.Module, config: TrainConfig, args: argparse.Namespace):  # noqa: ANN201
     """The kept policy from ``args.holdout_starts`` fresh race starts: on the evaluation env, then
     on each of ``args.holdout_models`` and at each of ``args.holdout_delays_s``; (summary, fields)."""
@@ -197,10 +182,10 @@ def holdouts(policy: torch.nn.Module, config: TrainConfig, args: argparse.Namesp
     more: dict = {"holdout_ends": ends}
     for model in args.holdout_models:
         more.update(_holdout_fields(f"holdout_{model}", holdout_of(
-            policy, config, config.evaluation_env().model_copy(update={"model": model}), args.holdout_starts)))
+            policy, config, config.evaluation_env().on_model(model), args.holdout_starts)))
     for delay in args.holdout_delays_s:
         more.update(_holdout_fields(f"holdout_delay_{round(delay * 1000)}ms",
-                                    holdout_of(policy, config, delay_env(config, delay), args.holdout_starts)))
+                                    holdout_of(policy, config, config.evaluation_env_at(delay), args.holdout_starts)))
     return holdout, more
 
 
@@ -254,7 +239,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="more holdouts at these actuation delays (e.g. 0.02 0.06)")
     parser.add_argument("--kept-delays-s", nargs="*", type=float, default=[],
                         help="a faster policy is kept only if it also passes 95 %% at each of these delays "
-                             "(the evaluation's starts; e.g. 0.02 0.06, the training range's ends)")
+                             "(the evaluation's starts; e.g. 0.02 0.06, the training range's ends): "
+                             "= --set 'eval.kept_delays_s=[...]'")
     parser.add_argument("--holdout-of", nargs="+", type=Path, default=None, metavar="POLICY",
                         help="train nothing: fly these kept policies' holdouts (with --holdout-models, "
                              "--holdout-delays-s, --lap-target for the ratio) under each one's training config")
@@ -269,6 +255,8 @@ def main(argv: list[str] | None = None) -> int:
                        total_env_steps=args.max_steps, seed=args.seed, threads=args.threads)
     try:
         config = with_overrides(base, args.overrides)
+        if args.kept_delays_s:
+            config = with_overrides(config, [f"eval.kept_delays_s={args.kept_delays_s}"])
         keep = output_path(args.out, args.storage, args.track, args.drone, args.seed)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -292,7 +280,8 @@ def main(argv: list[str] | None = None) -> int:
                     "best_lap_time_s": _clean(e.best_lap_time_s), "gates_passed": e.mean_gates_passed,
                     "train_env_steps_per_s": round(report.env_steps_per_s),
                     "train_gates_per_episode": _clean(report.gates_passed),
-                    "train_crash_reasons": report.crash_reasons}
+                    "train_crash_reasons": report.crash_reasons,
+                    "train_action_std": round(report.action_std, 4)}  # the actor's noise (mean over the 4 axes)
             ratio = lap_ratio(e.mean_lap_time_s, optimal, config.eval.laps) if optimal else None
             if ratio is not None:
                 line["lap_ratio"] = _clean(round(ratio, 4))
@@ -303,11 +292,11 @@ def main(argv: list[str] | None = None) -> int:
             if first_95_s is None and passed:
                 first_95_s = report.elapsed_s
             candidate = None
-            if passed and not e.mean_lap_time_s >= kept_lap_s and args.kept_delays_s:
-                # a faster candidate must pass 95 % at the other delays too (--kept-delays-s)
+            if passed and not e.mean_lap_time_s >= kept_lap_s and config.eval.kept_delays_s:
+                # a faster candidate must pass 95 % at the other delays too (eval.kept_delays_s)
                 candidate = copy.deepcopy(ckpt.policy_only(state()))
-                at = robust_at(candidate, config, args.kept_delays_s)
-                passed = min(at.values()) >= 0.95
+                at = success_by_delay(ckpt.policy_of(candidate, config).deterministic(), config)
+                passed = robust(at)
                 line = {"env_steps": report.env_steps, "candidate_success_by_delay": at, "kept": passed}
                 rejected[0] += not passed
                 emit(line)
@@ -354,8 +343,8 @@ def main(argv: list[str] | None = None) -> int:
         "holdout_crash_rate": holdout.crash_rate if holdout else None,
         **more,
     }
-    if args.kept_delays_s:
-        summary.update(kept_delays_s=args.kept_delays_s, kept_candidates_rejected=rejected[0])
+    if config.eval.kept_delays_s:
+        summary.update(kept_delays_s=config.eval.kept_delays_s, kept_candidates_rejected=rejected[0])
     if optimal is not None:
         summary.update(optimal_first_lap_s=optimal[0], optimal_lap_s=optimal[1], lap_target=args.lap_target,
                        time_to_lap_target_s=first_target_s, kept_mean_lap_time_s=_clean(kept_lap_s),

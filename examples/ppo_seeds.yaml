@@ -9,8 +9,10 @@
 # so that every lap can be set against the limit. One trial at a time on 2 cores (cpus: 2 each):
 # about 5 x 10 minutes of training on the 2-core machine, then a few minutes of evaluation.
 # With train_to_lap the same recipe gave 95 % in 137-197 s, 1.16-1.20 x laps at 40 M steps and
-# 100 % on the realistic model for all five seeds; the best-evaluated policy is the fastest at 40 ms,
-# which for two seeds crashed at 20 ms (BENCHMARKS.md).
+# 100 % on the realistic model and at 20 and 60 ms for all five seeds (BENCHMARKS.md): a better
+# evaluation that passes 95 % becomes a trial's best policy only if it also passes 95 % at 20 and at
+# 60 ms (eval.kept_delays_s, = train_to_lap --kept-delays-s; without it two seeds kept policies that
+# crashed at 20 ms).
 #   python -m platform.submit examples/ppo_seeds.yaml
 #   python -m platform.submit examples/ppo_seeds.yaml --set track=marv_like   # the same on marv_like
 #
@@ -40,6 +42,7 @@ jobs:
         reward: {bodyrate_coef: 0.001, passage_refund: true}
         randomize: {thrust_scale: [0.8, 1.1], drag_scale: [0.5, 2.0], delay_s: [0.02, 0.06],
                     translational_lift_s2pm2: [0.0, 0.0015]}
+      eval: {kept_delays_s: [0.02, 0.06]}
     resources: {cpus: 2}
   - kind: evaluate
     name: seeds

@@ -196,6 +196,15 @@ class RandomizationConfig(_Strict):
         return _within(value, 0.0, 0.5, "delays must lie in [0, 0.5] s")
 
 
+def _inapplicable(model_name: str) -> dict[str, str]:
+    """The randomisation keys that do not apply to a model, each with the parameter it lacks."""
+    from sim.models import MODELS  # late: models import the physics
+
+    fields = set(MODELS.get(model_name).params_type._fields)
+    needed = {key: SCALED_PARAMS.get(key) or (VALUE_PARAMS[key],) for key in (*SCALED_PARAMS, *VALUE_PARAMS)}
+    return {key: next(f for f in names if f not in fields) for key, names in needed.items() if not fields.issuperset(names)}
+
+
 def _within(value: Range | None, low: float, high: float, message: str) -> Range | None:
     """``value`` if it lies in [low, high] (or is None), else ValueError(message)."""
     if value is not None and (value.low < low or value.high > high):
@@ -299,14 +308,18 @@ class RacingConfig(_Strict):
         if self.physics.integrator not in model.integrators:
             raise ValueError(f"model {self.model!r} supports physics.integrator {list(model.integrators)}, "
                              f"not {self.physics.integrator!r}")
-        fields = set(model.params_type._fields)
-        for key in (*SCALED_PARAMS, *VALUE_PARAMS):
-            if getattr(self.randomize, key) is None:
-                continue
-            needed = SCALED_PARAMS.get(key) or (VALUE_PARAMS[key],)
-            if not fields.issuperset(needed):
-                raise ValueError(f"randomize.{key} does not apply to model {self.model!r} (it has no {needed[0]})")
+        for key, missing in _inapplicable(self.model).items():
+            if getattr(self.randomize, key) is not None:
+                raise ValueError(f"randomize.{key} does not apply to model {self.model!r} (it has no {missing})")
         return self
+
+    def on_model(self, model: str) -> RacingConfig:
+        """This config on another model (validated), without the randomisation keys that model lacks:
+        the nominal model's ``translational_lift_s2pm2``, say, on the realistic one, whose BEM rotors
+        have their own lift. For a holdout of a randomised policy on another model."""
+        drop = dict.fromkeys(_inapplicable(model))
+        return RacingConfig.model_validate({**self.model_dump(), "model": model,
+                                            "randomize": {**self.randomize.model_dump(), **drop}})
 
     @property
     def max_delay_s(self) -> float:

@@ -8,7 +8,9 @@ deterministic per-run directory (``<root>/checkpoints/<experiment>/<run>/``), an
 directory already holds one resumes from it, so a restarted trial continues where it stopped.
 Next to it, ``best.pt`` keeps the policy (policy-only) of the best evaluation so far — success
 rate first, then gates passed, then lap time — with that evaluation's metrics: PPO's curve is not
-monotone, and the last policy of a run may be worse than one it had minutes before.
+monotone, and the last policy of a run may be worse than one it had minutes before. With
+``eval.kept_delays_s`` a better evaluation that passes 95 % is kept only if the policy also passes
+95 % at each of those delays (:func:`keep_as_best`).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from torch import Tensor
 
 from controllers.rl import checkpoint as ckpt
 from controllers.rl.config import TrainConfig
+from controllers.rl.evaluate import KEPT_SUCCESS, robust, success_by_delay
 from controllers.rl.ppo import Hooks, IterationReport, TrainResult, train
 from controllers.rl.starts import planned_starts
 from datasets.provenance import CodeVersion, code_version
@@ -82,6 +85,24 @@ def eval_score(metrics: dict[str, Any]) -> tuple[float, float, float]:
             -float(lap) if np.isfinite(lap) else float("-inf"))
 
 
+def keep_as_best(metrics: dict[str, Any], best: dict[str, Any] | None,
+                 at_delays: Callable[[], dict[str, float]] | None) -> dict[str, Any] | None:
+    """The metrics to keep as the run's new best evaluation, or None to keep the old one.
+
+    A better evaluation (:func:`eval_score`) replaces the best; with ``at_delays`` (the success by
+    delay at the config's ``eval.kept_delays_s``: :func:`controllers.rl.evaluate.success_by_delay`)
+    one that passes 95 % must also pass it at each of those delays (asked only then: it flies the
+    policy again), and its success there is kept beside its metrics (``success_20ms``). A better
+    evaluation below 95 % is never checked: until one passes, the best is the most successful so far.
+    """
+    if best is not None and eval_score(metrics) <= eval_score(best):
+        return None
+    if at_delays is None or not metrics["success_rate"] >= KEPT_SUCCESS:
+        return metrics
+    at = at_delays()
+    return {**metrics, **{f"success_{delay}": rate for delay, rate in at.items()}} if robust(at) else None
+
+
 def run_training(
     config: TrainConfig,
     outputs: TrainOutputs,
@@ -131,20 +152,32 @@ def run_training(
         logger.log_episodes(iteration * horizon, eps["env"].numpy(), eps["return"].numpy(), eps["length_steps"].numpy(),
                             outcome, reasons, eps["gates_passed"].numpy(), laps, eps["max_speed_mps"].numpy())
 
+    rejected = 0  # better evaluations not kept: they failed 95 % at one of eval.kept_delays_s
+
     def on_iteration(rep: IterationReport, state: Callable[[], dict[str, Any]]) -> bool:
-        nonlocal best_eval
+        nonlocal best_eval, rejected
         last = rep.env_steps >= config.total_env_steps
         path = None
         snapshot = None
-        if rep.eval is not None and (best_eval is None or eval_score(rep.eval.metrics()) > eval_score(best_eval)):
-            best_eval = rep.eval.metrics()
-            snapshot = state()
-            ckpt.save(best_path, ckpt.policy_only(snapshot) | {"eval": best_eval, "code_version": code})
+        if rep.eval is not None:
+            def at_delays() -> dict[str, float]:
+                nonlocal snapshot
+                snapshot = snapshot or state()
+                return success_by_delay(ckpt.policy_of(snapshot, config).deterministic(), config)
+
+            better = best_eval is None or eval_score(rep.eval.metrics()) > eval_score(best_eval)
+            kept = keep_as_best(rep.eval.metrics(), best_eval, at_delays if config.eval.kept_delays_s else None)
+            rejected += better and kept is None
+            if kept is not None:
+                best_eval = kept
+                snapshot = snapshot or state()
+                ckpt.save(best_path, ckpt.policy_only(snapshot) | {"eval": best_eval, "code_version": code})
         if rep.iteration % outputs.checkpoint_every == 0 or last:
             path = ckpt.save(outputs.checkpoint_dir, (snapshot or state()) | {"code_version": code})
         if report is not None:
             best = {f"best_eval_{k}": v for k, v in best_eval.items()} if best_eval is not None else {}
-            report({**rep.metrics(), **best}, path)
+            extra = {"best_rejected_at_kept_delays": rejected} if config.eval.kept_delays_s else {}
+            report({**rep.metrics(), **best, **extra}, path)
         return False
 
     hooks = Hooks(

@@ -123,6 +123,12 @@ class PPOConfig(_Strict):
     gae_lambda: Annotated[float, Field(ge=0, le=1)] = 0.95
     clip_epsilon: Annotated[float, Field(gt=0)] = 0.2
     entropy_coef: Annotated[float, Field(ge=0)] = 0.0
+    entropy_of: Literal["action", "gaussian"] = "action"
+    """What ``entropy_coef`` pays for. action: torchrl's entropy bonus of the action distribution
+    (for tanh_normal a one-sample estimate that includes the squashing, so it also pays for actions
+    away from their bounds: full throttle costs entropy); gaussian: the pre-tanh Gaussian's entropy in
+    closed form (the sum of its log standard deviations plus a constant), which acts on the action
+    noise alone, never on the mean action."""
     value_coef: Annotated[float, Field(ge=0)] = 0.5
     max_grad_norm: Annotated[float, Field(gt=0)] = 5.0
     normalize_advantage: bool = True
@@ -161,6 +167,14 @@ class EvalConfig(_Strict):
     success rate) and robustness is measured apart, on the models and delays one names (a policy
     trained with a randomised delay is then evaluated at the nominal one, on the training env's
     delay line, so the training's compiled step serves the evaluations)."""
+    kept_delays_s: list[Annotated[float, Field(ge=0, le=0.5)]] = []
+    """Actuation delays (s) at which a policy must also pass 95 % from the evaluation's starts
+    before it is kept as the run's best (``workers.train``'s best.pt, ``benchmarks.train_to_lap``'s
+    kept policy), e.g. [0.02, 0.06], a randomised delay range's ends: the fastest policy at the
+    nominal delay may be one that crashes at the range's ends (BENCHMARKS.md, "Translational lift").
+    Checked only for an evaluation that passes 95 % and would replace the best (~0.7 s a delay at
+    50 starts); a delay beyond the training env's delay line costs a compile of its own. Empty: the
+    evaluation alone decides."""
 
 
 class BlockLogging(_Strict):
@@ -200,6 +214,18 @@ class TrainConfig(_Strict):
                 ),
             }
         )
+
+    def evaluation_env_at(self, delay_s: float) -> RacingConfig:
+        """:meth:`evaluation_env` at a fixed actuation delay, on the training env's delay line (so its
+        compiled step serves delays up to the training's largest), no delay drawn."""
+        env = self.evaluation_env()
+        return env.model_copy(update={"physics": env.physics.model_copy(update={"delay_s": delay_s}),
+                                      "randomize": env.randomize.model_copy(update={"delay_s": None})})
+
+    @property
+    def eval_compile(self) -> bool:
+        """Whether evaluations torch.compile their env (``eval.compile``, else as the training env)."""
+        return self.ppo.compile_env if self.eval.compile is None else self.eval.compile
 
     @property
     def batch_size(self) -> int:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from tensordict import TensorDict
@@ -21,6 +21,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from sim.config import RacingConfig
 from sim.env import RacingEnv
 from sim.task import CrashReason
+
+if TYPE_CHECKING:
+    from controllers.rl.config import TrainConfig
 
 
 @dataclass(frozen=True)
@@ -132,3 +135,22 @@ def summarize(results: list[RolloutResult]) -> EvalSummary:
         mean_gates_passed=sum(r.gates_passed for r in results) / n if n else nan,
         crash_rate=sum(r.crash_reason not in ("none", "timeout", "stalled") for r in results) / n if n else nan,
     )
+
+
+KEPT_SUCCESS = 0.95
+"""The success rate a policy needs at each of ``eval.kept_delays_s`` to be kept (the issue's bar)."""
+
+
+def success_by_delay(policy: nn.Module, config: TrainConfig, delays_s: list[float] | None = None) -> dict[str, float]:
+    """``policy`` flown from the evaluation's starts (``config.eval``: the same seeded starts as the
+    evaluations during training) at each actuation delay, by default ``config.eval.kept_delays_s``:
+    the success rate by delay, keyed ``"20ms"``."""
+    delays = config.eval.kept_delays_s if delays_s is None else delays_s
+    return {f"{round(d * 1000)}ms": summarize(evaluate(policy, config.evaluation_env_at(d), num_starts=config.eval.num_starts,
+                                                       seed=config.eval.seed, stall_timeout_s=config.eval.stall_timeout_s,
+                                                       compile=config.eval_compile)).success_rate for d in delays}
+
+
+def robust(success: dict[str, float]) -> bool:
+    """Whether every delay of :func:`success_by_delay`'s answer passes :data:`KEPT_SUCCESS`."""
+    return all(rate >= KEPT_SUCCESS for rate in success.values())

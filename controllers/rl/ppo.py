@@ -127,7 +127,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         model.actor,
         model.critic,
         clip_epsilon=ppo.clip_epsilon,
-        entropy_bonus=ppo.entropy_coef > 0,
+        entropy_bonus=ppo.entropy_coef > 0 and ppo.entropy_of == "action",
         entropy_coeff=ppo.entropy_coef,
         critic_coeff=ppo.value_coef,
         loss_critic_type="l2",
@@ -302,6 +302,8 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                 loss = loss + losses["loss_objective"]
                 if "loss_entropy" in losses.keys():
                     loss = loss + losses["loss_entropy"]
+                elif ppo.entropy_coef > 0:  # entropy_of: gaussian, the pre-tanh noise's (no constant)
+                    loss = loss - ppo.entropy_coef * model.actor_net.log_std.sum()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             # clipped apart: the critic's large value errors must not shrink the actor's step
@@ -324,7 +326,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         if iteration % config.eval.every_iterations == 0 or env_steps >= config.total_env_steps:
             summary = summarize(evaluate(model.deterministic(), eval_env_config, num_starts=config.eval.num_starts,
                                          seed=config.eval.seed, stall_timeout_s=config.eval.stall_timeout_s,
-                                         compile=ppo.compile_env if config.eval.compile is None else config.eval.compile))
+                                         compile=config.eval_compile))
         report = _report(iteration, env_steps, elapsed_before_s + time.perf_counter() - started,
                          n * horizon / iter_s, collected - iter_start, updated - collected, lr, float(reward_buf.mean()), eps, lap_times, {**{k: v / max(1, done_updates) for k, v in sums.items()}, "updates_done_fraction": done_updates / updates},
                          summary)

@@ -225,6 +225,20 @@ def test_config_rejects_keys_and_integrators_the_model_lacks():
         RacingConfig(model="nominal", randomize={"translational_lift_s2pm2": [-1e-3, 1e-3]})
 
 
+def test_a_randomised_config_moves_to_another_model_without_the_keys_it_lacks():
+    nominal = RacingConfig(model="nominal", randomize={"translational_lift_s2pm2": [0.0, 1e-3], "drag_scale": [0.5, 2.0],
+                                                       "delay_s": [0.02, 0.06]})
+    realistic = nominal.on_model("realistic")
+    assert realistic.model == "realistic" and realistic.randomize.translational_lift_s2pm2 is None
+    assert realistic.randomize.drag_scale == nominal.randomize.drag_scale and realistic.randomize.delay_s == nominal.randomize.delay_s
+    worn = RacingConfig(model="realistic", randomize={"battery_initial_soc": [0.3, 0.9], "thrust_scale": [0.9, 1.1]})
+    assert worn.on_model("nominal").randomize.battery_initial_soc is None
+    assert worn.on_model("nominal").randomize.thrust_scale == worn.randomize.thrust_scale
+    assert worn.on_model("realistic") == worn  # nothing to drop
+    with pytest.raises((BadInputError, ValueError, KeyError), match="nope"):
+        nominal.on_model("nope")
+
+
 @pytest.mark.slow
 def test_the_step_traces_whole_for_torch_compile():
     """No graph breaks (fullgraph), no host syncs: what RacingEnv(compile=True) needs (Dynamo only here)."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -346,6 +348,24 @@ def test_evaluations_fly_the_nominal_parameters_unless_asked_for_the_randomisati
     assert nominal.initial_state.race_start_weight == 1.0 and nominal.initial_state.segment_weight == 0.0
     kept = config.model_copy(update={"eval": config.eval.model_copy(update={"randomize": True})}).evaluation_env()
     assert kept.randomize == randomised.randomize
+    at = config.evaluation_env_at(0.02)  # eval.kept_delays_s and the delay holdouts fly this
+    assert at.physics.delay_s == 0.02 and at.randomize.delay_s is None and at.max_delay_s == 0.06
+    assert at.model_copy(update={"physics": nominal.physics}) == nominal
+
+
+def test_a_gaussian_entropy_bonus_widens_the_action_noise_and_nothing_else_pays_for_it():
+    """entropy_of: gaussian pays for the pre-tanh noise alone: a large bonus raises the log std
+    at every update; without a bonus the same run's std does not grow that far."""
+    from controllers.rl.ppo import train
+
+    common = {"ppo.critic_warmup_iterations": 0, "ppo.epochs": 4, "ppo.minibatches": 4, "ppo.target_kl": None,
+              "policy.init_log_std": -1.0, "total_env_steps": 64 * 8 * 4}  # 64 Adam steps of ~1e-3 each
+    widened = train(tiny_config(**common, **{"ppo.entropy_coef": 1.0, "ppo.entropy_of": "gaussian"}))
+    plain = train(tiny_config(**common))
+    stds = [r.action_std for r in widened.reports]
+    assert all(b > a for a, b in zip([math.exp(-1.0), *stds], stds, strict=False)), stds
+    assert stds[-1] > math.exp(-1.0 + 0.03) and stds[-1] > plain.reports[-1].action_std + 0.01, (stds, plain.reports[-1].action_std)
+    assert all("entropy" not in r.losses for r in widened.reports)  # torchrl's bonus is off
 
 
 def test_a_longer_delay_line_flies_the_same_flight():

@@ -116,8 +116,9 @@ def test_holdout_of_flies_a_kept_policy_on_the_nominal_parameters_and_the_named_
 
 
 def test_a_candidate_for_the_kept_policy_is_flown_at_each_delay():
-    from benchmarks.train_to_lap import robust_at
+    from controllers.rl import checkpoint as ckpt
     from controllers.rl.config import EvalConfig, PPOConfig, TrainConfig, training_env
+    from controllers.rl.evaluate import robust, success_by_delay
     from controllers.rl.policy import ActorCritic
     from sim.config import RacingConfig
     from sim.env import RacingEnv
@@ -129,5 +130,9 @@ def test_a_candidate_for_the_kept_policy_is_flown_at_each_delay():
                          eval=EvalConfig(num_starts=2, max_time_s=0.3))
     obs_dim = RacingEnv(config.env, num_envs=1, seed=0).reset().shape[-1]
     state = {"model": ActorCritic(obs_dim, config.policy).state_dict()}
-    at = robust_at(state, config, [0.02, 0.06])
+    policy = ckpt.policy_of(state, config).deterministic()
+    at = success_by_delay(policy, config, [0.02, 0.06])
     assert list(at) == ["20ms", "60ms"] and all(rate == 0.0 for rate in at.values()), at  # untrained: no race finished
+    assert not robust(at) and robust({"20ms": 0.95, "60ms": 1.0}) and not robust({"20ms": 0.94})
+    kept = config.model_copy(update={"eval": config.eval.model_copy(update={"kept_delays_s": [0.03]})})
+    assert list(success_by_delay(policy, kept)) == ["30ms"]  # the config's delays by default

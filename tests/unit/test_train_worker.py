@@ -71,3 +71,36 @@ def test_eval_score_orders_success_then_gates_then_lap_time():
     assert score(0.9, 3, 10.0) > score(0.8, 14, 9.0)
     assert score(0.0, 4, float("nan")) > score(0.0, 3, float("nan"))
     assert score(1.0, 14, 9.5) > score(1.0, 14, 9.7) > score(1.0, 14, float("nan"))
+
+
+def test_a_better_evaluation_is_kept_only_if_it_passes_at_the_kept_delays():
+    from workers.train import keep_as_best
+
+    def ev(success, lap):
+        return {"success_rate": success, "mean_gates_passed": 14 * success, "mean_lap_time_s": lap}
+
+    asked = []
+
+    def at(rates):
+        def fly():
+            asked.append(rates)
+            return rates
+        return fly
+
+    assert keep_as_best(ev(0.5, 9.0), None, at({"20ms": 0.0})) == ev(0.5, 9.0) and asked == []  # below 95 %: not asked
+    assert keep_as_best(ev(0.4, 9.0), ev(0.5, 9.0), at({"20ms": 1.0})) is None and asked == []  # not better: not asked
+    assert keep_as_best(ev(1.0, 6.0), ev(0.5, 9.0), at({"20ms": 1.0, "60ms": 0.9})) is None  # fails at 60 ms
+    kept = keep_as_best(ev(1.0, 6.0), ev(0.5, 9.0), at({"20ms": 1.0, "60ms": 0.95}))
+    assert kept == {**ev(1.0, 6.0), "success_20ms": 1.0, "success_60ms": 0.95}
+    assert keep_as_best(ev(1.0, 5.9), kept, at({"20ms": 0.0})) is None  # faster, but crashes at 20 ms
+    assert keep_as_best(ev(1.0, 5.9), kept, None) == ev(1.0, 5.9)  # no kept delays: the evaluation decides
+    assert len(asked) == 3
+
+
+def test_run_training_with_kept_delays_reports_what_it_rejected(tmp_path):
+    outputs = TrainOutputs(tmp_path, "exp-train", "trial-3", checkpoint_every=1)
+    reported = []
+    config = tiny_config(**{"eval.every_iterations": 1, "eval.kept_delays_s": [0.02, 0.06], "total_env_steps": 64 * 8 * 2})
+    run_training(config, outputs, report=lambda metrics, path: reported.append(metrics), log=False)
+    assert [m["best_rejected_at_kept_delays"] for m in reported] == [0, 0]  # an untrained policy passes nothing
+    assert best_policy(outputs) is not None  # the most successful so far, unchecked below 95 %
