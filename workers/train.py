@@ -160,14 +160,14 @@ def run_training(
         path = None
         snapshot = None
         if rep.eval is not None:
-            def at_delays() -> dict[str, float]:
-                nonlocal snapshot
+            def at_delays() -> dict[str, float]:  # asked only for a better evaluation that passes 95 %
+                nonlocal snapshot, rejected
                 snapshot = snapshot or state()
-                return success_by_delay(ckpt.policy_of(snapshot, config).deterministic(), config)
+                at = success_by_delay(ckpt.policy_of(snapshot, config).deterministic(), config)
+                rejected += not robust(at)
+                return at
 
-            better = best_eval is None or eval_score(rep.eval.metrics()) > eval_score(best_eval)
             kept = keep_as_best(rep.eval.metrics(), best_eval, at_delays if config.eval.kept_delays_s else None)
-            rejected += better and kept is None
             if kept is not None:
                 best_eval = kept
                 snapshot = snapshot or state()
