@@ -177,6 +177,26 @@ class EvalConfig(_Strict):
     evaluation alone decides."""
 
 
+class ImitationConfig(_Strict):
+    """Imitation of the time-optimal plan beside PPO's loss (off by default: ``coef`` 0).
+
+    Each PPO minibatch adds ``coef(steps) * mean |tanh(loc(o)) - a_plan|^2`` over the plan's states
+    sampled at the control rate, the label being the plan's command ``delay_s`` later (the command
+    the plan needs applied at that instant arrives that late), mapped to an action. ``coef`` falls
+    linearly to 0 at ``until_env_steps``: the policy is pulled towards the plan's manoeuvres early
+    (the split-S's dive before the upper gate, which PPO does not find from its own line) and
+    optimises the gate-progress reward alone afterwards (demonstration-augmented policy gradient).
+    """
+
+    coef: Annotated[float, Field(ge=0)] = 0.0
+    reference: str = "planned"
+    """A planned reference (.npz, controllers/oc/reference.py's layout) or ``planned``: the env's
+    time-optimal plan, planned once and cached (controllers.rl.starts)."""
+    until_env_steps: Annotated[int, Field(ge=1)] = 20_000_000
+    delay_s: Annotated[float, Field(ge=0, le=0.5)] | None = None
+    """The delay the labels anticipate; None: the env's nominal actuation delay (physics.delay_s)."""
+
+
 class BlockLogging(_Strict):
     """What the training loop hands to its batch logger (datasets writes it; see workers.train)."""
 
@@ -193,6 +213,7 @@ class TrainConfig(_Strict):
     ppo: PPOConfig = PPOConfig()
     eval: EvalConfig = EvalConfig()
     logging: BlockLogging = BlockLogging()
+    imitation: ImitationConfig = ImitationConfig()
     total_env_steps: Annotated[int, Field(ge=1)] = 20_000_000
     seed: int = 0
     threads: Annotated[int, Field(ge=0)] = 0

@@ -34,6 +34,7 @@ from controllers.rl.config import TrainConfig
 from controllers.rl.evaluate import EvalSummary, evaluate, summarize
 from controllers.rl.policy import ActorCritic, autocast
 from controllers.rl.rewards import make_reward
+from controllers.rl.imitation import PlanImitation
 from controllers.rl.starts import planned_starts
 from sim import task
 from sim.env import RacingEnv
@@ -114,6 +115,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
     # -- environment and objective ------------------------------------------------------------------
     env = RacingEnv(config.env, num_envs=n, seed=config.seed, compile=ppo.compile_env)
     objective = make_reward(config.objective, env)
+    imitation = PlanImitation.from_env(config.imitation, env) if config.imitation.coef > 0 else None
     obs = env.reset()
     objective.reset(None, env)
     zeros = torch.zeros(n, 3)
@@ -304,6 +306,12 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                     loss = loss + losses["loss_entropy"]
                 elif ppo.entropy_coef > 0:  # entropy_of: gaussian, the pre-tanh noise's (no constant)
                     loss = loss - ppo.entropy_coef * model.actor_net.log_std.sum()
+                weight = imitation.weight(env_steps) if imitation is not None else 0.0
+                if weight > 0:  # the plan's actions at its states (TrainConfig.imitation)
+                    with autocast(ppo.precision):
+                        imitation_loss = imitation.loss(model.actor_net)
+                    loss = loss + weight * imitation_loss
+                    sums["loss_imitation"] = sums.get("loss_imitation", 0.0) + float(imitation_loss.detach())
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             # clipped apart: the critic's large value errors must not shrink the actor's step
