@@ -116,7 +116,7 @@ def run_training(
     ``resume``: a checkpoint to continue from; by default the run's own latest checkpoint, if any.
     """
     resume = resume if resume is not None else latest_checkpoint(outputs)
-    config = planned_starts(config, Path(outputs.storage_root) / "references")  # reference starts: the plan's file
+    config = planned_starts(config, Path(outputs.storage_root) / "references")  # reference starts, imitation: the plan's file
     logger = None
     if log:
         policy = TrainingLogPolicy(blocks=config.logging.blocks, every_k=config.logging.every_k,
