@@ -32,9 +32,9 @@ from torchrl.objectives.value import GAE
 from controllers.rl import checkpoint as ckpt
 from controllers.rl.config import TrainConfig
 from controllers.rl.evaluate import EvalSummary, evaluate, summarize
+from controllers.rl.imitation import PlanImitation
 from controllers.rl.policy import ActorCritic, autocast
 from controllers.rl.rewards import make_reward
-from controllers.rl.imitation import PlanImitation
 from controllers.rl.starts import planned_starts
 from sim import task
 from sim.env import RacingEnv
