@@ -55,8 +55,8 @@ from controllers.rl import checkpoint as ckpt
 from controllers.rl.config import EvalConfig, PPOConfig, TrainConfig, training_env
 from controllers.rl.evaluate import evaluate, robust, success_by_delay, summarize
 from controllers.rl.export import to_torchscript
+from controllers.rl.plans import resolve_plans
 from controllers.rl.ppo import Hooks, IterationReport, train
-from controllers.rl.starts import planned_starts
 from sim.config import RacingConfig
 from sim.track import load_track
 
@@ -262,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines go to stdout, among the JSON
-    config = planned_starts(config, references_dir(args))  # reference starts (--set env.initial_state.reference=planned)
+    config = resolve_plans(config, references_dir(args))  # reference starts, imitation (--set imitation.coef=1.0): the plan's file
     optimal = optimal_laps(args, config) if args.lap_target is not None else None
     first_lap_s: float | None = None
     first_95_s: float | None = None

@@ -227,7 +227,7 @@ class InitialStateConfig(_Strict):
     gate it flies to next: the episode starts on the optimal line, anywhere along the lap."""
     reference: str | None = None
     """The planned reference of reference starts: a file in controllers/oc/reference.py's layout
-    (.npz), or ``planned``: the env's time-optimal plan, which the trainer (controllers.rl.starts)
+    (.npz), or ``planned``: the env's time-optimal plan, which the trainer (controllers.rl.plans)
     plans once, caches and puts in its place before the env is built."""
     reference_noise_m: NonNegative = 0.2
     """Half-width of the uniform position noise of reference starts, per axis."""

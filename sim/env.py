@@ -114,7 +114,7 @@ class RacingEnv:
         if init.reference_weight > 0:
             if init.reference == "planned":
                 raise BadInputError("initial_state.reference 'planned' is resolved to the plan's file by the trainer "
-                                    "(controllers.rl.starts.planned_starts) before the env is built; give an .npz file here",
+                                    "(controllers.rl.plans.resolve_plans) before the env is built; give an .npz file here",
                                     where="initial_state.reference")
             self.reference_starts = ReferenceStarts.from_file(
                 init.reference, self.track, dtype=dtype, device=self.device, noise_m=init.reference_noise_m,

@@ -28,8 +28,8 @@ from torch import Tensor
 from controllers.rl import checkpoint as ckpt
 from controllers.rl.config import TrainConfig
 from controllers.rl.evaluate import KEPT_SUCCESS, robust, success_by_delay
+from controllers.rl.plans import resolve_plans
 from controllers.rl.ppo import Hooks, IterationReport, TrainResult, train
-from controllers.rl.starts import planned_starts
 from datasets.provenance import CodeVersion, code_version
 from datasets.training_log import TrainingLogger, TrainingLogPolicy
 from datasets.writer import RolloutInfo, rollout_path
@@ -116,7 +116,7 @@ def run_training(
     ``resume``: a checkpoint to continue from; by default the run's own latest checkpoint, if any.
     """
     resume = resume if resume is not None else latest_checkpoint(outputs)
-    config = planned_starts(config, Path(outputs.storage_root) / "references")  # reference starts, imitation: the plan's file
+    config = resolve_plans(config, Path(outputs.storage_root) / "references")  # reference starts, imitation: the plan's file
     logger = None
     if log:
         policy = TrainingLogPolicy(blocks=config.logging.blocks, every_k=config.logging.every_k,

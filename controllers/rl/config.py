@@ -191,7 +191,7 @@ class ImitationConfig(_Strict):
     coef: Annotated[float, Field(ge=0)] = 0.0
     reference: str = "planned"
     """A planned reference (.npz, controllers/oc/reference.py's layout) or ``planned``: the env's
-    time-optimal plan, planned once and cached (controllers.rl.starts)."""
+    time-optimal plan, planned once and cached (controllers.rl.plans)."""
     until_env_steps: Annotated[int, Field(ge=1)] = 20_000_000
     delay_s: Annotated[float, Field(ge=0, le=0.5)] | None = None
     """The delay the labels anticipate; None: the env's nominal actuation delay (physics.delay_s)."""

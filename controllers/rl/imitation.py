@@ -73,20 +73,16 @@ def plan_samples(path: str | Path, env: RacingEnv, delay_s: float) -> tuple[Tens
     _, previous = plan.sample(np.maximum(t - dt, 0.0) + delay_s)  # the action sent one step before
     next_gate = np.searchsorted(t_pass, t, side="right") % g
 
-    dtype, device = env.dtype, env.device
-    params = env.nominal_params
-
-    def tensor(a: np.ndarray) -> Tensor:
-        return torch.as_tensor(a, dtype=dtype, device=device)
+    dtype, device, m = env.dtype, env.device, t.size
+    params = env.model.make_params(env.drone, m, delay_s=delay_s, device=device, dtype=dtype)  # one row a sample
 
     def as_action(c: np.ndarray) -> Tensor:
-        collective = tensor(c[:, :1]) / params.collective_max_mps2[0] * 2 - 1
-        rates = tensor(c[:, 1:]) / params.rate_limit_radps[0]
-        return torch.cat((collective, rates), -1).clamp(-LABEL_BOUND, LABEL_BOUND)
+        command = torch.as_tensor(c, dtype=dtype, device=device)
+        return task.command_to_action(params, command).clamp(-LABEL_BOUND, LABEL_BOUND)
 
-    xs = tensor(x)
+    xs = torch.as_tensor(x, dtype=dtype, device=device)
     quad = QuadState(xs[:, 0:3], xs[:, 3:6], xs[:, 6:10], xs[:, 10:13], xs[:, 13:17],
-                     torch.zeros(t.size, 1, 4, dtype=dtype, device=device))
+                     torch.zeros(m, 1, 4, dtype=dtype, device=device))
     rules = env.rules
     obs = task.observe(rules.track, quad, torch.as_tensor(next_gate, device=device), extras=rules.observation_extras,
                        last_action=as_action(previous), frame=rules.observation_frame)

@@ -33,9 +33,9 @@ from controllers.rl import checkpoint as ckpt
 from controllers.rl.config import TrainConfig
 from controllers.rl.evaluate import EvalSummary, evaluate, summarize
 from controllers.rl.imitation import PlanImitation
+from controllers.rl.plans import resolve_plans
 from controllers.rl.policy import ActorCritic, autocast
 from controllers.rl.rewards import make_reward
-from controllers.rl.starts import planned_starts
 from sim import task
 from sim.env import RacingEnv
 from sim.quadrotor import hover_state
@@ -105,7 +105,7 @@ class TrainResult:
 def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path | dict | None = None) -> TrainResult:
     """Train a PPO policy; returns the model and every iteration's report."""
     hooks = hooks or Hooks()
-    config = planned_starts(config)  # reference starts on the plan: its file (callers with a storage root resolve first)
+    config = resolve_plans(config)  # reference starts, imitation: the plan's file (callers with a storage root resolve first)
     if config.threads:
         torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)

@@ -117,15 +117,15 @@ def test_training_with_imitation_reports_its_loss_and_pulls_the_policy_towards_t
 
 def test_the_trainer_resolves_planned_imitation_to_the_cached_plan(tmp_path):
     from controllers.oc.planner import PlannerConfig, reference_path
-    from controllers.rl.starts import planned_starts
+    from controllers.rl.plans import resolve_plans
     from sim.drone import load_drone
     from sim.track import load_track
 
     path = reference_path(load_track("split_s"), load_drone("race_4s"), PlannerConfig(), tmp_path)
     straight_reference().save(path)  # as if planned before: the cache is read, nothing is planned
     config = TrainConfig(imitation={"coef": 1.0})
-    resolved = planned_starts(config, tmp_path)
+    resolved = resolve_plans(config, tmp_path)
     assert resolved.imitation.reference == str(path.resolve())
     assert resolved.env.initial_state == config.env.initial_state  # no reference starts asked for
     off = TrainConfig()  # coef 0: no plan
-    assert planned_starts(off, tmp_path / "empty") == off and not (tmp_path / "empty").exists()
+    assert resolve_plans(off, tmp_path / "empty") == off and not (tmp_path / "empty").exists()

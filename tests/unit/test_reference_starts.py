@@ -123,17 +123,17 @@ def test_bad_reference_starts_are_refused_naming_the_field(tmp_path, reference_f
 def test_the_trainer_resolves_planned_to_the_cached_plan_and_evaluations_fly_race_starts(tmp_path):
     from controllers.oc.planner import PlannerConfig, reference_path
     from controllers.rl.config import TrainConfig
-    from controllers.rl.starts import planned_starts
+    from controllers.rl.plans import resolve_plans
     from sim.drone import load_drone
 
     path = reference_path(load_track("split_s"), load_drone("race_4s"), PlannerConfig(), tmp_path)
     straight_reference().save(path)  # as if planned before: the cache is read, nothing is planned
     config = TrainConfig(env={"track": "split_s", "initial_state": {"reference_weight": 1.0, "reference": "planned"}})
-    resolved = planned_starts(config, tmp_path)
+    resolved = resolve_plans(config, tmp_path)
     assert resolved.env.initial_state.reference == str(path.resolve())
-    assert planned_starts(resolved, tmp_path) == resolved  # a file stays as it is
+    assert resolve_plans(resolved, tmp_path) == resolved  # a file stays as it is
     unused = TrainConfig(env={"track": "split_s", "initial_state": {"reference": "planned"}})  # weight 0: no plan
-    assert planned_starts(unused, tmp_path / "empty") == unused and not (tmp_path / "empty").exists()
+    assert resolve_plans(unused, tmp_path / "empty") == unused and not (tmp_path / "empty").exists()
     RacingEnv(resolved.env, num_envs=4, seed=0).reset()
     evaluation = resolved.evaluation_env().initial_state
     assert evaluation.reference_weight == 0.0 and evaluation.race_start_weight == 1.0

@@ -14,7 +14,7 @@ from pathlib import Path
 from controllers.rl.config import TrainConfig
 
 
-def planned_starts(config: TrainConfig, references_dir: str | Path | None = None) -> TrainConfig:
+def resolve_plans(config: TrainConfig, references_dir: str | Path | None = None) -> TrainConfig:
     """``config`` with ``planned`` replaced by the file of the env's time-optimal plan (planned now if
     it is not cached under ``references_dir``, by default the MPCs' ``runs/references``; ~1-2 minutes
     once) where a plan is used: reference starts (``env.initial_state.reference`` with
