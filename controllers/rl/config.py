@@ -129,6 +129,12 @@ class PPOConfig(_Strict):
     away from their bounds: full throttle costs entropy); gaussian: the pre-tanh Gaussian's entropy in
     closed form (the sum of its log standard deviations plus a constant), which acts on the action
     noise alone, never on the mean action."""
+    entropy_final_fraction: Annotated[float, Field(ge=0, le=1)] = 1.0
+    """The entropy coefficient falls linearly from entropy_coef to entropy_final_fraction x
+    entropy_coef at ``entropy_until_env_steps`` and stays there (1: constant): a bonus that keeps
+    the noise wide while PPO explores, then lets it narrow so the line can tighten."""
+    entropy_until_env_steps: Annotated[int, Field(ge=1)] | None = None
+    """Where the entropy coefficient's decay ends; None: at total_env_steps (as the learning rate's)."""
     value_coef: Annotated[float, Field(ge=0)] = 0.5
     max_grad_norm: Annotated[float, Field(gt=0)] = 5.0
     normalize_advantage: bool = True

@@ -191,6 +191,11 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
             "sample_rng": sample_generator.get_state(),
         }
 
+    def entropy_coef(steps: int) -> float:
+        """ppo.entropy_coef decayed linearly to entropy_final_fraction of it at entropy_until_env_steps."""
+        frac = min(1.0, steps / (ppo.entropy_until_env_steps or config.total_env_steps))
+        return ppo.entropy_coef * (1.0 - (1.0 - ppo.entropy_final_fraction) * frac)
+
     shape = (horizon, n)
     while env_steps < config.total_env_steps:
         iter_start = time.perf_counter()
@@ -302,10 +307,10 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
             done_updates += 1
             if training_actor:
                 loss = loss + losses["loss_objective"]
-                if "loss_entropy" in losses.keys():
-                    loss = loss + losses["loss_entropy"]
+                if "loss_entropy" in losses.keys():  # -entropy_coef x entropy: scaled to the schedule
+                    loss = loss + losses["loss_entropy"] * (entropy_coef(env_steps) / ppo.entropy_coef)
                 elif ppo.entropy_coef > 0:  # entropy_of: gaussian, the pre-tanh noise's (no constant)
-                    loss = loss - ppo.entropy_coef * model.actor_net.log_std.sum()
+                    loss = loss - entropy_coef(env_steps) * model.actor_net.log_std.sum()
                 weight = imitation.weight(env_steps) if imitation is not None else 0.0
                 if weight > 0:  # the plan's actions at its states (TrainConfig.imitation)
                     with autocast(ppo.precision):
@@ -336,7 +341,8 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                                          seed=config.eval.seed, stall_timeout_s=config.eval.stall_timeout_s,
                                          compile=config.eval_compile))
         report = _report(iteration, env_steps, elapsed_before_s + time.perf_counter() - started,
-                         n * horizon / iter_s, collected - iter_start, updated - collected, lr, float(reward_buf.mean()), eps, lap_times, {**{k: v / max(1, done_updates) for k, v in sums.items()}, "updates_done_fraction": done_updates / updates},
+                         n * horizon / iter_s, collected - iter_start, updated - collected, lr, float(reward_buf.mean()), eps, lap_times, {**{k: v / max(1, done_updates) for k, v in sums.items()}, "updates_done_fraction": done_updates / updates,
+                          **({"entropy_coef": entropy_coef(env_steps)} if ppo.entropy_coef > 0 else {})},
                          summary)
         report.action_std = float(model.actor_net.log_std.detach().exp().mean())
         result.reports.append(report)
