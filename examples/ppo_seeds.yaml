@@ -13,6 +13,9 @@
 # evaluation that passes 95 % becomes a trial's best policy only if it also passes 95 % at 20 and at
 # 60 ms (eval.kept_delays_s, = train_to_lap --kept-delays-s; without it two seeds kept policies that
 # crashed at 20 ms).
+# The kept policy's recipe (BENCHMARKS.md "One epoch of 32 minibatches", 30 minutes a seed): set
+# total_steps to 150_000_000, the lift range to [0.0, 0.0025] and add
+# ppo: {epochs: 1, minibatches: 32, entropy_coef: 0.005, entropy_of: gaussian} under config.
 #   python -m platform.submit examples/ppo_seeds.yaml
 #   python -m platform.submit examples/ppo_seeds.yaml --set track=marv_like   # the same on marv_like
 #
