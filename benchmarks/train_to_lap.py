@@ -284,6 +284,8 @@ def main(argv: list[str] | None = None) -> int:
                     "train_action_std": round(report.action_std, 4)}  # the actor's noise (mean over the 4 axes)
             if "loss_imitation" in report.losses:  # the plan's imitation term (TrainConfig.imitation)
                 line["train_imitation_loss"] = round(report.losses["loss_imitation"], 4)
+            if "updates_done_fraction" in report.losses:  # < 1: the KL guard (ppo.target_kl) cut the update short
+                line["train_updates_done_fraction"] = round(report.losses["updates_done_fraction"], 3)
             if "entropy_coef" in report.losses:  # the bonus's coefficient now (ppo.entropy_final_fraction)
                 line["train_entropy_coef"] = round(report.losses["entropy_coef"], 6)
             ratio = lap_ratio(e.mean_lap_time_s, optimal, config.eval.laps) if optimal else None

@@ -78,6 +78,8 @@ def test_a_tiny_benchmark_run_writes_its_policy_under_the_storage_root(tmp_path)
                           env={**os.environ, "RACING_STORAGE": str(tmp_path)})
     assert done.returncode == 0, done.stdout + done.stderr
     summary = json.loads(done.stdout.splitlines()[-1])
+    evaluations = [json.loads(x) for x in done.stdout.splitlines()[:-1] if x.startswith('{"elapsed_s"')]
+    assert evaluations and all(0.0 < e["train_updates_done_fraction"] <= 1.0 for e in evaluations), evaluations
     assert summary["checkpoint"] is not None and Path(summary["checkpoint"]).is_relative_to(tmp_path)
     assert Path(summary["checkpoint"]).is_file()
     assert hashlib.sha256(kept.read_bytes()).hexdigest() == before
