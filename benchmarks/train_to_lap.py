@@ -286,8 +286,8 @@ def main(argv: list[str] | None = None) -> int:
                 line["train_imitation_loss"] = round(report.losses["loss_imitation"], 4)
             if "updates_done_fraction" in report.losses:  # < 1: the KL guard (ppo.target_kl) cut the update short
                 line["train_updates_done_fraction"] = round(report.losses["updates_done_fraction"], 3)
-            if "entropy_coef" in report.losses:  # the bonus's coefficient now (ppo.entropy_final_fraction)
-                line["train_entropy_coef"] = round(report.losses["entropy_coef"], 6)
+            if config.ppo.entropy_coef > 0:  # the bonus's coefficient now (ppo.entropy_final_fraction)
+                line["train_entropy_coef"] = round(report.entropy_coef, 6)
             ratio = lap_ratio(e.mean_lap_time_s, optimal, config.eval.laps) if optimal else None
             if ratio is not None:
                 line["lap_ratio"] = _clean(round(ratio, 4))

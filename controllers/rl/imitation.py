@@ -22,6 +22,7 @@ from torch import Tensor
 
 from controllers.oc.reference import Reference
 from controllers.rl.config import ImitationConfig
+from controllers.rl.schedule import linear_decay
 from sim import task
 from sim.env import RacingEnv
 from sim.errors import BadInputError
@@ -46,7 +47,7 @@ class PlanImitation:
     def weight(self, env_steps: int) -> float:
         """The imitation term's coefficient after ``env_steps`` (linear decay to 0)."""
         c = self.config
-        return c.coef * max(0.0, 1.0 - env_steps / c.until_env_steps)
+        return linear_decay(c.coef, 0.0, env_steps, c.until_env_steps)
 
     def loss(self, actor_net: torch.nn.Module) -> Tensor:
         """Mean squared error of the actor's deterministic action against the plan's."""

@@ -36,6 +36,7 @@ from controllers.rl.imitation import PlanImitation
 from controllers.rl.plans import resolve_plans
 from controllers.rl.policy import ActorCritic, autocast
 from controllers.rl.rewards import make_reward
+from controllers.rl.schedule import linear_decay
 from sim import task
 from sim.env import RacingEnv
 from sim.quadrotor import hover_state
@@ -62,6 +63,7 @@ class IterationReport:
     crash_reasons: dict[str, int]
     losses: dict[str, float]
     action_std: float = float("nan")  # mean std of the (pre-tanh) action noise
+    entropy_coef: float = 0.0  # the entropy bonus's coefficient in this iteration's update (its schedule)
     eval: EvalSummary | None = None
 
     def metrics(self) -> dict[str, Any]:
@@ -171,8 +173,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
             return optimizer.param_groups[0]["lr"] if steps else ppo.learning_rate
         if ppo.lr_schedule == "constant":
             return ppo.learning_rate
-        frac = min(1.0, steps / config.total_env_steps)
-        return ppo.learning_rate * (1.0 - (1.0 - ppo.lr_final_fraction) * frac)
+        return linear_decay(ppo.learning_rate, ppo.lr_final_fraction, steps, config.total_env_steps)
 
     def snapshot() -> dict[str, Any]:
         return {
@@ -190,11 +191,6 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
             "torch_rng": torch.get_rng_state(),
             "sample_rng": sample_generator.get_state(),
         }
-
-    def entropy_coef(steps: int) -> float:
-        """ppo.entropy_coef decayed linearly to entropy_final_fraction of it at entropy_until_env_steps."""
-        frac = min(1.0, steps / (ppo.entropy_until_env_steps or config.total_env_steps))
-        return ppo.entropy_coef * (1.0 - (1.0 - ppo.entropy_final_fraction) * frac)
 
     shape = (horizon, n)
     while env_steps < config.total_env_steps:
@@ -264,6 +260,10 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                     obs = step.observation
         env_steps += n * horizon
         collected = time.perf_counter()
+        entropy_coef = linear_decay(ppo.entropy_coef, ppo.entropy_final_fraction, env_steps,
+                                    ppo.entropy_until_env_steps or config.total_env_steps)
+        if loss_module.entropy_bonus:  # entropy_of: action, torchrl's term: its coefficient buffer
+            loss_module.entropy_coeff.fill_(entropy_coef)
 
         # 2. advantages (GAE over the time dimension; truncated episodes bootstrap from their last state)
         with torch.no_grad(), autocast(ppo.precision):
@@ -307,10 +307,10 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
             done_updates += 1
             if training_actor:
                 loss = loss + losses["loss_objective"]
-                if "loss_entropy" in losses.keys():  # -entropy_coef x entropy: scaled to the schedule
-                    loss = loss + losses["loss_entropy"] * (entropy_coef(env_steps) / ppo.entropy_coef)
+                if "loss_entropy" in losses.keys():
+                    loss = loss + losses["loss_entropy"]
                 elif ppo.entropy_coef > 0:  # entropy_of: gaussian, the pre-tanh noise's (no constant)
-                    loss = loss - entropy_coef(env_steps) * model.actor_net.log_std.sum()
+                    loss = loss - entropy_coef * model.actor_net.log_std.sum()
                 weight = imitation.weight(env_steps) if imitation is not None else 0.0
                 if weight > 0:  # the plan's actions at its states (TrainConfig.imitation)
                     with autocast(ppo.precision):
@@ -341,10 +341,10 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                                          seed=config.eval.seed, stall_timeout_s=config.eval.stall_timeout_s,
                                          compile=config.eval_compile))
         report = _report(iteration, env_steps, elapsed_before_s + time.perf_counter() - started,
-                         n * horizon / iter_s, collected - iter_start, updated - collected, lr, float(reward_buf.mean()), eps, lap_times, {**{k: v / max(1, done_updates) for k, v in sums.items()}, "updates_done_fraction": done_updates / updates,
-                          **({"entropy_coef": entropy_coef(env_steps)} if ppo.entropy_coef > 0 else {})},
+                         n * horizon / iter_s, collected - iter_start, updated - collected, lr, float(reward_buf.mean()), eps, lap_times, {**{k: v / max(1, done_updates) for k, v in sums.items()}, "updates_done_fraction": done_updates / updates},
                          summary)
         report.action_std = float(model.actor_net.log_std.detach().exp().mean())
+        report.entropy_coef = entropy_coef
         result.reports.append(report)
         if hooks.on_iteration is not None and hooks.on_iteration(report, snapshot):
             break

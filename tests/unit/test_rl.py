@@ -370,20 +370,26 @@ def test_a_gaussian_entropy_bonus_widens_the_action_noise_and_nothing_else_pays_
 
 def test_the_entropy_bonus_decays_to_its_final_fraction_and_then_pays_nothing():
     """ppo.entropy_final_fraction / entropy_until_env_steps: the coefficient falls linearly (reported
-    per iteration as losses["entropy_coef"]); once it is 0 the run is the run without a bonus."""
+    per iteration as entropy_coef); once it is 0 the run is the run without a bonus."""
     from controllers.rl.ppo import train
 
     common = {"ppo.critic_warmup_iterations": 0, "ppo.epochs": 4, "ppo.minibatches": 4, "ppo.target_kl": None,
               "policy.init_log_std": -1.0, "total_env_steps": 64 * 8 * 4}
     bonus = {"ppo.entropy_coef": 1.0, "ppo.entropy_of": "gaussian", "ppo.entropy_final_fraction": 0.0}
     decayed = train(tiny_config(**common, **bonus, **{"ppo.entropy_until_env_steps": 64 * 8 * 2}))
-    assert [r.losses["entropy_coef"] for r in decayed.reports] == pytest.approx([0.5, 0.0, 0.0, 0.0])
+    assert [r.entropy_coef for r in decayed.reports] == pytest.approx([0.5, 0.0, 0.0, 0.0])
     constant = train(tiny_config(**common, **{**bonus, "ppo.entropy_final_fraction": 1.0}))
-    assert [r.losses["entropy_coef"] for r in constant.reports] == pytest.approx([1.0] * 4)
+    assert [r.entropy_coef for r in constant.reports] == pytest.approx([1.0] * 4)
     ended = train(tiny_config(**common, **bonus, **{"ppo.entropy_until_env_steps": 1}))
     plain = train(tiny_config(**common))
     assert [r.action_std for r in ended.reports] == [r.action_std for r in plain.reports]
     assert constant.reports[-1].action_std > decayed.reports[-1].action_std
+    # entropy_of: action, torchrl's own term: the schedule sets its loss module's coefficient
+    torchrl_bonus = {**bonus, "ppo.entropy_of": "action"}
+    torchrl_ended = train(tiny_config(**common, **torchrl_bonus, **{"ppo.entropy_until_env_steps": 1}))
+    torchrl_constant = train(tiny_config(**common, **{**torchrl_bonus, "ppo.entropy_final_fraction": 1.0}))
+    assert [r.entropy_coef for r in torchrl_ended.reports] == [0.0] * 4
+    assert torchrl_ended.reports[-1].losses["entropy"] != torchrl_constant.reports[-1].losses["entropy"]
 
 
 def test_a_longer_delay_line_flies_the_same_flight():
