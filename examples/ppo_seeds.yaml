@@ -1,21 +1,23 @@
 # The seeds table of issue 20 through the platform: PPO trained from scratch on split_s with five
-# seeds (the recipe of the kept policy, BENCHMARKS.md "Translational lift in the randomisation": the
-# defaults of controllers/rl/config.py, race_4s, nominal model, 40 ms delay, with domain
-# randomisation of thrust -20..+10 %, drag 0.5-2.0x, the delay over 20-60 ms and a translational
-# lift of 0-1.5e-3 s^2/m^2, a body-rate penalty of 0.001 instead of the study's 0.01 and the passage
-# refund; evaluated during training on the nominal parameters), then each seed's best-evaluated
-# policy flown from the same 200 noisy race starts on the nominal and the realistic model at 20, 40
-# and 60 ms of delay, and the time-optimal reference planned once (the tracking MPC from one start)
-# so that every lap can be set against the limit. One trial at a time on 2 cores (cpus: 2 each):
-# about 5 x 10 minutes of training on the 2-core machine, then a few minutes of evaluation.
-# With train_to_lap the same recipe gave 95 % in 137-197 s, 1.16-1.20 x laps at 40 M steps and
-# 100 % on the realistic model and at 20 and 60 ms for all five seeds (BENCHMARKS.md): a better
-# evaluation that passes 95 % becomes a trial's best policy only if it also passes 95 % at 20 and at
-# 60 ms (eval.kept_delays_s, = train_to_lap --kept-delays-s; without it two seeds kept policies that
-# crashed at 20 ms).
-# The kept policy's recipe (BENCHMARKS.md "One epoch of 32 minibatches", 30 minutes a seed): set
-# total_steps to 150_000_000, the lift range to [0.0, 0.0025] and add
-# ppo: {epochs: 1, minibatches: 32, entropy_coef: 0.005, entropy_of: gaussian} under config.
+# seeds, 30 minutes of wall clock each (the recipe of the kept policy, BENCHMARKS.md "The 30-minute
+# recipe of one epoch on every seed": the defaults of controllers/rl/config.py, race_4s, nominal
+# model, 40 ms delay, with domain randomisation of thrust -20..+10 %, drag 0.5-2.0x, the delay over
+# 20-60 ms and a translational lift of 0-2.5e-3 s^2/m^2, a body-rate penalty of 0.001 instead of the
+# study's 0.01, the passage refund, an entropy bonus of 0.005 on the action noise and one epoch of
+# 32 minibatches an iteration; the learning rate decays over 150 M env steps and wall_budget_s stops
+# a trial after 1,800 s, as `benchmarks.train_to_lap --max-steps 150000000 --budget-s 1800` does;
+# evaluated during training on the nominal parameters), then each seed's best-evaluated policy flown
+# from the same 200 noisy race starts on the nominal and the realistic model at 20, 40 and 60 ms of
+# delay, and the time-optimal reference planned once (the tracking MPC from one start) so that every
+# lap can be set against the limit. One trial at a time on 2 cores (cpus: 2 each): about 5 x 30
+# minutes of training on the 2-core machine, then a few minutes of evaluation. A better evaluation
+# that passes 95 % becomes a trial's best policy only if it also passes 95 % at 20 and at 60 ms
+# (eval.kept_delays_s, = train_to_lap --kept-delays-s; without it two seeds kept policies that
+# crashed at 20 ms). The seeds' time to 95 % is in the same results (the query at the end).
+# The earlier 10-minute recipe (40 M steps, 2 epochs of 16 minibatches, no entropy bonus, the lift
+# over [0, 0.0015]; BENCHMARKS.md "Translational lift in the randomisation": 95 % in 137-197 s,
+# 1.16-1.20 x, robust on all five seeds): drop wall_budget_s, the ppo block and set total_steps to
+# 40_000_000 and the lift range to [0.0, 0.0015].
 #   python -m platform.submit examples/ppo_seeds.yaml
 #   python -m platform.submit examples/ppo_seeds.yaml --set track=marv_like   # the same on marv_like
 #
@@ -38,13 +40,15 @@ drone: race_4s
 jobs:
   - kind: train
     name: ppo
-    total_steps: 40_000_000         # the benchmark's default budget of env steps
+    total_steps: 150_000_000        # the learning rate's decay spans these; wall_budget_s ends a trial first here
     seeds: [0, 1, 2, 3, 4]
     config:                         # = train_to_lap --set env.randomize.thrust_scale=[0.8, 1.1] ...
+      wall_budget_s: 1800           # = train_to_lap --budget-s 1800: the issue's 30 minutes a seed
       env:
         reward: {bodyrate_coef: 0.001, passage_refund: true}
         randomize: {thrust_scale: [0.8, 1.1], drag_scale: [0.5, 2.0], delay_s: [0.02, 0.06],
-                    translational_lift_s2pm2: [0.0, 0.0015]}
+                    translational_lift_s2pm2: [0.0, 0.0025]}
+      ppo: {epochs: 1, minibatches: 32, entropy_coef: 0.005, entropy_of: gaussian}
       eval: {kept_delays_s: [0.02, 0.06]}
     resources: {cpus: 2}
   - kind: evaluate

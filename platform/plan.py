@@ -374,7 +374,9 @@ def describe(plan: Plan, spec: Spec) -> list[tuple[str, str, str, str]]:
         if isinstance(job, TrainJob):
             trials = plan.trials_of(job.name)
             steps = sum(t.config["total_env_steps"] for t in trials)
-            rows.append((job.name, "train", f"{len(trials)} trials, {steps:,} env steps",
+            budgets = sorted({t.config["wall_budget_s"] for t in trials if t.config.get("wall_budget_s")})
+            within = f" (each trial at most {', '.join(f'{b:g}' for b in budgets)} s)" if budgets else ""
+            rows.append((job.name, "train", f"{len(trials)} trials, {steps:,} env steps{within}",
                          f"{job.resources.cpus:g} CPU per trial"))
         elif isinstance(job, EvaluateJob):
             tasks = plan.tasks_of(job.name)

@@ -156,7 +156,7 @@ def run_training(
 
     def on_iteration(rep: IterationReport, state: Callable[[], dict[str, Any]]) -> bool:
         nonlocal best_eval, rejected
-        last = rep.env_steps >= config.total_env_steps
+        last = rep.final_iteration  # total_env_steps reached or wall_budget_s spent
         path = None
         snapshot = None
         if rep.eval is not None:

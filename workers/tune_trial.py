@@ -75,7 +75,7 @@ def train_trial(param: dict[str, Any]) -> None:
             store.push(checkpoints, logs)
         # schedulers need the metric in every result: carry the latest evaluation forward
         result = {**carried, **clean, "trial": trial["trial_id"]}
-        if clean.get("env_steps", 0) >= config.total_env_steps:
+        if metrics.get("final_iteration"):  # total_env_steps reached or wall_budget_s spent (a bool: not in clean)
             # the last iteration is reported once result.json exists: a scheduler's rung may fall on
             # it, and a trial stopped there while indexing would lose its finished result
             last_result.update(result)

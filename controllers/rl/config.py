@@ -221,9 +221,17 @@ class TrainConfig(_Strict):
     logging: BlockLogging = BlockLogging()
     imitation: ImitationConfig = ImitationConfig()
     total_env_steps: Annotated[int, Field(ge=1)] = 20_000_000
+    wall_budget_s: Annotated[float, Field(gt=0)] | None = None
+    """Stop once this much wall clock has passed (``elapsed_s``: evaluations included, across resumes),
+    even short of total_env_steps; the schedules (learning rate, entropy bonus) still span
+    total_env_steps. The last iteration is evaluated. None: total_env_steps alone ends the run."""
     seed: int = 0
     threads: Annotated[int, Field(ge=0)] = 0
     """torch intra-op threads (0: leave torch's default)."""
+
+    def finished(self, env_steps: int, elapsed_s: float) -> bool:
+        """Whether a run that has collected ``env_steps`` in ``elapsed_s`` of wall clock is done."""
+        return env_steps >= self.total_env_steps or (self.wall_budget_s is not None and elapsed_s >= self.wall_budget_s)
 
     def evaluation_env(self) -> RacingConfig:
         """The training env flown as the evaluations fly it: noisy race starts only, eval laps and

@@ -64,6 +64,7 @@ class IterationReport:
     losses: dict[str, float]
     action_std: float = float("nan")  # mean std of the (pre-tanh) action noise
     entropy_coef: float = 0.0  # the entropy bonus's coefficient in this iteration's update (its schedule)
+    final_iteration: bool = False  # the run's last: total_env_steps reached or wall_budget_s spent
     eval: EvalSummary | None = None
 
     def metrics(self) -> dict[str, Any]:
@@ -193,7 +194,8 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         }
 
     shape = (horizon, n)
-    while env_steps < config.total_env_steps:
+    done = config.finished(env_steps, elapsed_before_s)  # a resumed run may have nothing left to do
+    while not done:
         iter_start = time.perf_counter()
         lr = learning_rate(env_steps)
         for group in optimizer.param_groups:
@@ -336,7 +338,8 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
             hooks.on_episodes(iteration, eps)
         iter_s = time.perf_counter() - iter_start
         summary = None
-        if iteration % config.eval.every_iterations == 0 or env_steps >= config.total_env_steps:
+        done = config.finished(env_steps, elapsed_before_s + time.perf_counter() - started)
+        if iteration % config.eval.every_iterations == 0 or done:
             summary = summarize(evaluate(model.deterministic(), eval_env_config, num_starts=config.eval.num_starts,
                                          seed=config.eval.seed, stall_timeout_s=config.eval.stall_timeout_s,
                                          compile=config.eval_compile))
@@ -345,6 +348,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                          summary)
         report.action_std = float(model.actor_net.log_std.detach().exp().mean())
         report.entropy_coef = entropy_coef
+        report.final_iteration = done
         result.reports.append(report)
         if hooks.on_iteration is not None and hooks.on_iteration(report, snapshot):
             break

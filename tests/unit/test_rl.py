@@ -143,6 +143,25 @@ def test_resume_continues_the_same_curve(tmp_path):
         train(tiny_config(**{"ppo.num_envs": 32}), resume=path)
 
 
+def test_a_wall_clock_budget_ends_the_run_early_with_an_evaluated_last_iteration(tmp_path):
+    """wall_budget_s: training stops at the first iteration past it, short of total_env_steps, that
+    iteration evaluated and flagged final; the learning rate still decays over total_env_steps; a
+    run resumed past its budget trains no further."""
+    from controllers.rl.ppo import train
+
+    steps = 64 * 8 * 50
+    straight = train(tiny_config(total_env_steps=steps))
+    assert [r.final_iteration for r in straight.reports] == [False] * 49 + [True]
+    budget_s = straight.reports[2].elapsed_s  # three iterations' worth or so, never fifty
+    cut = train(tiny_config(total_env_steps=steps, wall_budget_s=budget_s))
+    assert len(cut.reports) < 50 and cut.reports[-1].env_steps < steps and cut.reports[-1].elapsed_s >= budget_s
+    assert cut.reports[-1].final_iteration and not any(r.final_iteration for r in cut.reports[:-1])
+    assert cut.reports[-1].eval is not None and all(r.eval is None for r in cut.reports[:-1])
+    assert [r.learning_rate for r in cut.reports] == [r.learning_rate for r in straight.reports[:len(cut.reports)]]
+    path = ckpt.save(tmp_path / "c.pt", state_after_two(tiny_config(total_env_steps=steps)))
+    assert train(tiny_config(total_env_steps=steps, wall_budget_s=1e-9), resume=path).reports == []
+
+
 def test_exported_policies_match_the_eager_one(tmp_path):
     model = ActorCritic(43, PolicyConfig(), initial_action=torch.tensor([-0.5, 0.1, 0.0, 0.0]))
     model.norm.update(torch.randn(500, 43) * 4 + 1)

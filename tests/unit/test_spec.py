@@ -159,6 +159,12 @@ def test_set_overrides_fields_and_jobs(tmp_path, capsys):
     assert "2 trials" in out
     assert submit.main([str(path), "--dry-run", "--set", "jobs.nope.seeds=[5]"]) == 2
     assert "no job named 'nope'" in capsys.readouterr().out
+    # a wall-clock budget per trial (TrainConfig.wall_budget_s) is in the plan beside the env steps
+    seeds = REPO_ROOT / "examples" / "ppo_seeds.yaml"
+    assert submit.main([str(seeds), "--dry-run", "--set", "jobs.ppo.config.wall_budget_s=60"]) == 0
+    assert "5 trials, 750,000,000 env steps (each trial at most 60 s)" in capsys.readouterr().out
+    assert submit.main([str(seeds), "--dry-run", "--set", "jobs.ppo.config.wall_budget_s=-1"]) == 2
+    assert "wall_budget_s" in capsys.readouterr().out
 
 
 def test_examples_are_valid_specs(monkeypatch):

@@ -109,7 +109,7 @@ def test_holdout_of_flies_a_kept_policy_on_the_nominal_parameters_and_the_named_
                  "--optimal-lap-s", "5.0", "--lap-target", "1.05"]) == 0
     (line,) = [json.loads(x) for x in capsys.readouterr().out.splitlines() if x.startswith("{")]
     assert line["policy"] == str(policy) and line["track"] == "split_s" and line["holdout_starts"] == 1
-    assert line["holdout_success_rate"] == 1.0 and 5.5 < line["holdout_mean_lap_time_s"] < 8.0  # the kept policy: ~6.0 s
+    assert line["holdout_success_rate"] == 1.0 and 5.2 < line["holdout_mean_lap_time_s"] < 8.0  # the kept policy: ~5.6 s, the limit 5.23 s
     assert line["holdout_delay_20ms_success_rate"] == 1.0 and line["git_sha"]
     assert line["holdout_ends"] == {} and line["holdout_delay_20ms_ends"] == {}  # every race finished
     assert line["holdout_lap_ratio"] == pytest.approx(line["holdout_mean_lap_time_s"] / 5.0)
