@@ -43,6 +43,20 @@ def test_a_restarted_run_resumes_from_its_own_checkpoint(tmp_path):
     assert [r.iteration for r in resumed.reports] == [3]
 
 
+def test_a_run_its_wall_budget_ends_keeps_its_last_checkpoint_and_says_it_is_final(tmp_path):
+    """TrainConfig.wall_budget_s in the worker: the iteration past the budget is the last one, it is
+    checkpointed (whatever checkpoint_every says) and reported as final_iteration (what the Tune
+    trial holds back until its result file exists)."""
+    outputs = TrainOutputs(tmp_path, "exp-train", "trial-4", checkpoint_every=5)
+    reported = []
+    result = run_training(tiny_config(total_env_steps=64 * 8 * 50, wall_budget_s=1e-6), outputs, log=False,
+                          report=lambda metrics, path: reported.append((metrics, path)))
+    assert [r.iteration for r in result.reports] == [1]
+    ((metrics, path),) = reported
+    assert metrics["final_iteration"] is True and metrics["eval_success_rate"] >= 0.0
+    assert path is not None and ckpt.load(latest_checkpoint(outputs))["iteration"] == 1
+
+
 def test_best_policy_keeps_the_best_evaluation_across_a_resume(tmp_path):
     outputs = TrainOutputs(tmp_path, "exp-train", "trial-2", checkpoint_every=1)
     reported = []
