@@ -25,7 +25,7 @@ jobs:
     name: table
     controllers:
       - {name: ppo-smoke-run, policy: {from_job: ppo, select: best}}   # 1 M steps: it does not race yet
-      - {name: kept-policy, policy: {checkpoint: examples/policies/split_s_race_4s.pt}}   # 20 minutes of training (73 M env steps)
+      - {name: kept-policy, policy: {checkpoint: examples/policies/split_s_race_4s.pt}}   # 30 minutes of training (105 M env steps), 1.066 x the optimal lap
       - {name: baseline, type: baseline}
     models: [nominal]
     initial_states: {count: 20, seed: 7, noise_m: 0.3}

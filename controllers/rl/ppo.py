@@ -215,12 +215,6 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
             for t in range(horizon):
                 with autocast(ppo.precision):  # the networks only: the physics stays fp32
                     acted = model.actor(TensorDict(observation=obs, batch_size=[n]))
-                    # the log-prob the loss computes again: of the action as stored. A TanhNormal's own
-                    # is of the pre-tanh sample it cached; for a sample whose tanh is clamped at the
-                    # bound, atanh(action) is another point, up to ~11 nats apart: that tripped the KL
-                    # guard before any update once the collective's mean sat past its bound
-                    # (BENCHMARKS.md "The 30-minute recipe of one epoch on every seed")
-                    logp = model.actor.build_dist_from_params(acted).log_prob(acted["action"])
                 action = acted["action"]
                 before = env.state
                 step = env.step(action)
@@ -230,7 +224,13 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                     last_gate_s = torch.where(step.info.gate_passed, step.info.t_s, last_gate_s)
                     done = done | (step.info.t_s - last_gate_s >= ppo.stall_truncate_s - 1e-6)
                 obs_buf[t], next_obs_buf[t], action_buf[t] = obs, step.observation, action
-                logp_buf[t], reward_buf[t] = logp, reward
+                # acted["action_log_prob"] is the TanhNormal's log-prob of the pre-tanh sample it cached;
+                # the loss recomputes it from the stored action through atanh, which for a sample clamped
+                # at the bound is another point (up to ~11 nats apart): the ratio of those samples is off
+                # and the KL guard may cut an update. Storing the recomputed one instead made training
+                # diverge (non-finite actions at 34 M steps): BENCHMARKS.md "The 30-minute recipe of one
+                # epoch on every seed"
+                logp_buf[t], reward_buf[t] = acted["action_log_prob"], reward
                 terminated_buf[t], done_buf[t] = step.terminated, done
                 episode_return += reward
                 torch.maximum(episode_max_speed, env.state.v_world_mps.norm(dim=-1), out=episode_max_speed)

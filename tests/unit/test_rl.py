@@ -267,24 +267,6 @@ def test_kl_early_stop_and_the_adaptive_learning_rate():
     assert [r.learning_rate for r in resumed.reports] == [r.learning_rate for r in straight.reports[2:]]
 
 
-def test_actions_that_round_to_the_bound_keep_the_ratio_at_one_before_any_update():
-    """The log-probs stored at collection are those the loss computes again from the stored action:
-    with a wide noise many tanh samples round to +-1 in fp32, and with the policy unmoved (a learning
-    rate of ~0) the PPO ratio stays 1, the KL ~0 and the KL guard lets every minibatch run (the
-    TanhNormal's own log-prob, of its cached pre-tanh sample, was up to ~10 nats away for those)."""
-    from controllers.rl.ppo import Hooks, train
-
-    saturated = []
-    hooks = Hooks(on_batch_step=lambda it, t, d: saturated.append(float((d["action"].abs() >= 1 - 1e-6).float().mean())))
-    run = train(tiny_config(**{"ppo.critic_warmup_iterations": 0, "ppo.epochs": 2, "ppo.minibatches": 4,
-                               "ppo.learning_rate": 1e-12, "ppo.target_kl": 0.01, "policy.init_log_std": 1.5,
-                               "total_env_steps": 64 * 8 * 2}), hooks=hooks)
-    assert sum(saturated) / len(saturated) > 0.01  # the case in question happens
-    for report in run.reports:
-        assert report.losses["updates_done_fraction"] == 1.0, report.losses
-        assert abs(report.losses["kl_approx"]) < 1e-4 and report.losses["clip_fraction"] == 0.0, report.losses
-
-
 def test_a_policy_flies_envs_at_the_rate_and_observation_it_was_trained_with(tmp_path):
     from controllers.rl.controller import RLController
     from controllers.rl.ppo import Hooks, train
