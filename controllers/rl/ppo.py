@@ -194,8 +194,8 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         }
 
     shape = (horizon, n)
-    done = config.finished(env_steps, elapsed_before_s)  # a resumed run may have nothing left to do
-    while not done:
+    run_over = config.finished(env_steps, elapsed_before_s)  # a resumed run may have nothing left to do
+    while not run_over:
         iter_start = time.perf_counter()
         lr = learning_rate(env_steps)
         for group in optimizer.param_groups:
@@ -344,8 +344,8 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
             hooks.on_episodes(iteration, eps)
         iter_s = time.perf_counter() - iter_start
         summary = None
-        done = config.finished(env_steps, elapsed_before_s + time.perf_counter() - started)
-        if iteration % config.eval.every_iterations == 0 or done:
+        run_over = config.finished(env_steps, elapsed_before_s + time.perf_counter() - started)
+        if iteration % config.eval.every_iterations == 0 or run_over:
             summary = summarize(evaluate(model.deterministic(), eval_env_config, num_starts=config.eval.num_starts,
                                          seed=config.eval.seed, stall_timeout_s=config.eval.stall_timeout_s,
                                          compile=config.eval_compile))
@@ -354,7 +354,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                          summary)
         report.action_std = float(model.actor_net.log_std.detach().exp().mean())
         report.entropy_coef = entropy_coef
-        report.final_iteration = done
+        report.final_iteration = run_over
         result.reports.append(report)
         if hooks.on_iteration is not None and hooks.on_iteration(report, snapshot):
             break
