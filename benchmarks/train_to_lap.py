@@ -214,7 +214,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--track", default="split_s")
     parser.add_argument("--drone", default="race_4s")
-    parser.add_argument("--budget-s", type=float, default=600.0, help="stop after this much wall clock")
+    parser.add_argument("--budget-s", type=float, default=600.0,
+                        help="stop after this much wall clock (TrainConfig.wall_budget_s: the last iteration is "
+                             "evaluated; a --set wall_budget_s=... wins; 0: after one iteration)")
     parser.add_argument("--max-steps", type=int, default=40_000_000,
                         help="the config's total_env_steps, over which the learning rate decays linearly "
                              "(40 M: about what 10 minutes collect on the 2-core machine)")
@@ -257,6 +259,10 @@ def main(argv: list[str] | None = None) -> int:
         config = with_overrides(base, args.overrides)
         if args.kept_delays_s:
             config = with_overrides(config, [f"eval.kept_delays_s={args.kept_delays_s}"])
+        if args.budget_s > 0 and config.wall_budget_s is None:
+            # the run's own budget: its last iteration is evaluated (a candidate like any other);
+            # a --set wall_budget_s=... wins over --budget-s
+            config = with_overrides(config, [f"wall_budget_s={args.budget_s}"])
         keep = output_path(args.out, args.storage, args.track, args.drone, args.seed)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -318,7 +324,8 @@ def main(argv: list[str] | None = None) -> int:
             if optimal is not None and passed and ratio is not None and ratio <= args.lap_target:
                 first_target_s = report.elapsed_s
                 return True
-        return report.elapsed_s >= args.budget_s
+        # train() ends the run at config.wall_budget_s itself; --budget-s 0 (no wall_budget_s) stops here
+        return report.elapsed_s >= (config.wall_budget_s or args.budget_s)
 
     started = time.perf_counter()
     result = train(config, hooks=Hooks(on_iteration=on_iteration))

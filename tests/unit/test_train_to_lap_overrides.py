@@ -138,3 +138,22 @@ def test_a_candidate_for_the_kept_policy_is_flown_at_each_delay():
     assert not robust(at) and robust({"20ms": 0.95, "60ms": 1.0}) and not robust({"20ms": 0.94})
     kept = config.model_copy(update={"eval": config.eval.model_copy(update={"kept_delays_s": [0.03]})})
     assert list(success_by_delay(policy, kept)) == ["30ms"]  # the config's delays by default
+
+
+def test_the_budget_ends_the_run_inside_train_so_its_last_iteration_is_evaluated(capsys, tmp_path):
+    """--budget-s is TrainConfig.wall_budget_s: the iteration past it is evaluated (a candidate for
+    the kept policy) even between --eval-every evaluations."""
+    import json
+
+    from benchmarks.train_to_lap import main
+    from tests.logged import TINY_TRACK
+
+    assert main(["--track", str(TINY_TRACK), "--budget-s", "0.001", "--eval-every", "1000", "--holdout-starts", "0",
+                 "--threads", "1", "--max-steps", "100000", "--out", str(tmp_path / "kept.pt"),
+                 "--set", "ppo.num_envs=64", "--set", "ppo.rollout_steps=8", "--set", "ppo.minibatches=2",
+                 "--set", "ppo.epochs=1", "--set", "ppo.compile_env=false", "--set", "eval.num_starts=2",
+                 "--set", "eval.max_time_s=0.5", "--set", "env.max_time_s=1.0"]) == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.splitlines() if x.startswith("{")]
+    evaluations = [x for x in lines if "success_rate" in x and "elapsed_s" in x]
+    assert len(evaluations) == 1 and evaluations[0]["env_steps"] == 64 * 8, lines  # one iteration, evaluated
+    assert lines[-1]["env_steps"] == 64 * 8 and lines[-1]["checkpoint"] == str(tmp_path / "kept.pt")
