@@ -327,15 +327,16 @@ def main(argv: list[str] | None = None) -> int:
         # train() ends the run at config.wall_budget_s itself; --budget-s 0 (no wall_budget_s) stops here
         return report.elapsed_s >= (config.wall_budget_s or args.budget_s)
 
+    from datasets.provenance import code_version
+
+    version = code_version().as_dict()
     started = time.perf_counter()
     result = train(config, hooks=Hooks(on_iteration=on_iteration))
     wall_s = time.perf_counter() - started
     final = result.final
     last_eval = next((r.eval for r in reversed(result.reports) if r.eval is not None), None)
-    if kept:
-        from datasets.provenance import code_version
-
-        ckpt.save(keep, {**kept, "code_version": code_version().as_dict()})  # the code that trained it
+    if kept:  # the code that trained it: as it was when the run began (a commit during the run is not it)
+        ckpt.save(keep, {**kept, "code_version": version})
     obs_dim = result.model.obs_dim
     holdout = None
     more: dict = {}
