@@ -135,6 +135,13 @@ class PPOConfig(_Strict):
     the noise wide while PPO explores, then lets it narrow so the line can tighten."""
     entropy_until_env_steps: Annotated[int, Field(ge=1)] | None = None
     """Where the entropy coefficient's decay ends; None: at total_env_steps (as the learning rate's)."""
+    noise_correlation: Annotated[float, Field(ge=0, lt=1)] = 0.0
+    """Temporally correlated exploration (with ``policy.distribution: normal_tanh_mean`` only): each
+    env's action noise is an AR(1) process per control step, eps_t = rho eps_t-1 + sqrt(1 - rho^2)
+    xi_t, drawn afresh when its episode restarts, so its marginal is the policy's N(0, std^2) (the
+    log-probabilities PPO stores and recomputes are that marginal's) while one perturbation lasts
+    about 1 / (1 - rho) steps: a manoeuvre explored (a dive before a gate) rather than a jitter the
+    dynamics filter out (Hollenstein et al. 2024, colored noise in PPO). 0: white noise."""
     value_coef: Annotated[float, Field(ge=0)] = 0.5
     max_grad_norm: Annotated[float, Field(gt=0)] = 5.0
     normalize_advantage: bool = True
@@ -228,6 +235,13 @@ class TrainConfig(_Strict):
     seed: int = 0
     threads: Annotated[int, Field(ge=0)] = 0
     """torch intra-op threads (0: leave torch's default)."""
+
+    @model_validator(mode="after")
+    def _correlated_noise_needs_a_gaussian(self) -> TrainConfig:
+        if self.ppo.noise_correlation > 0 and self.policy.distribution != "normal_tanh_mean":
+            raise ValueError("ppo.noise_correlation > 0 needs policy.distribution: normal_tanh_mean (a Gaussian whose "
+                             "log-probability of a correlated sample is its marginal's)")
+        return self
 
     def finished(self, env_steps: int, elapsed_s: float) -> bool:
         """Whether a run that has collected ``env_steps`` in ``elapsed_s`` of wall clock is done."""

@@ -16,6 +16,7 @@ continues the same curve.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -150,6 +151,8 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
     episode_laps = torch.full((n, config.env.laps), float("nan"))  # timed lap times of the running episodes
     last_gate_s = torch.zeros(n)  # env time of the last gate passage (for stall truncation)
     iteration, env_steps, elapsed_before_s = 0, 0, 0.0
+    rho = ppo.noise_correlation
+    noise = torch.randn(n, 4) if rho > 0 else None  # each env's AR(1) exploration noise (ppo.noise_correlation)
     if resume is not None:
         state = ckpt.load(resume) if not isinstance(resume, dict) else resume
         ckpt.check_compatible(state, config)
@@ -162,6 +165,8 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         objective.load_state(state["objective"])
         torch.set_rng_state(state["torch_rng"])
         sample_generator.set_state(state["sample_rng"])
+        if noise is not None and state.get("exploration_noise") is not None:
+            noise = state["exploration_noise"].clone()
 
     started = time.perf_counter()
     result = TrainResult(model, config)
@@ -191,6 +196,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
             "objective": objective.state(),
             "torch_rng": torch.get_rng_state(),
             "sample_rng": sample_generator.get_state(),
+            "exploration_noise": None if noise is None else noise.clone(),
         }
 
     shape = (horizon, n)
@@ -213,9 +219,16 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         lap_times: list[Tensor] = []
         with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
             for t in range(horizon):
-                with autocast(ppo.precision):  # the networks only: the physics stays fp32
-                    acted = model.actor(TensorDict(observation=obs, batch_size=[n]))
-                action = acted["action"]
+                if noise is None:
+                    with autocast(ppo.precision):  # the networks only: the physics stays fp32
+                        acted = model.actor(TensorDict(observation=obs, batch_size=[n]))
+                    action, log_prob = acted["action"], acted["action_log_prob"]
+                else:  # correlated noise around the Gaussian's mean; its log-prob is the marginal's
+                    with autocast(ppo.precision):
+                        loc, scale = model.actor_net(obs)
+                    noise.mul_(rho).add_(torch.randn(n, 4), alpha=math.sqrt(1.0 - rho * rho))
+                    action = loc + scale * noise
+                    log_prob = torch.distributions.Normal(loc, scale).log_prob(action).sum(-1)
                 before = env.state
                 step = env.step(action)
                 reward = objective(step, before, env)
@@ -230,7 +243,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                 # and the KL guard may cut an update. Storing the recomputed one instead made training
                 # diverge (non-finite actions at 34 M steps): BENCHMARKS.md "The 30-minute recipe of one
                 # epoch on every seed"
-                logp_buf[t], reward_buf[t] = acted["action_log_prob"], reward
+                logp_buf[t], reward_buf[t] = log_prob, reward
                 terminated_buf[t], done_buf[t] = step.terminated, done
                 episode_return += reward
                 torch.maximum(episode_max_speed, env.state.v_world_mps.norm(dim=-1), out=episode_max_speed)
@@ -262,6 +275,8 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                     episode_max_speed[done] = 0.0
                     episode_laps[done] = float("nan")
                     last_gate_s[done] = 0.0
+                    if noise is not None:
+                        noise[done] = torch.randn(int(done.sum()), 4)
                     obs = env.reset(done)
                     objective.reset(done, env)
                 else:

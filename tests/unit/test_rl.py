@@ -424,3 +424,48 @@ def test_a_longer_delay_line_flies_the_same_flight():
         assert torch.equal(steps[0].observation, steps[1].observation) and torch.equal(steps[0].reward, steps[1].reward)
         assert torch.equal(envs[0].state.p_world_m, envs[1].state.p_world_m)
     assert not torch.equal(obs[0], steps[0].observation)
+
+
+def test_correlated_exploration_noise_moves_slowly_keeps_its_marginal_and_resumes_exactly(tmp_path):
+    """ppo.noise_correlation: the action noise is AR(1) per env (so consecutive actions differ far
+    less than with white noise of the same std), the stored log-prob is the Gaussian's (the loss's
+    first ratio is 1: no KL), and a resumed run continues with the same noise."""
+    from controllers.rl.ppo import Hooks, train
+
+    def step_to_step(rho: float) -> tuple[float, float, list[float]]:
+        actions: list[torch.Tensor] = []
+        kls: list[float] = []
+
+        def record(iteration, step, arrays):
+            if iteration == 0:
+                actions.append(arrays["action"].clone())
+
+        def stop(report, state):
+            kls.append(report.losses["kl_approx"])
+            return True
+
+        config = tiny_config(**{"policy.distribution": "normal_tanh_mean", "policy.init_log_std": -1.0,
+                                "ppo.noise_correlation": rho, "ppo.critic_warmup_iterations": 0,
+                                "ppo.minibatches": 1, "ppo.rollout_steps": 32})
+        train(config, hooks=Hooks(on_batch_step=record, on_iteration=stop))
+        a = torch.stack(actions)  # [T, N, 4]
+        return float((a[1:] - a[:-1]).square().mean()), float(a.std(1).mean()), kls
+
+    white, white_std, _ = step_to_step(0.0)
+    slow, slow_std, kls = step_to_step(0.9)
+    assert slow < 0.4 * white, (slow, white)  # 2 sigma^2 (1 - rho) against 2 sigma^2
+    assert slow_std == pytest.approx(white_std, rel=0.25)  # the same marginal spread across envs
+    assert abs(kls[0]) < 1e-3  # one minibatch on the batch just collected: log-probs agree
+
+    config = tiny_config(**{"policy.distribution": "normal_tanh_mean", "ppo.noise_correlation": 0.8})
+    straight = train(config)
+    saved = state_after_two(config)
+    assert saved["exploration_noise"].shape == (64, 4)
+    resumed = train(config, resume=ckpt.save(tmp_path / "c.pt", saved))
+    assert resumed.reports[0].reward_per_step == straight.reports[-1].reward_per_step
+    for a, b in zip(straight.model.state_dict().values(), resumed.model.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    with pytest.raises(ValidationError, match="normal_tanh_mean"):
+        tiny_config(**{"ppo.noise_correlation": 0.8})  # a TanhNormal's log-prob is not the marginal's
+    with pytest.raises(ValidationError, match="noise_correlation"):
+        tiny_config(**{"policy.distribution": "normal_tanh_mean", "ppo.noise_correlation": 1.0})
