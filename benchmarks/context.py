@@ -33,9 +33,16 @@ def cpu_model() -> str:
 
 
 @functools.lru_cache(maxsize=1)
+def run_code_version() -> dict[str, Any]:
+    """The code version of this process, read once: every line (and a checkpoint a benchmark writes)
+    names the code as it was at the first call, even if a commit lands during a long run."""
+    return code_version().as_dict()
+
+
+@functools.lru_cache(maxsize=1)
 def context() -> dict[str, Any]:
     usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return {**code_version().as_dict(), "cpu_model": cpu_model(), "cpu_cores": os.cpu_count(),
+    return {**run_code_version(), "cpu_model": cpu_model(), "cpu_cores": os.cpu_count(),
             "cpu_cores_usable": usable}
 
 

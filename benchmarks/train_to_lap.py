@@ -50,7 +50,7 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.context import emit
+from benchmarks.context import emit, run_code_version
 from controllers.rl import checkpoint as ckpt
 from controllers.rl.config import EvalConfig, PPOConfig, TrainConfig, training_env
 from controllers.rl.evaluate import evaluate, robust, success_by_delay, summarize
@@ -324,18 +324,16 @@ def main(argv: list[str] | None = None) -> int:
             if optimal is not None and passed and ratio is not None and ratio <= args.lap_target:
                 first_target_s = report.elapsed_s
                 return True
-        # train() ends the run at config.wall_budget_s itself; --budget-s 0 (no wall_budget_s) stops here
-        return report.elapsed_s >= (config.wall_budget_s or args.budget_s)
+        # train() ends the run at config.wall_budget_s itself; only --budget-s 0 (none set) stops here
+        return config.wall_budget_s is None and report.elapsed_s >= args.budget_s
 
-    from datasets.provenance import code_version
-
-    version = code_version().as_dict()
+    version = run_code_version()  # before training: what the lines and the kept checkpoint name
     started = time.perf_counter()
     result = train(config, hooks=Hooks(on_iteration=on_iteration))
     wall_s = time.perf_counter() - started
     final = result.final
     last_eval = next((r.eval for r in reversed(result.reports) if r.eval is not None), None)
-    if kept:  # the code that trained it: as it was when the run began (a commit during the run is not it)
+    if kept:  # the code that trained it (as the run began)
         ckpt.save(keep, {**kept, "code_version": version})
     obs_dim = result.model.obs_dim
     holdout = None

@@ -153,6 +153,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
     iteration, env_steps, elapsed_before_s = 0, 0, 0.0
     rho = ppo.noise_correlation
     noise = torch.randn(n, 4) if rho > 0 else None  # each env's AR(1) exploration noise (ppo.noise_correlation)
+    innovation = math.sqrt(1.0 - rho * rho)  # the new draw's weight that keeps the noise's variance at 1
     if resume is not None:
         state = ckpt.load(resume) if not isinstance(resume, dict) else resume
         ckpt.check_compatible(state, config)
@@ -223,12 +224,12 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                     with autocast(ppo.precision):  # the networks only: the physics stays fp32
                         acted = model.actor(TensorDict(observation=obs, batch_size=[n]))
                     action, log_prob = acted["action"], acted["action_log_prob"]
-                else:  # correlated noise around the Gaussian's mean; its log-prob is the marginal's
+                else:  # correlated noise around the Gaussian's mean; the log-prob is the actor's (the loss's) marginal
                     with autocast(ppo.precision):
-                        loc, scale = model.actor_net(obs)
-                    noise.mul_(rho).add_(torch.randn(n, 4), alpha=math.sqrt(1.0 - rho * rho))
-                    action = loc + scale * noise
-                    log_prob = torch.distributions.Normal(loc, scale).log_prob(action).sum(-1)
+                        dist = model.actor.get_dist(TensorDict(observation=obs, batch_size=[n]))
+                    noise.mul_(rho).add_(torch.randn(n, 4), alpha=innovation)
+                    action = dist.mean + dist.stddev * noise
+                    log_prob = dist.log_prob(action)
                 before = env.state
                 step = env.step(action)
                 reward = objective(step, before, env)

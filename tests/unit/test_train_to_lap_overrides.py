@@ -157,3 +157,8 @@ def test_the_budget_ends_the_run_inside_train_so_its_last_iteration_is_evaluated
     evaluations = [x for x in lines if "success_rate" in x and "elapsed_s" in x]
     assert len(evaluations) == 1 and evaluations[0]["env_steps"] == 64 * 8, lines  # one iteration, evaluated
     assert lines[-1]["env_steps"] == 64 * 8 and lines[-1]["checkpoint"] == str(tmp_path / "kept.pt")
+    # the checkpoint names the code version the lines name (read once, as the run began)
+    from controllers.rl import checkpoint as ckpt
+
+    version = ckpt.load(tmp_path / "kept.pt")["code_version"]
+    assert version["git_sha"] == lines[-1]["git_sha"] and version["git_dirty"] == lines[-1]["git_dirty"]
