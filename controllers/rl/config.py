@@ -135,6 +135,9 @@ class PPOConfig(_Strict):
     the noise wide while PPO explores, then lets it narrow so the line can tighten."""
     entropy_until_env_steps: Annotated[int, Field(ge=1)] | None = None
     """Where the entropy coefficient's decay ends; None: at total_env_steps (as the learning rate's)."""
+    entropy_decay_from_env_steps: Annotated[int, Field(ge=0)] = 0
+    """Where the entropy coefficient's decay begins (constant before): a bonus that keeps the noise
+    wide for the exploration, then narrows it late so the line can tighten. 0: from the start."""
     noise_correlation: Annotated[float, Field(ge=0, lt=1)] = 0.0
     """Temporally correlated exploration (with ``policy.distribution: normal_tanh_mean`` only): each
     env's action noise is an AR(1) process per control step, eps_t = rho eps_t-1 + sqrt(1 - rho^2)
@@ -235,6 +238,14 @@ class TrainConfig(_Strict):
     seed: int = 0
     threads: Annotated[int, Field(ge=0)] = 0
     """torch intra-op threads (0: leave torch's default)."""
+
+    @model_validator(mode="after")
+    def _entropy_decay_begins_before_it_ends(self) -> TrainConfig:
+        end = self.ppo.entropy_until_env_steps or self.total_env_steps
+        if self.ppo.entropy_decay_from_env_steps >= end:
+            raise ValueError(f"ppo.entropy_decay_from_env_steps ({self.ppo.entropy_decay_from_env_steps}) must be below "
+                             f"where the decay ends ({end}: ppo.entropy_until_env_steps, else total_env_steps)")
+        return self
 
     @model_validator(mode="after")
     def _correlated_noise_needs_a_gaussian(self) -> TrainConfig:

@@ -285,7 +285,8 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         env_steps += n * horizon
         collected = time.perf_counter()
         entropy_coef = linear_decay(ppo.entropy_coef, ppo.entropy_final_fraction, env_steps,
-                                    ppo.entropy_until_env_steps or config.total_env_steps)
+                                    ppo.entropy_until_env_steps or config.total_env_steps,
+                                    ppo.entropy_decay_from_env_steps)
         if loss_module.entropy_bonus:  # entropy_of: action, torchrl's term: its coefficient buffer
             loss_module.entropy_coeff.fill_(entropy_coef)
 

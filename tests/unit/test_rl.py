@@ -399,6 +399,11 @@ def test_the_entropy_bonus_decays_to_its_final_fraction_and_then_pays_nothing():
     assert [r.entropy_coef for r in decayed.reports] == pytest.approx([0.5, 0.0, 0.0, 0.0])
     constant = train(tiny_config(**common, **{**bonus, "ppo.entropy_final_fraction": 1.0}))
     assert [r.entropy_coef for r in constant.reports] == pytest.approx([1.0] * 4)
+    late = train(tiny_config(**common, **bonus, **{"ppo.entropy_decay_from_env_steps": 64 * 8 * 2}))  # constant, then down
+    assert [r.entropy_coef for r in late.reports] == pytest.approx([1.0, 1.0, 0.5, 0.0])
+    assert late.reports[1].action_std == constant.reports[1].action_std  # the same run until the decay begins
+    with pytest.raises(ValueError, match="entropy_decay_from_env_steps"):
+        tiny_config(**common, **bonus, **{"ppo.entropy_decay_from_env_steps": 64 * 8 * 4})
     ended = train(tiny_config(**common, **bonus, **{"ppo.entropy_until_env_steps": 1}))
     plain = train(tiny_config(**common))
     assert [r.action_std for r in ended.reports] == [r.action_std for r in plain.reports]
