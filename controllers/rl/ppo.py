@@ -213,6 +213,8 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         next_obs_buf = torch.empty_like(obs_buf)
         action_buf = torch.empty(*shape, 4)
         logp_buf = torch.empty(shape)
+        loc_buf = torch.empty(*shape, 4)  # the action Gaussian's mean as collected (the KL guard's old policy)
+        log_std_old = model.actor_net.log_std.detach().clone()
         reward_buf = torch.empty(shape)
         terminated_buf = torch.empty(shape, dtype=torch.bool)
         done_buf = torch.empty(shape, dtype=torch.bool)
@@ -223,13 +225,13 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                 if noise is None:
                     with autocast(ppo.precision):  # the networks only: the physics stays fp32
                         acted = model.actor(TensorDict(observation=obs, batch_size=[n]))
-                    action, log_prob = acted["action"], acted["action_log_prob"]
+                    action, log_prob, loc = acted["action"], acted["action_log_prob"], acted["loc"]
                 else:  # correlated noise around the Gaussian's mean; the log-prob is the actor's (the loss's) marginal
                     with autocast(ppo.precision):
                         dist = model.actor.get_dist(TensorDict(observation=obs, batch_size=[n]))
                     noise.mul_(rho).add_(torch.randn(n, 4), alpha=innovation)
                     action = dist.mean + dist.stddev * noise
-                    log_prob = dist.log_prob(action)
+                    log_prob, loc = dist.log_prob(action), dist.mean
                 before = env.state
                 step = env.step(action)
                 reward = objective(step, before, env)
@@ -244,7 +246,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                 # and the KL guard may cut an update. Storing the recomputed one instead made training
                 # diverge (non-finite actions at 34 M steps): BENCHMARKS.md "The 30-minute recipe of one
                 # epoch on every seed"
-                logp_buf[t], reward_buf[t] = log_prob, reward
+                logp_buf[t], loc_buf[t], reward_buf[t] = log_prob, loc, reward
                 terminated_buf[t], done_buf[t] = step.terminated, done
                 episode_return += reward
                 torch.maximum(episode_max_speed, env.state.v_world_mps.norm(dim=-1), out=episode_max_speed)
@@ -297,6 +299,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
             observation=obs_buf,
             action=action_buf,
             action_log_prob=logp_buf,
+            loc_old=loc_buf,
             state_value=value,
             next=TensorDict(
                 observation=next_obs_buf,
@@ -310,7 +313,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         ).transpose(0, 1)  # [N, T]: time last, as GAE expects
         with torch.no_grad(), autocast(ppo.precision):
             advantage(batch)
-        flat = batch.reshape(-1).select(*LOSS_KEYS)
+        flat = batch.reshape(-1).select(*LOSS_KEYS, "loc_old")
 
         # 3. clipped-PPO epochs over minibatches drawn without replacement
         sums: dict[str, float] = {}
@@ -322,9 +325,14 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
             loss = losses["loss_critic"]
             training_actor = iteration >= ppo.critic_warmup_iterations
             if training_actor and target_kl is not None:
-                kl = float(losses["kl_approx"].detach().mean())
+                if ppo.kl_estimate == "gaussian":
+                    with autocast(ppo.precision):
+                        kl = gaussian_kl(model.actor_net, minibatch, log_std_old)
+                else:
+                    kl = float(losses["kl_approx"].detach().mean())
                 if kl > 1.5 * target_kl:  # the policy moved far enough from the one that collected
                     break
+                sums["kl_guard"] = sums.get("kl_guard", 0.0) + kl  # what the guard measured, per update run
                 if ppo.lr_schedule == "adaptive":
                     lr = max(1e-5, lr / 1.5) if kl > 2 * target_kl else min(ppo.learning_rate, lr * 1.5) if kl < target_kl / 2 else lr
                     for group in optimizer.param_groups:
@@ -385,6 +393,25 @@ LOSS_KEYS = ("observation", "action", "action_log_prob", "advantage", "value_tar
 def minibatch_count(rows: int, size: int) -> int:
     """Minibatches of ``size`` rows in an epoch over ``rows`` (a remainder is left out, one at least)."""
     return max(1, rows // size)
+
+
+KL_ROWS = 256
+"""Rows of a minibatch on which the KL guard's closed-form KL is averaged (one actor forward of
+that many rows: 0.38 ms against 15.4 ms for a 2,048-row minibatch's forward and backward, measured on this 2-vCPU AMD VM)."""
+
+
+def gaussian_kl(actor_net: torch.nn.Module, minibatch: TensorDict, log_std_old: Tensor, rows: int = KL_ROWS) -> float:
+    """KL(collecting || current) of the action Gaussians, ``sum_d log(s_new / s_old) + (s_old^2 +
+    (m_old - m_new)^2) / (2 s_new^2) - 1/2``, averaged over the first ``rows`` rows of ``minibatch``
+    (a random subset: minibatches are slices of a permutation). Exact for a state-independent std;
+    unlike the sampled estimate it does not depend on where a clamped sample landed."""
+    part = minibatch[:rows]
+    with torch.no_grad():
+        loc_new, _ = actor_net(part["observation"])
+        log_std_new = actor_net.log_std.float()
+        kl = (log_std_new - log_std_old) - 0.5 + 0.5 * torch.exp(2.0 * (log_std_old - log_std_new)) \
+            + 0.5 * (part["loc_old"] - loc_new.float()).square() * torch.exp(-2.0 * log_std_new)
+        return float(kl.sum(-1).mean())
 
 
 def minibatches(flat: TensorDict, epochs: int, size: int, generator: torch.Generator):  # noqa: ANN201 - a generator

@@ -267,6 +267,25 @@ def test_kl_early_stop_and_the_adaptive_learning_rate():
     assert [r.learning_rate for r in resumed.reports] == [r.learning_rate for r in straight.reports[2:]]
 
 
+def test_the_kl_guard_measures_the_gaussians_so_clamped_samples_do_not_stop_an_unmoved_policy():
+    """ppo.kl_estimate: with a wide pre-tanh noise many samples are clamped at the action bound, where
+    the stored log-prob (of the cached pre-tanh sample) and the loss's recomputed one (through atanh of
+    the clamped action) are of different points: torchrl's sampled KL then exceeds the guard before the
+    policy has moved and the update stops at once; the closed-form KL of the Gaussians is ~0 there and
+    every minibatch runs. A policy that really moves is still stopped by it."""
+    from controllers.rl.ppo import train
+
+    common = {"ppo.critic_warmup_iterations": 0, "ppo.epochs": 1, "ppo.minibatches": 4, "ppo.target_kl": 0.05,
+              "ppo.learning_rate": 1e-5, "policy.init_log_std": 2.0, "total_env_steps": 64 * 8 * 2}
+    sampled = train(tiny_config(**common, **{"ppo.kl_estimate": "sample"}))
+    exact = train(tiny_config(**common))  # the default
+    assert all(r.losses["updates_done_fraction"] < 1.0 for r in sampled.reports), [r.losses for r in sampled.reports]
+    assert all(r.losses["updates_done_fraction"] == 1.0 for r in exact.reports), [r.losses for r in exact.reports]
+    assert all(0.0 <= r.losses["kl_guard"] < 1e-3 for r in exact.reports)
+    moving = train(tiny_config(**{**common, "ppo.learning_rate": 0.3, "policy.init_log_std": -1.0, "ppo.max_grad_norm": 100.0}))
+    assert any(r.losses["updates_done_fraction"] < 1.0 for r in moving.reports), [r.losses for r in moving.reports]
+
+
 def test_a_policy_flies_envs_at_the_rate_and_observation_it_was_trained_with(tmp_path):
     from controllers.rl.controller import RLController
     from controllers.rl.ppo import Hooks, train
