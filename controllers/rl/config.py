@@ -119,13 +119,17 @@ class PPOConfig(_Strict):
     when that schedule is chosen with target_kl null). The default 0.05 only guards against
     collapses: typical iterations stay at KL 0.01-0.02, while a run without it was wrecked by one
     iteration at KL 3-84. None: never stop early."""
-    kl_estimate: Literal["gaussian", "sample"] = "gaussian"
-    """What the KL guard (target_kl) measures. gaussian: the closed-form KL between the collecting
-    and the current action Gaussians (pre-tanh for tanh_normal: tanh is a bijection, so it is the
-    squashed distributions' KL too) on 256 rows of each minibatch; sample: torchrl's estimate, the
-    mean of the stored minus the recomputed log-prob, which for samples clamped at the action bound
-    compares two different points (up to ~11 nats apart) and so can stop whole updates of a policy
-    that has not moved (BENCHMARKS.md, "The 30-minute recipe of one epoch on every seed")."""
+    kl_estimate: Literal["sample", "gaussian"] = "sample"
+    """What the KL guard (target_kl) measures. sample: torchrl's estimate, the mean of the stored
+    minus the recomputed log-prob, which for samples clamped at the action bound compares two
+    different points (up to ~11 nats apart) and so can stop whole updates of a policy that has not
+    moved (BENCHMARKS.md, "The 30-minute recipe of one epoch on every seed"); gaussian: the
+    closed-form KL between the collecting and the current action Gaussians (pre-tanh for
+    tanh_normal: tanh is a bijection, so it is the squashed distributions' KL too) on 256 rows of
+    each minibatch, which clamped samples do not touch. Not the default: the one run with it
+    (marv_like seed 2) trained on where the sampled guard had stopped it, then collapsed at 69 M
+    steps (the clamped samples' ratios in the loss are still torchrl's; BENCHMARKS.md "The KL guard
+    on the Gaussians")."""
     gamma: Annotated[float, Field(gt=0, le=1)] = 0.99
     gae_lambda: Annotated[float, Field(ge=0, le=1)] = 0.95
     clip_epsilon: Annotated[float, Field(gt=0)] = 0.2

@@ -277,12 +277,12 @@ def test_the_kl_guard_measures_the_gaussians_so_clamped_samples_do_not_stop_an_u
 
     common = {"ppo.critic_warmup_iterations": 0, "ppo.epochs": 1, "ppo.minibatches": 4, "ppo.target_kl": 0.05,
               "ppo.learning_rate": 1e-5, "policy.init_log_std": 2.0, "total_env_steps": 64 * 8 * 2}
-    sampled = train(tiny_config(**common, **{"ppo.kl_estimate": "sample"}))
-    exact = train(tiny_config(**common))  # the default
+    sampled = train(tiny_config(**common))  # the default
+    exact = train(tiny_config(**common, **{"ppo.kl_estimate": "gaussian"}))
     assert all(r.losses["updates_done_fraction"] < 1.0 for r in sampled.reports), [r.losses for r in sampled.reports]
     assert all(r.losses["updates_done_fraction"] == 1.0 for r in exact.reports), [r.losses for r in exact.reports]
     assert all(0.0 <= r.losses["kl_guard"] < 1e-3 for r in exact.reports)
-    moving = train(tiny_config(**{**common, "ppo.learning_rate": 0.3, "policy.init_log_std": -1.0, "ppo.max_grad_norm": 100.0}))
+    moving = train(tiny_config(**{**common, "ppo.kl_estimate": "gaussian", "ppo.learning_rate": 0.3, "policy.init_log_std": -1.0, "ppo.max_grad_norm": 100.0}))
     assert any(r.losses["updates_done_fraction"] < 1.0 for r in moving.reports), [r.losses for r in moving.reports]
 
 
