@@ -248,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
                              "--holdout-delays-s, --lap-target for the ratio) under each one's training config")
     parser.add_argument("--json", action="store_true", help="JSON lines (the default output)")
     args = parser.parse_args(argv)
-    run_code_version()  # read once, now (cached): a file edited while the plan is made is not this run's code
+    version = run_code_version()  # now, once (cached for the lines): a file edited while the plan is made is not this run's code
     if args.holdout_of:
         logging.getLogger("torchrl").setLevel(logging.WARNING)
         return holdout_only(args)
@@ -328,7 +328,6 @@ def main(argv: list[str] | None = None) -> int:
         # train() ends the run at config.wall_budget_s itself; only --budget-s 0 (none set) stops here
         return config.wall_budget_s is None and report.elapsed_s >= args.budget_s
 
-    version = run_code_version()  # as read at the start: what the lines and the kept checkpoint name
     started = time.perf_counter()
     result = train(config, hooks=Hooks(on_iteration=on_iteration))
     wall_s = time.perf_counter() - started

@@ -174,6 +174,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
     eval_env_config = config.evaluation_env()
 
     target_kl = ppo.target_kl if ppo.target_kl is not None else (0.01 if ppo.lr_schedule == "adaptive" else None)
+    gaussian_guard = target_kl is not None and ppo.kl_estimate == "gaussian"
 
     def learning_rate(steps: int) -> float:
         if ppo.lr_schedule == "adaptive":  # carried by the optimiser (and its checkpoint) from step to step
@@ -213,7 +214,8 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         next_obs_buf = torch.empty_like(obs_buf)
         action_buf = torch.empty(*shape, 4)
         logp_buf = torch.empty(shape)
-        loc_buf = torch.empty(*shape, 4)  # the action Gaussian's mean as collected (the KL guard's old policy)
+        # the action Gaussian as collected: the old policy of the closed-form KL guard (ppo.kl_estimate)
+        loc_buf = torch.empty(*shape, 4) if gaussian_guard else None
         log_std_old = model.actor_net.log_std.detach().clone()
         reward_buf = torch.empty(shape)
         terminated_buf = torch.empty(shape, dtype=torch.bool)
@@ -246,7 +248,9 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                 # and the KL guard may cut an update. Storing the recomputed one instead made training
                 # diverge (non-finite actions at 34 M steps): BENCHMARKS.md "The 30-minute recipe of one
                 # epoch on every seed"
-                logp_buf[t], loc_buf[t], reward_buf[t] = log_prob, loc, reward
+                logp_buf[t], reward_buf[t] = log_prob, reward
+                if loc_buf is not None:
+                    loc_buf[t] = loc
                 terminated_buf[t], done_buf[t] = step.terminated, done
                 episode_return += reward
                 torch.maximum(episode_max_speed, env.state.v_world_mps.norm(dim=-1), out=episode_max_speed)
@@ -299,7 +303,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
             observation=obs_buf,
             action=action_buf,
             action_log_prob=logp_buf,
-            loc_old=loc_buf,
+            **({} if loc_buf is None else {"loc_old": loc_buf}),
             state_value=value,
             next=TensorDict(
                 observation=next_obs_buf,
@@ -313,7 +317,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
         ).transpose(0, 1)  # [N, T]: time last, as GAE expects
         with torch.no_grad(), autocast(ppo.precision):
             advantage(batch)
-        flat = batch.reshape(-1).select(*LOSS_KEYS, "loc_old")
+        flat = batch.reshape(-1).select(*LOSS_KEYS, *(() if loc_buf is None else ("loc_old",)))
 
         # 3. clipped-PPO epochs over minibatches drawn without replacement
         sums: dict[str, float] = {}
@@ -325,14 +329,15 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
             loss = losses["loss_critic"]
             training_actor = iteration >= ppo.critic_warmup_iterations
             if training_actor and target_kl is not None:
-                if ppo.kl_estimate == "gaussian":
+                if gaussian_guard:
                     with autocast(ppo.precision):
                         kl = gaussian_kl(model.actor_net, minibatch, log_std_old)
                 else:
                     kl = float(losses["kl_approx"].detach().mean())
                 if kl > 1.5 * target_kl:  # the policy moved far enough from the one that collected
                     break
-                sums["kl_guard"] = sums.get("kl_guard", 0.0) + kl  # what the guard measured, per update run
+                if gaussian_guard:  # reported beside torchrl's kl_approx, per update run
+                    sums["kl_gaussian"] = sums.get("kl_gaussian", 0.0) + kl
                 if ppo.lr_schedule == "adaptive":
                     lr = max(1e-5, lr / 1.5) if kl > 2 * target_kl else min(ppo.learning_rate, lr * 1.5) if kl < target_kl / 2 else lr
                     for group in optimizer.param_groups:
@@ -407,10 +412,10 @@ def gaussian_kl(actor_net: torch.nn.Module, minibatch: TensorDict, log_std_old: 
     unlike the sampled estimate it does not depend on where a clamped sample landed."""
     part = minibatch[:rows]
     with torch.no_grad():
-        loc_new, _ = actor_net(part["observation"])
-        log_std_new = actor_net.log_std.float()
+        loc_new, _ = actor_net(part["observation"])  # fp32 (ActorNet casts its output)
+        log_std_new = actor_net.log_std
         kl = (log_std_new - log_std_old) - 0.5 + 0.5 * torch.exp(2.0 * (log_std_old - log_std_new)) \
-            + 0.5 * (part["loc_old"] - loc_new.float()).square() * torch.exp(-2.0 * log_std_new)
+            + 0.5 * (part["loc_old"] - loc_new).square() * torch.exp(-2.0 * log_std_new)
         return float(kl.sum(-1).mean())
 
 

@@ -281,7 +281,8 @@ def test_the_kl_guard_measures_the_gaussians_so_clamped_samples_do_not_stop_an_u
     exact = train(tiny_config(**common, **{"ppo.kl_estimate": "gaussian"}))
     assert all(r.losses["updates_done_fraction"] < 1.0 for r in sampled.reports), [r.losses for r in sampled.reports]
     assert all(r.losses["updates_done_fraction"] == 1.0 for r in exact.reports), [r.losses for r in exact.reports]
-    assert all(0.0 <= r.losses["kl_guard"] < 1e-3 for r in exact.reports)
+    assert all(0.0 <= r.losses["kl_gaussian"] < 1e-3 for r in exact.reports)
+    assert all("kl_gaussian" not in r.losses for r in sampled.reports)
     moving = train(tiny_config(**{**common, "ppo.kl_estimate": "gaussian", "ppo.learning_rate": 0.3, "policy.init_log_std": -1.0, "ppo.max_grad_norm": 100.0}))
     assert any(r.losses["updates_done_fraction"] < 1.0 for r in moving.reports), [r.losses for r in moving.reports]
 
