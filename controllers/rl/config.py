@@ -94,8 +94,23 @@ class PolicyConfig(_Strict):
     action tanh(loc) is then the distribution's mean away from the bounds."""
     init_log_std: float = -1.0
     """Initial log standard deviation of the action noise (pre-tanh for tanh_normal)."""
+    loc_bound: Annotated[float, Field(gt=0)] | None = None
+    """tanh_normal only: the pre-tanh mean is ``loc_bound * tanh(raw / loc_bound)`` (None: unbounded,
+    as the kept policies were trained). Unbounded, the throttle's mean drifts to 8-20 with a noise of
+    0.7-0.85 (full thrust whatever the sample, and the noise costs nothing there); its samples beyond
+    atanh(1 - 1e-6) = 7.25 are clamped at the action bound, where the stored and the recomputed
+    log-prob are of different points (up to 157 nats apart in marv_like seed 2's kept policy): the
+    loss's ratio and the sampled KL guard of those samples are then wrong. Bounded at 3.5 a sample
+    needs 4.4 noise widths to reach the clamp; the deterministic action still reaches tanh(3.5) = 0.998."""
     obs_clip: Annotated[float, Field(gt=0)] = 10.0
     """Normalised observations are clipped to +-obs_clip."""
+
+
+    @model_validator(mode="after")
+    def _loc_bound_is_pre_tanh(self) -> PolicyConfig:
+        if self.loc_bound is not None and self.distribution != "tanh_normal":
+            raise ValueError(f"policy.loc_bound bounds the pre-tanh mean of tanh_normal; distribution is {self.distribution}")
+        return self
 
 
 class PPOConfig(_Strict):

@@ -2,7 +2,7 @@
 
     obs -> RunningNorm -> MLP(256, 256, tanh) -> loc; exp(log_std) -> scale; TanhNormal(loc, scale)
 
-The deterministic action is ``tanh(loc)``. :class:`DeterministicPolicy` is that path as one plain
+(``loc`` bounded as ``b tanh(loc / b)`` with policy.loc_bound.) The deterministic action is ``tanh(loc)``. :class:`DeterministicPolicy` is that path as one plain
 ``nn.Module`` (normaliser included), the unit that is exported to TorchScript and ONNX and that
 :class:`RLController` flies.
 """
@@ -82,12 +82,22 @@ class ActorNet(nn.Module):
                 self.body[-1].bias.copy_(torch.atanh(initial_action.clamp(-0.95, 0.95)))
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), float(config.init_log_std)))
         self.squash_mean = config.distribution == "normal_tanh_mean"
+        self.loc_bound = 0.0 if config.loc_bound is None else float(config.loc_bound)  # 0: unbounded
+
+    def loc(self, observation: Tensor) -> Tensor:
+        loc = self.body(self.norm(observation)).float()  # fp32 out of a bf16 autocast region
+        return bounded(loc, self.loc_bound)
 
     def forward(self, observation: Tensor) -> tuple[Tensor, Tensor]:
-        loc = self.body(self.norm(observation)).float()  # fp32 out of a bf16 autocast region
+        loc = self.loc(observation)
         if self.squash_mean:
             loc = torch.tanh(loc)
         return loc, self.log_std.exp().expand_as(loc)
+
+
+def bounded(loc: Tensor, bound: float) -> Tensor:
+    """``bound * tanh(loc / bound)`` (policy.loc_bound); ``loc`` itself for a bound of 0."""
+    return bound * torch.tanh(loc / bound) if bound > 0.0 else loc
 
 
 class CriticNet(nn.Module):
@@ -110,9 +120,10 @@ class DeterministicPolicy(nn.Module):
         super().__init__()
         self.norm = actor.norm
         self.body = actor.body
+        self.loc_bound = actor.loc_bound
 
     def forward(self, observation: Tensor) -> Tensor:
-        return torch.tanh(self.body(self.norm(observation)).float())
+        return torch.tanh(bounded(self.body(self.norm(observation)).float(), self.loc_bound))
 
 
 def autocast(precision: str) -> torch.autocast:

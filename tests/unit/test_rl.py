@@ -287,6 +287,43 @@ def test_the_kl_guard_measures_the_gaussians_so_clamped_samples_do_not_stop_an_u
     assert any(r.losses["updates_done_fraction"] < 1.0 for r in moving.reports), [r.losses for r in moving.reports]
 
 
+def test_a_bounded_pre_tanh_mean_keeps_saturated_samples_off_the_clamp_where_their_log_prob_is_wrong(tmp_path):
+    """policy.loc_bound: a throttle mean driven far past saturation (as trained policies drive it, to
+    8-20) with a wide noise puts samples beyond atanh(1 - 1e-6), where the action is clamped and the
+    loss's recomputed log-prob is of another point than the stored one; bounded, the stored and the
+    recomputed log-probs agree, the deterministic action is tanh of the bounded mean, and the exported
+    policy acts the same."""
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    obs = torch.randn(8192, 43)
+
+    def log_prob_error(config: PolicyConfig) -> tuple[ActorCritic, float]:
+        model = ActorCritic(43, config)
+        with torch.no_grad():
+            model.actor_net.body[-1].bias.copy_(torch.tensor([20.0, 0.0, 0.0, 0.0]))
+            model.actor_net.log_std.copy_(torch.log(torch.tensor([0.85, 0.3, 0.3, 0.1])))
+        with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+            out = model.actor(TensorDict(observation=obs, batch_size=[8192]))
+            recomputed = model.actor.get_dist(out).log_prob(out["action"])
+        return model, float((out["action_log_prob"] - recomputed).abs().max())
+
+    _, unbounded = log_prob_error(PolicyConfig())
+    model, bounded = log_prob_error(PolicyConfig(loc_bound=3.5))
+    assert unbounded > 1.0, unbounded  # the defect the bound removes
+    assert bounded < 0.05, (unbounded, bounded)
+    with torch.no_grad():
+        loc, _ = model.actor_net(obs)
+        action = model.deterministic()(obs)
+    assert loc.abs().max() <= 3.5
+    assert torch.allclose(action, torch.tanh(loc))
+    assert 0.99 < float(action[:, 0].min()) < 1.0
+    scripted = load_torchscript(to_torchscript(model, tmp_path / "policy.ts"))
+    assert torch.allclose(scripted(obs), action, atol=1e-6)
+    with pytest.raises(ValidationError, match="loc_bound"):
+        PolicyConfig(distribution="normal_tanh_mean", loc_bound=3.5)
+
+
 def test_a_policy_flies_envs_at_the_rate_and_observation_it_was_trained_with(tmp_path):
     from controllers.rl.controller import RLController
     from controllers.rl.ppo import Hooks, train
