@@ -103,11 +103,11 @@ class PolicyConfig(_Strict):
     loss's ratio and the sampled KL guard of those samples are then wrong. Bounded at 3.5 a sample
     needs 4.4 noise widths to reach the clamp; the deterministic action still reaches tanh(3.5) = 0.998.
     Measured (BENCHMARKS.md "A bounded pre-tanh mean"): marv_like seed 2, which the defect had stopped,
-    trained on (1.215 -> 1.111 x); seeds it had not stopped were step for step the same or slower
-    (split_s seed 0 1.084 against 1.069 x at 100 M steps), so it is not the default."""
+    trained on (1.215 -> 1.111 x); split_s seed 3, also stopped by it, did not (1.089 x kept against
+    1.086), and seeds it had not stopped were step for step the same or slower (split_s seed 0 1.084
+    against 1.069 x at 100 M steps), so it is not the default."""
     obs_clip: Annotated[float, Field(gt=0)] = 10.0
     """Normalised observations are clipped to +-obs_clip."""
-
 
     @model_validator(mode="after")
     def _loc_bound_is_pre_tanh(self) -> PolicyConfig:
