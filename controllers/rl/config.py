@@ -158,6 +158,13 @@ class PPOConfig(_Strict):
     away from their bounds: full throttle costs entropy); gaussian: the pre-tanh Gaussian's entropy in
     closed form (the sum of its log standard deviations plus a constant), which acts on the action
     noise alone, never on the mean action."""
+    entropy_axes: tuple[Literal["collective", "rate_x", "rate_y", "rate_z"], ...] = (
+        "collective", "rate_x", "rate_y", "rate_z")
+    """The action axes (collective thrust, body rates about the body x / y / z axes) whose noise the
+    gaussian bonus pays for; all four by default. Measured: with the bonus on all four the
+    collective's noise grows to 0.7-1.1 at a saturated mean, where it buys entropy without exploring
+    (BENCHMARKS.md "A bounded pre-tanh mean"); ``[rate_x, rate_y, rate_z]`` leaves the collective's
+    noise to PPO's own gradient. Only with entropy_of: gaussian (torchrl's bonus is of the whole action)."""
     entropy_final_fraction: Annotated[float, Field(ge=0, le=1)] = 1.0
     """The entropy coefficient falls linearly from entropy_coef to entropy_final_fraction x
     entropy_coef at ``entropy_until_env_steps`` and stays there (1: constant): a bonus that keeps
@@ -187,6 +194,15 @@ class PPOConfig(_Strict):
     critic_warmup_iterations: Annotated[int, Field(ge=0)] = 2
     """First iterations train the critic only: advantages from an untrained critic are noise that
     knocks the hover-initialised policy out of balance."""
+
+    @model_validator(mode="after")
+    def _entropy_axes_of_the_gaussian(self) -> PPOConfig:
+        if not self.entropy_axes or len(set(self.entropy_axes)) != len(self.entropy_axes):
+            raise ValueError(f"ppo.entropy_axes must name distinct action axes, got {list(self.entropy_axes)}")
+        if len(self.entropy_axes) < 4 and self.entropy_of != "gaussian":
+            raise ValueError(f"ppo.entropy_axes {list(self.entropy_axes)} needs ppo.entropy_of: gaussian "
+                             f"(torchrl's {self.entropy_of} bonus is of the whole action)")
+        return self
 
 
 class EvalConfig(_Strict):

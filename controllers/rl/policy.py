@@ -20,6 +20,8 @@ from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal, V
 from controllers.rl.config import PolicyConfig
 
 ACTION_DIM = 4
+ACTION_AXES = ("collective", "rate_x", "rate_y", "rate_z")
+"""The action's axes in order (sim.task.action_to_command: collective thrust, body rates)."""
 
 
 class RunningNorm(nn.Module):

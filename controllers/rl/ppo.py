@@ -35,7 +35,7 @@ from controllers.rl.config import TrainConfig
 from controllers.rl.evaluate import EvalSummary, evaluate, summarize
 from controllers.rl.imitation import PlanImitation
 from controllers.rl.plans import resolve_plans
-from controllers.rl.policy import ActorCritic, autocast
+from controllers.rl.policy import ACTION_AXES, ActorCritic, autocast
 from controllers.rl.rewards import make_reward
 from controllers.rl.schedule import linear_decay
 from sim import task
@@ -175,6 +175,8 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
 
     target_kl = ppo.target_kl if ppo.target_kl is not None else (0.01 if ppo.lr_schedule == "adaptive" else None)
     gaussian_guard = target_kl is not None and ppo.kl_estimate == "gaussian"
+    # the axes the gaussian entropy bonus pays for (ppo.entropy_axes), as indices into log_std
+    entropy_axes = torch.tensor([ACTION_AXES.index(axis) for axis in ppo.entropy_axes])
 
     def learning_rate(steps: int) -> float:
         if ppo.lr_schedule == "adaptive":  # carried by the optimiser (and its checkpoint) from step to step
@@ -348,7 +350,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                 if "loss_entropy" in losses.keys():
                     loss = loss + losses["loss_entropy"]
                 elif ppo.entropy_coef > 0:  # entropy_of: gaussian, the pre-tanh noise's (no constant)
-                    loss = loss - entropy_coef * model.actor_net.log_std.sum()
+                    loss = loss - entropy_coef * model.actor_net.log_std[entropy_axes].sum()
                 weight = imitation.weight(env_steps) if imitation is not None else 0.0
                 if weight > 0:  # the plan's actions at its states (TrainConfig.imitation)
                     with autocast(ppo.precision):

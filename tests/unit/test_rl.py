@@ -442,6 +442,16 @@ def test_a_gaussian_entropy_bonus_widens_the_action_noise_and_nothing_else_pays_
     assert all(b > a for a, b in zip([math.exp(-1.0), *stds], stds, strict=False)), stds
     assert stds[-1] > math.exp(-1.0 + 0.03) and stds[-1] > plain.reports[-1].action_std + 0.01, (stds, plain.reports[-1].action_std)
     assert all("entropy" not in r.losses for r in widened.reports)  # torchrl's bonus is off
+    # ppo.entropy_axes: the bonus on the body rates alone leaves the collective's noise to PPO's gradient
+    rates = train(tiny_config(**common, **{"ppo.entropy_coef": 1.0, "ppo.entropy_of": "gaussian",
+                                           "ppo.entropy_axes": ["rate_x", "rate_y", "rate_z"]}))
+    log_std, wide = rates.model.actor_net.log_std.detach(), widened.model.actor_net.log_std.detach()
+    assert (log_std[1:] > -1.0 + 0.03).all(), log_std
+    assert abs(float(log_std[0]) - float(plain.model.actor_net.log_std[0])) < 0.01 < float(wide[0] - log_std[0]), (log_std, wide)
+    with pytest.raises(ValidationError, match="entropy_of: gaussian"):
+        tiny_config(**{"ppo.entropy_coef": 0.01, "ppo.entropy_axes": ["rate_x"]})
+    with pytest.raises(ValidationError, match="distinct"):
+        tiny_config(**{"ppo.entropy_of": "gaussian", "ppo.entropy_axes": ["rate_x", "rate_x"]})
 
 
 def test_the_entropy_bonus_decays_to_its_final_fraction_and_then_pays_nothing():
