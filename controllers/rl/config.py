@@ -8,7 +8,7 @@ evaluation protocol, what is logged, the budget and the seed. Unknown keys are r
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -20,6 +20,10 @@ from sim.config import (
     RandomizationConfig,
     Range,
 )
+
+ActionAxis = Literal["collective", "rate_x", "rate_y", "rate_z"]
+"""The policy's action axes in order (sim.task.action_to_command: collective thrust, body rates)."""
+ACTION_AXES: tuple[ActionAxis, ...] = get_args(ActionAxis)
 
 
 class _Strict(BaseModel):
@@ -158,8 +162,7 @@ class PPOConfig(_Strict):
     away from their bounds: full throttle costs entropy); gaussian: the pre-tanh Gaussian's entropy in
     closed form (the sum of its log standard deviations plus a constant), which acts on the action
     noise alone, never on the mean action."""
-    entropy_axes: tuple[Literal["collective", "rate_x", "rate_y", "rate_z"], ...] = (
-        "collective", "rate_x", "rate_y", "rate_z")
+    entropy_axes: tuple[ActionAxis, ...] = ACTION_AXES
     """The action axes (collective thrust, body rates about the body x / y / z axes) whose noise the
     gaussian bonus pays for; all four by default. Measured: with the bonus on all four the
     collective's noise grows to 0.7-1.1 at a saturated mean, where it buys entropy without exploring
@@ -199,7 +202,7 @@ class PPOConfig(_Strict):
     def _entropy_axes_of_the_gaussian(self) -> PPOConfig:
         if not self.entropy_axes or len(set(self.entropy_axes)) != len(self.entropy_axes):
             raise ValueError(f"ppo.entropy_axes must name distinct action axes, got {list(self.entropy_axes)}")
-        if len(self.entropy_axes) < 4 and self.entropy_of != "gaussian":
+        if len(self.entropy_axes) < len(ACTION_AXES) and self.entropy_of != "gaussian":
             raise ValueError(f"ppo.entropy_axes {list(self.entropy_axes)} needs ppo.entropy_of: gaussian "
                              f"(torchrl's {self.entropy_of} bonus is of the whole action)")
         return self

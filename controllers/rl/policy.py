@@ -2,9 +2,9 @@
 
     obs -> RunningNorm -> MLP(256, 256, tanh) -> loc; exp(log_std) -> scale; TanhNormal(loc, scale)
 
-(``loc`` bounded as ``b tanh(loc / b)`` with policy.loc_bound.) The deterministic action is ``tanh(loc)``. :class:`DeterministicPolicy` is that path as one plain
-``nn.Module`` (normaliser included), the unit that is exported to TorchScript and ONNX and that
-:class:`RLController` flies.
+``loc`` is bounded as ``b tanh(loc / b)`` with policy.loc_bound. The deterministic action is
+``tanh(loc)``. :class:`DeterministicPolicy` is that path as one plain ``nn.Module`` (normaliser
+included), the unit that is exported to TorchScript and ONNX and that :class:`RLController` flies.
 """
 
 from __future__ import annotations
@@ -17,11 +17,9 @@ from torch import Tensor, nn
 from torchrl.data import Bounded
 from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal, ValueOperator
 
-from controllers.rl.config import PolicyConfig
+from controllers.rl.config import ACTION_AXES, PolicyConfig
 
-ACTION_DIM = 4
-ACTION_AXES = ("collective", "rate_x", "rate_y", "rate_z")
-"""The action's axes in order (sim.task.action_to_command: collective thrust, body rates)."""
+ACTION_DIM = len(ACTION_AXES)
 
 
 class RunningNorm(nn.Module):
@@ -87,6 +85,7 @@ class ActorNet(nn.Module):
         self.loc_bound = 0.0 if config.loc_bound is None else float(config.loc_bound)  # 0: unbounded
 
     def loc(self, observation: Tensor) -> Tensor:
+        """The pre-tanh mean (before normal_tanh_mean's squashing): what the deterministic policy acts on."""
         loc = self.body(self.norm(observation)).float()  # fp32 out of a bf16 autocast region
         return bounded(loc, self.loc_bound)
 
@@ -120,12 +119,10 @@ class DeterministicPolicy(nn.Module):
 
     def __init__(self, actor: ActorNet) -> None:
         super().__init__()
-        self.norm = actor.norm
-        self.body = actor.body
-        self.loc_bound = actor.loc_bound
+        self.actor = actor
 
     def forward(self, observation: Tensor) -> Tensor:
-        return torch.tanh(bounded(self.body(self.norm(observation)).float(), self.loc_bound))
+        return torch.tanh(self.actor.loc(observation))
 
 
 def autocast(precision: str) -> torch.autocast:

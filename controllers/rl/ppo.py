@@ -31,11 +31,11 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from controllers.rl import checkpoint as ckpt
-from controllers.rl.config import TrainConfig
+from controllers.rl.config import ACTION_AXES, TrainConfig
 from controllers.rl.evaluate import EvalSummary, evaluate, summarize
 from controllers.rl.imitation import PlanImitation
 from controllers.rl.plans import resolve_plans
-from controllers.rl.policy import ACTION_AXES, ActorCritic, autocast
+from controllers.rl.policy import ActorCritic, autocast
 from controllers.rl.rewards import make_reward
 from controllers.rl.schedule import linear_decay
 from sim import task
@@ -249,7 +249,7 @@ def train(config: TrainConfig, *, hooks: Hooks | None = None, resume: str | Path
                 # at the bound is another point (up to ~11 nats apart): the ratio of those samples is off
                 # and the KL guard may cut an update. Storing the recomputed one instead made training
                 # diverge (non-finite actions at 34 M steps): BENCHMARKS.md "The 30-minute recipe of one
-                # epoch on every seed"
+                # epoch on every seed"; policy.loc_bound (off by default) keeps them off the clamp
                 logp_buf[t], reward_buf[t] = log_prob, reward
                 if loc_buf is not None:
                     loc_buf[t] = loc
