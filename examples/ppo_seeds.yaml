@@ -2,7 +2,8 @@
 # seeds, 30 minutes of wall clock each (the 30-minute recipe, BENCHMARKS.md "The 30-minute recipe of
 # one epoch on every seed" with the discount of "Gamma 0.98 on every split_s seed": the defaults of
 # controllers/rl/config.py, race_4s, nominal model, 40 ms delay, with domain randomisation of
-# thrust -20..+10 %, drag 0.5-2.0x, the delay over 20-60 ms and a translational lift of 0-2.5e-3 s^2/m^2, a body-rate penalty of 0.001 instead of the
+# thrust -20..+10 %, drag 0.5-2.0x, the delay over 20-60 ms and a translational lift of
+# 0-2.5e-3 s^2/m^2, a body-rate penalty of 0.001 instead of the
 # study's 0.01, the passage refund, an entropy bonus of 0.005 on the action noise, one epoch of
 # 32 minibatches an iteration and a discount of 0.98 instead of 0.99 (kept laps 1.0615-1.084 x on
 # the five seeds in 24 minutes against 1.066-1.093 x in 30; the kept policy
